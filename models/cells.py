@@ -1,0 +1,49 @@
+"""Depth cells: world points binned into cubes; a cell is a topic-model document.
+
+Cell ids pack the three integer cube indices into one int64 (21 bits each, offset so negatives fit),
+so maps from different robots share ids for the same piece of world.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def cell_keys(xyz: np.ndarray, cell_size: float) -> np.ndarray:
+    """Integer cube indices (N, 3) of world points (floor, so cells never straddle 0)."""
+    if cell_size <= 0:
+        raise ValueError(f"cell_size must be positive, got {cell_size}")
+    return np.floor(np.asarray(xyz, dtype=np.float64) / cell_size).astype(np.int64)
+
+
+def pack_cells(keys: np.ndarray) -> np.ndarray:
+    keys = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
+    if keys.size and (np.abs(keys).max() >= _OFF):
+        raise ValueError(f"cell index out of range ±{_OFF} (world too large for this cell size)")
+    k = keys + _OFF
+    return (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
+
+
+def unpack_cells(ids: np.ndarray) -> np.ndarray:
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    return np.stack([(ids >> (2 * _BITS)) & _MASK, (ids >> _BITS) & _MASK, ids & _MASK], axis=1) - _OFF
+
+
+def cell_centres(ids: np.ndarray, cell_size: float) -> np.ndarray:
+    return (unpack_cells(ids).astype(np.float64) + 0.5) * cell_size
+
+
+def neighbour_ids(ids: np.ndarray, radius: int = 1) -> np.ndarray:
+    """(M, 6·radius) ids of the axis-aligned 'cross' neighbours (±1..radius along each axis), as ROST uses."""
+    keys = unpack_cells(ids)
+    offs = []
+    for axis in range(3):
+        for d in range(1, radius + 1):
+            for s in (-1, 1):
+                o = np.zeros(3, dtype=np.int64)
+                o[axis] = s * d
+                offs.append(o)
+    return np.stack([pack_cells(keys + o) for o in offs], axis=1)
