@@ -25,3 +25,11 @@ bench: venv
 
 clean:
 	rm -rf cache runs reports datasets
+
+# 12 robot processes of a small world + the fusion node over Zenoh on loopback; prints the fused map's AMI as it
+# improves and stops itself after FLEET_DEMO_SECONDS. Output: runs/fleet-demo/node/{fused.png,report.json}.
+FLEET_DEMO_FRAMES  ?= 30
+FLEET_DEMO_SECONDS ?= 900
+.PHONY: fleet-demo
+fleet-demo: venv
+	$(PY) eval/fleet_demo.py --frames $(FLEET_DEMO_FRAMES) --max-seconds $(FLEET_DEMO_SECONDS)

@@ -1,0 +1,323 @@
+"""The on-disk dataset format `shoal-rgbd/1`: writer, reader and a torch IterableDataset over one stream.
+
+    DATASET/dataset.json   {"format": "shoal-rgbd/1", "name", "camera": {...}, "depth_scale", "classes", "streams"}
+    DATASET/r00/poses.csv  frame,t,x,y,z,qw,qx,qy,qz  (camera-to-world, OpenCV camera convention)
+    DATASET/r00/rgb/000000.png     8-bit RGB
+    DATASET/r00/depth/000000.png   16-bit, metres = value × depth_scale, 0 = no depth
+    DATASET/r00/labels/000000.png  optional, 8- or 16-bit, the type's largest value = unlabelled
+
+Bad frames (corrupt/missing PNG, depth NaN/zero/wrong size, missing pose row, ...) are skipped, logged and
+counted per reason in `StreamDataset.skipped`; a bad dataset.json or poses.csv header is a ValueError.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import re
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Mapping, Optional
+
+import cv2
+import numpy as np
+from torch.utils.data import IterableDataset, get_worker_info
+
+from data.types import UNLABELLED, Camera, Frame
+
+FORMAT = "shoal-rgbd/1"
+POSE_HEADER = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+log = logging.getLogger("shoal.data")
+
+
+@dataclass
+class DatasetInfo:
+    root: Path
+    name: str
+    camera: Camera
+    depth_scale: float
+    classes: Optional[list]
+    streams: list
+
+
+# ---------------------------------------------------------------- poses
+
+def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
+    """(qw, qx, qy, qz) with qw ≥ 0 of a rotation matrix (Shepperd's method, numerically safe branch)."""
+    m = np.asarray(r, np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k, k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q)
+    return q if q[0] >= 0 else -q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def pose_row(index: int, t: float, pose: np.ndarray) -> list:
+    q = rotation_to_quaternion(pose[:3, :3])
+    return [index, repr(float(t)), *(repr(float(v)) for v in pose[:3, 3]), *(repr(float(v)) for v in q)]
+
+
+def parse_pose_row(row: list) -> tuple[int, float, np.ndarray]:
+    """ValueError for a malformed row (wrong length, not numbers, zero quaternion)."""
+    if len(row) != 9:
+        raise ValueError(f"expected 9 columns, got {len(row)}")
+    idx, vals = int(row[0]), np.array([float(v) for v in row[1:]])
+    if not np.isfinite(vals).all() or np.linalg.norm(vals[4:]) < 1e-9:
+        raise ValueError("non-finite values or zero quaternion")
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_to_rotation(vals[4:])
+    pose[:3, 3] = vals[1:4]
+    return idx, float(vals[0]), pose
+
+
+def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], int]:
+    """{frame: (t, pose)} and the number of malformed rows (logged; their frames count as missing poses)."""
+    if not path.is_file():
+        raise ValueError(f"{path}: missing poses.csv")
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or [c.strip() for c in rows[0]] != POSE_HEADER:
+        raise ValueError(f"{path}: header must be {','.join(POSE_HEADER)}")
+    poses, bad = {}, 0
+    for n, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        try:
+            idx, t, pose = parse_pose_row(row)
+            poses[idx] = (t, pose)
+        except ValueError as e:
+            bad += 1
+            log.warning("%s line %d: bad pose row (%s), skipped", path, n, e)
+    return poses, bad
+
+
+# ---------------------------------------------------------------- writing
+
+def encode_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """uint16 depth units; non-finite, ≤ 0 or out-of-range depth becomes 0 (= no depth), never a clipped value."""
+    d = np.asarray(depth, np.float64) / depth_scale
+    ok = np.isfinite(d) & (d > 0) & (d < 65535.5)
+    return np.where(ok, np.round(np.where(ok, d, 0)), 0).astype(np.uint16)
+
+
+def label_dtype(classes: Optional[list], labels: np.ndarray) -> type:
+    n = len(classes) if classes else int(labels.max(initial=0)) + 1
+    return np.uint8 if n < 255 else np.uint16
+
+
+def encode_labels(labels: np.ndarray, dtype: type) -> np.ndarray:
+    top = np.iinfo(dtype).max
+    lab = np.asarray(labels)
+    if lab.max(initial=0) >= top:
+        raise ValueError(f"label id {int(lab.max())} does not fit {np.dtype(dtype).name} (max {top} = unlabelled)")
+    return np.where(lab < 0, top, lab).astype(dtype)
+
+
+def write_png(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise ValueError(f"could not write {path}")
+
+
+def write_frame(sdir: Path, frame: Frame, depth_scale: float, ldtype: Optional[type]) -> None:
+    name = f"{frame.index:06d}.png"
+    write_png(sdir / "rgb" / name, cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2BGR))
+    write_png(sdir / "depth" / name, encode_depth(frame.depth, depth_scale))
+    if frame.labels is not None:
+        (sdir / "labels").mkdir(exist_ok=True)
+        write_png(sdir / "labels" / name, encode_labels(frame.labels, ldtype or label_dtype(None, frame.labels)))
+
+
+def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classes: Optional[list],
+                 progress: Optional[Callable[[int], None]] = None) -> Optional[Camera]:
+    """Write one stream; returns the camera of its frames (all frames must share it)."""
+    (sdir / "rgb").mkdir(parents=True, exist_ok=True)
+    (sdir / "depth").mkdir(exist_ok=True)
+    camera, last_t = None, -np.inf
+    ldtype = np.uint8 if classes is not None and len(classes) < 255 else (np.uint16 if classes else None)
+    with open(sdir / "poses.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(POSE_HEADER)
+        for n, fr in enumerate(frames):
+            camera = camera or fr.camera
+            if fr.camera != camera:
+                raise ValueError(f"{sdir.name} frame {fr.index}: camera differs from the stream's first frame")
+            if not fr.t > last_t:
+                raise ValueError(f"{sdir.name} frame {fr.index}: time stamp {fr.t} not after {last_t}")
+            last_t = fr.t
+            write_frame(sdir, fr, depth_scale, ldtype)
+            w.writerow(pose_row(fr.index, fr.t, fr.pose))
+            if progress:
+                progress(n + 1)
+    return camera
+
+
+def write_info(root: Path, name: str, camera: Camera, depth_scale: float, streams: list,
+               classes: Optional[list]) -> None:
+    info = {"format": FORMAT, "name": name, "camera": camera.to_dict(), "depth_scale": depth_scale,
+            "streams": list(streams)}
+    if classes is not None:
+        info["classes"] = list(classes)
+    (root / "dataset.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def write_dataset(root, streams: Mapping[str, Iterable[Frame]], name: str = "", camera: Optional[Camera] = None,
+                  depth_scale: float = 0.001, classes: Optional[list] = None,
+                  progress: Optional[Callable[[str, int], None]] = None) -> DatasetInfo:
+    """Write streams {name: frames} under root; dataset.json is written last, so a half-written dataset
+    is recognisably incomplete."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for sname, frames in streams.items():
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", sname):
+            raise ValueError(f"stream name {sname!r}: use letters, digits, _ . - only")
+        cb = (lambda n, s=sname: progress(s, n)) if progress else None
+        cam = write_stream(root / sname, frames, depth_scale, classes, cb)
+        camera = camera or cam
+        if cam is not None and cam != camera:
+            raise ValueError(f"stream {sname}: camera {cam} differs from the dataset camera {camera}")
+    if camera is None:
+        raise ValueError(f"{root}: no frames written and no camera given")
+    write_info(root, name or root.name, camera, depth_scale, list(streams), classes)
+    return read_info(root)
+
+
+# ---------------------------------------------------------------- reading
+
+def read_info(root) -> DatasetInfo:
+    root = Path(root)
+    path = root / "dataset.json"
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: missing (not a {FORMAT} dataset, or writing did not finish)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+    if d.get("format") != FORMAT:
+        raise ValueError(f"{path}: format is {d.get('format')!r}, expected {FORMAT!r}")
+    try:
+        scale = float(d["depth_scale"])
+        streams = [str(s) for s in d["streams"]]
+        camera = Camera.from_dict(d["camera"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: bad or missing field ({e})") from None
+    if not scale > 0:
+        raise ValueError(f"{path}: depth_scale must be positive, got {scale}")
+    return DatasetInfo(root, str(d.get("name", root.name)), camera, scale, d.get("classes"), streams)
+
+
+def frame_number(p: Path) -> Optional[int]:
+    return int(p.stem) if p.stem.isdigit() else None
+
+
+def check_depth(depth: Optional[np.ndarray], camera: Camera) -> Optional[str]:
+    """Reason a depth image is unusable, or None. NaN/inf pixels are a per-pixel 'no depth', not a skip."""
+    if depth is None:
+        return "depth unreadable"
+    if depth.shape != (camera.height, camera.width):
+        return f"depth size {depth.shape[1]}x{depth.shape[0]} != camera {camera.width}x{camera.height}"
+    if not (np.isfinite(depth) & (depth > 0)).any():
+        return "depth all zero or NaN"
+    return None
+
+
+def decode_labels(raw: np.ndarray) -> Optional[np.ndarray]:
+    if raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
+        return None
+    top = np.iinfo(raw.dtype).max
+    return np.where(raw == top, UNLABELLED, raw.astype(np.int32)).astype(np.int32)
+
+
+class StreamDataset(IterableDataset):
+    """Frames of one stream in time order. `skipped` counts skipped frames per reason (last pass).
+
+    Use with DataLoader(batch_size=None, num_workers=0): frames are a time series, order matters.
+    """
+
+    def __init__(self, root, stream: str, load_labels: bool = True):
+        super().__init__()
+        self.info = read_info(root)
+        if stream not in self.info.streams:
+            raise ValueError(f"{self.info.root}: no stream {stream!r}; streams: {self.info.streams}")
+        self.stream, self.dir, self.load_labels = stream, self.info.root / stream, load_labels
+        self.skipped: Counter = Counter()
+
+    def skip(self, n: int, key: str, detail: str = "", file: Optional[Path] = None) -> None:
+        """Count under `key` (e.g. "bad depth") and log the frame, the file and what is wrong."""
+        self.skipped[key] += 1
+        log.warning("%s/%s frame %06d skipped: %s%s%s", self.info.root.name, self.stream, n, key,
+                    f": {detail}" if detail else "", f" ({file})" if file else "")
+
+    def frame_numbers(self, poses: dict) -> list[int]:
+        files = {frame_number(p) for p in (self.dir / "rgb").glob("*.png")} - {None}
+        return sorted(files | set(poses))
+
+    def load(self, n: int, poses: dict) -> Optional[Frame]:
+        cam, name = self.info.camera, f"{n:06d}.png"
+        if n not in poses:
+            return self.skip(n, "missing pose row", file=self.dir / "poses.csv")
+        rgb_path, depth_path = self.dir / "rgb" / name, self.dir / "depth" / name
+        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR) if rgb_path.is_file() else None
+        if bgr is None:
+            return self.skip(n, "bad rgb", "missing or unreadable", rgb_path)
+        if bgr.shape[:2] != (cam.height, cam.width):
+            return self.skip(n, "bad rgb", f"size {bgr.shape[1]}x{bgr.shape[0]}", rgb_path)
+        raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED) if depth_path.is_file() else None
+        if raw is not None and (raw.ndim != 2 or raw.dtype != np.uint16):
+            return self.skip(n, "bad depth", f"not 16-bit single-channel ({raw.dtype}, {raw.shape})", depth_path)
+        depth = None if raw is None else (raw.astype(np.float32) * np.float32(self.info.depth_scale))
+        bad = check_depth(depth, cam)
+        if bad:
+            return self.skip(n, "bad depth", bad, depth_path)
+        labels = None
+        lab_path = self.dir / "labels" / name
+        if self.load_labels and lab_path.is_file():
+            raw_l = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
+            labels = None if raw_l is None else decode_labels(raw_l)
+            if labels is None or labels.shape != (cam.height, cam.width):
+                return self.skip(n, "bad labels", "unreadable or wrong size/type", lab_path)
+            if self.info.classes and labels.max() >= len(self.info.classes):
+                return self.skip(n, "bad labels", f"class id {labels.max()} out of range", lab_path)
+        t, pose = poses[n]
+        return Frame(rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth=depth, pose=pose, camera=cam,
+                     labels=labels, t=t, index=n, stream=self.stream)
+
+    def __iter__(self) -> Iterator[Frame]:
+        wi = get_worker_info()
+        if wi is not None and wi.num_workers > 1:
+            raise ValueError("StreamDataset is a time series: use num_workers <= 1")
+        self.skipped = Counter()
+        poses, bad_rows = read_poses(self.dir / "poses.csv")
+        if bad_rows:
+            self.skipped["bad pose row"] += bad_rows
+        last_t = -np.inf
+        for n in self.frame_numbers(poses):
+            fr = self.load(n, poses)
+            if fr is None:
+                continue
+            if not fr.t > last_t:
+                self.skip(n, "time not increasing", f"t={fr.t} after {last_t}")
+                continue
+            last_t = fr.t
+            yield fr
+
+
+def iter_frames(root, stream: str, load_labels: bool = True) -> Iterator[Frame]:
+    return iter(StreamDataset(root, stream, load_labels))

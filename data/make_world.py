@@ -1,0 +1,60 @@
+"""Write a simulated seafloor dataset (12 robot streams with labels) in the shoal-rgbd/1 format.
+
+    python data/make_world.py --env 1 --preset small --seed 0 --out datasets/env1-small
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from the repo root
+
+from data.dataset import DatasetInfo, write_dataset  # noqa: E402
+from data.paths import DEFAULT_FRAMES  # noqa: E402
+from data.simulate import simulate_streams  # noqa: E402
+from data.world import WorldConfig  # noqa: E402
+
+
+def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | None = None,
+                 single_robot: bool = False, quiet: bool = False) -> DatasetInfo:
+    frames = frames or DEFAULT_FRAMES[cfg.preset]
+    streams = simulate_streams(cfg, n_robots, frames, single_robot=single_robot)
+    world = next(iter(streams.values())).renderer.world
+    start = time.perf_counter()
+    total = sum(len(s) for s in streams.values())
+    done = {"n": 0}
+
+    def progress(stream: str, n: int) -> None:
+        done["n"] += 1
+        if not quiet and (n == len(streams[stream]) or n % 50 == 0):
+            rate = done["n"] / max(time.perf_counter() - start, 1e-9)
+            print(f"  {stream}: {n}/{len(streams[stream])} frames  (total {done['n']}/{total}, {rate:.1f} frames/s)",
+                  flush=True)
+
+    name = f"env{cfg.env}-{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
+    info = write_dataset(out, streams, name=name, classes=list(world.class_names), progress=progress)
+    if not quiet:
+        print(f"wrote {out}: {len(info.streams)} streams × {frames} frames in {time.perf_counter() - start:.1f} s")
+    return info
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", type=int, choices=(1, 2), default=1)
+    ap.add_argument("--preset", choices=("paper", "small"), default="small")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--robots", type=int, default=12, help="multiple of 4 (4 quadrants × parts)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per robot (default: paper 250, small 70)")
+    ap.add_argument("--single-robot", action="store_true", help="baseline: one robot over all 12 parts")
+    a = ap.parse_args(argv)
+    if (a.out / "dataset.json").exists():
+        ap.error(f"{a.out} already holds a dataset; choose another --out or delete it")
+    print(f"building env {a.env}, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
+    make_dataset(WorldConfig(env=a.env, preset=a.preset, seed=a.seed), a.out, a.robots, a.frames, a.single_robot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""In-memory simulated robot streams: world + plan + renderer → Frames, rendered lazily (no disk)."""
+from __future__ import annotations
+
+import zlib
+from typing import Iterator, Optional
+
+from torch.utils.data import IterableDataset
+
+from data.paths import PathConfig, RobotPlan, single_robot_plan, team_plan
+from data.render import RenderConfig, Renderer
+from data.types import Frame
+from data.world import World, WorldConfig, make_world
+
+
+class SimulatedStream(IterableDataset):
+    """One robot's frames, rendered on iteration (re-iterable, deterministic: the same frames every pass)."""
+
+    def __init__(self, renderer: Renderer, plan: RobotPlan, seed: int = 0):
+        super().__init__()
+        self.renderer, self.plan, self.seed = renderer, plan, seed
+        self.name = plan.name
+        self.skipped: dict[str, int] = {}   # same interface as StreamDataset; rendering never skips
+
+    def __len__(self) -> int:
+        return len(self.plan.poses)
+
+    def frame(self, i: int) -> Frame:
+        pose = self.plan.poses[i]
+        rgb, depth, labels = self.renderer.render(pose, seed=[self.seed, zlib.crc32(self.name.encode()), i])
+        return Frame(rgb=rgb, depth=depth, pose=pose.copy(), camera=self.renderer.camera, labels=labels,
+                     t=float(self.plan.t[i]), index=i, stream=self.name)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self.frame(i)
+
+
+def simulate_streams(cfg: WorldConfig, n_robots: int = 12, frames: Optional[int] = None,
+                     render_cfg: RenderConfig = RenderConfig(), path_cfg: PathConfig = PathConfig(),
+                     world: Optional[World] = None, single_robot: bool = False) -> dict[str, SimulatedStream]:
+    """{"r00": stream, ...}. single_robot=True gives the baseline: one robot over all 12 parts in sequence."""
+    world = world or make_world(cfg)
+    renderer = Renderer(world, cfg=render_cfg)
+    if single_robot:
+        plans = {"r00": single_robot_plan(world, frames, cfg=path_cfg)}
+    else:
+        plans = team_plan(world, n_robots, frames, cfg=path_cfg)
+    return {name: SimulatedStream(renderer, plan, seed=cfg.seed) for name, plan in plans.items()}

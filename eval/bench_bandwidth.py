@@ -1,0 +1,181 @@
+"""Bandwidth study: bytes per exchange vs fused-map AMI over a sweep of message compression settings.
+
+    python eval/bench_bandwidth.py --run RUN [--gt GT.npz | --dataset DIR] [--out reports/bandwidth]
+
+RUN holds one folder per robot with snapshots/*.npz (the series a robot would send) and final_snapshot.npz.
+Each setting encodes every robot's series through the real wire format (keyframes + deltas where configured),
+decodes it as the fusion node does, fuses the robots' last decoded snapshots with CLEAR and scores the map:
+against ground truth when given, else against the uncompressed fused map. It prints one row per setting, the
+smallest setting within 2% of the uncompressed AMI, and writes a curve PNG + JSON under --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from eval.fuse import fuse_map, load_ground_truth
+from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message
+from train.snapshot import Snapshot
+
+C = CompressionConfig
+SMALL = dict(dtype="float16", compact_ids=True, send_coords=False, deflate=True)
+SETTINGS: dict[str, CompressionConfig] = {
+    "float32 (uncompressed)": C(),
+    "float16": C(dtype="float16"),
+    "float16+deflate": C(dtype="float16", deflate=True),
+    "f16, θ top3 q8, ids16": C(theta_top=3, theta_bits=8, **SMALL),
+    "top128 words, θ top3 q8": C(top_words=128, theta_top=3, theta_bits=8, **SMALL),
+    "top64 words, θ top3 q8": C(top_words=64, theta_top=3, theta_bits=8, **SMALL),
+    "top32 words, θ top3 q8": C(top_words=32, theta_top=3, theta_bits=8, **SMALL),
+    "top16 words, θ top3 q8": C(top_words=16, theta_top=3, theta_bits=8, **SMALL),
+    "top8 words, θ top3 q8": C(top_words=8, theta_top=3, theta_bits=8, **SMALL),
+    "mass 0.9, θ top3 q8": C(word_mass=0.9, theta_top=3, theta_bits=8, **SMALL),
+    "mass 0.75, θ top3 q8": C(word_mass=0.75, theta_top=3, theta_bits=8, **SMALL),
+    "mass 0.5, θ top3 q8": C(word_mass=0.5, theta_top=3, theta_bits=8, **SMALL),
+    "top32 words, θ argmax": C(top_words=32, theta_top=1, **SMALL),
+    "top16 words, θ argmax": C(top_words=16, theta_top=1, **SMALL),
+    "top32, θ top3 q8, delta/5": C(top_words=32, theta_top=3, theta_bits=8, keyframe_every=5, **SMALL),
+    "top16, θ argmax, delta/5": C(top_words=16, theta_top=1, keyframe_every=5, **SMALL),
+}
+
+
+def load_series(run: Path) -> dict[str, list[Snapshot]]:
+    """Per robot folder: its snapshots in frame order (final_snapshot.npz last if it is newer)."""
+    series = {}
+    for d in sorted(p for p in run.iterdir() if p.is_dir()):
+        files = sorted((d / "snapshots").glob("*.npz")) if (d / "snapshots").is_dir() else []
+        if (d / "final_snapshot.npz").exists():
+            files.append(d / "final_snapshot.npz")
+        snaps = []
+        for f in files:
+            try:
+                s = Snapshot.load(f)
+            except ValueError as e:
+                print(f"skipping {e}", file=sys.stderr)
+                continue
+            if not snaps or s.frame_index > snaps[-1].frame_index:
+                snaps.append(s)
+        if snaps:
+            series[snaps[-1].robot] = snaps
+    if not series:
+        raise ValueError(f"{run}: no robot folders with snapshots")
+    return series
+
+
+def transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int], Snapshot]:
+    """Encode a robot's series, decode each message as a node would; (message sizes, last decoded snapshot)."""
+    enc, keyframes, sizes, last = Encoder("bench", cfg), {}, [], None
+    for s in series:
+        data = enc.encode(s)
+        sizes.append(len(data))
+        h, a = unpack_message(data, max(len(data), 1))
+        snap = decode_snapshot(h, a, keyframes.get(h["base_seq"]) if h["kind"] == "delta" else None)
+        if h["kind"] == "key":
+            keyframes[h["seq"]] = snap
+        last = snap
+    return sizes, last
+
+
+def score(fused, gt, reference) -> float:
+    from sklearn.metrics import adjusted_mutual_info_score
+    from eval.metrics import score_map
+    if gt is not None:
+        return score_map(fused.cell_ids, fused.labels, gt).ami
+    return float(adjusted_mutual_info_score(reference.labels, fused.labels, average_method="max"))
+
+
+def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
+    rows, reference = [], None
+    for name, cfg in SETTINGS.items():
+        t0 = time.perf_counter()
+        sizes, last = [], []
+        for robot in sorted(series):
+            s, snap = transmit(series[robot], cfg)
+            sizes += s
+            last.append(snap)
+        fused = fuse_map(last, method)
+        if reference is None:
+            reference = fused
+        rows.append({"setting": name, "bytes_per_exchange": float(np.mean(sizes)),
+                     "bytes_last": float(np.mean([len(Encoder("b", cfg).encode(x[-1])) for x in series.values()])),
+                     "ami": score(fused, gt, reference), "cells": int(len(fused.cell_ids)),
+                     "seconds": time.perf_counter() - t0, "config": asdict(cfg)})
+        r = rows[-1]
+        print(f"{name:30s} {r['bytes_per_exchange']:10.0f} B/exchange  {r['bytes_last']:10.0f} B keyframe  "
+              f"AMI {r['ami']:.4f}", flush=True)
+    return rows
+
+
+def smallest_within(rows: list[dict], tol: float = 0.02) -> dict:
+    ref = rows[0]["ami"]
+    ok = [r for r in rows if r["ami"] >= (1 - tol) * ref]
+    return min(ok, key=lambda r: r["bytes_per_exchange"])
+
+
+def plot_curve(rows: list[dict], best: dict, title: str, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    x = [r["bytes_per_exchange"] for r in rows]
+    y = [r["ami"] for r in rows]
+    ax.scatter(x, y, s=18)
+    for r in rows:
+        ax.annotate(r["setting"], (r["bytes_per_exchange"], r["ami"]), fontsize=5, alpha=0.8)
+    ax.axhline(0.98 * rows[0]["ami"], ls="--", c="grey", lw=0.8, label="98% of uncompressed AMI")
+    ax.scatter([best["bytes_per_exchange"]], [best["ami"]], s=60, facecolors="none", edgecolors="r",
+               label=f"smallest within 2%: {best['bytes_per_exchange']:.0f} B")
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per robot per exchange")
+    ax.set_ylabel("fused-map AMI")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True, type=Path, help="run folder with one sub-folder per robot")
+    ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes)")
+    ap.add_argument("--dataset", default=None, help="dataset folder: ground truth from its labelled frames")
+    ap.add_argument("--method", default="clear-cos-auto")
+    ap.add_argument("--out", type=Path, default=Path("reports/bandwidth"))
+    a = ap.parse_args(argv)
+    try:
+        series = load_series(a.run)
+        gt = load_ground_truth(a.gt) if a.gt else (dataset_ground_truth(a.dataset, series) if a.dataset else None)
+    except ValueError as e:
+        print(f"bench_bandwidth: {e}", file=sys.stderr)
+        return 2
+    print(f"{len(series)} robots, {sum(len(s) for s in series.values())} snapshots; AMI "
+          f"{'vs ground truth' if gt is not None else 'vs the uncompressed fused map'}")
+    rows = sweep(series, gt, a.method)
+    best = smallest_within(rows)
+    print(f"smallest within 2% of uncompressed AMI ({rows[0]['ami']:.4f}): {best['setting']} — "
+          f"{best['bytes_per_exchange']:.0f} B/exchange ({rows[0]['bytes_per_exchange'] / best['bytes_per_exchange']:.1f}x "
+          f"smaller), AMI {best['ami']:.4f}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "bandwidth.json").write_text(json.dumps({"rows": rows, "best": best["setting"]}, indent=1))
+    plot_curve(rows, best, f"{a.run.name}: {len(series)} robots, {a.method}", a.out / "bandwidth_curve.png")
+    print(f"wrote {a.out / 'bandwidth_curve.png'} and {a.out / 'bandwidth.json'}")
+    return 0
+
+
+def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
+    from data.dataset import iter_frames
+    from eval.metrics import cell_ground_truth, merge_ground_truth
+    cell = next(iter(series.values()))[-1].cell_size
+    return merge_ground_truth(cell_ground_truth(iter_frames(dataset, r), cell) for r in sorted(series))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

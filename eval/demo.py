@@ -1,0 +1,40 @@
+"""`make demo`: build both small simulated worlds, run a reduced paper protocol end to end, print Table I.
+
+    python eval/demo.py [--trials 3] [--out reports/demo]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from data.make_world import make_dataset
+from data.world import WorldConfig
+from eval import experiment
+
+
+def ensure_world(env: int, seed: int, root: Path) -> Path:
+    out = root / f"env{env}-small-seed{seed}"
+    if not (out / "dataset.json").is_file():
+        print(f"building simulated world: env {env}, small preset, seed {seed} → {out}", flush=True)
+        make_dataset(WorldConfig(env=env, preset="small", seed=seed), out, quiet=True)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0, help="evaluation world seed (the vocabulary uses its own)")
+    ap.add_argument("--out", type=Path, default=Path("reports/demo"))
+    ap.add_argument("--datasets", type=Path, default=Path("datasets"))
+    a = ap.parse_args(argv)
+    t0 = time.time()
+    dirs = [ensure_world(env, a.seed, a.datasets) for env in (1, 2)]
+    rc = experiment.main(["--dataset", *map(str, dirs), "--trials", str(a.trials), "--out", str(a.out)])
+    print(f"demo finished in {time.time() - t0:.0f}s; figures in {a.out}/")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""`make fleet-demo`: 12 robot processes of a `small` world + the fusion node, over Zenoh on loopback.
+
+    python eval/fleet_demo.py [--frames 30] [--max-seconds 900] [--out runs/fleet-demo]
+
+Builds (once) the dataset, the mission vocabulary and the per-cell ground truth, writes a fleet config with a
+free loopback port, starts `eval/fuse.py` and 12 × `train/online.py --fleet`, and prints each fusion's robots,
+cells and AMI as they arrive, so the fused map can be seen improving. Everything is killed at --max-seconds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from train.fleet import FleetConfig  # noqa: E402
+from train.messages import CompressionConfig  # noqa: E402
+from train.transport import TransportConfig  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ensure_dataset(path: Path, frames: int, robots: int) -> Path:
+    if not (path / "dataset.json").exists():
+        from data.make_world import make_dataset
+        from data.world import WorldConfig
+        make_dataset(WorldConfig(env=1, preset="small", seed=0), path, robots, frames)
+    return path
+
+
+def ensure_vocabulary(path: Path) -> Path:
+    """One vocabulary for the mission, built before the robots start (12 processes must not each build it)."""
+    if not path.exists():
+        from train.vocab import training_vocabulary
+        training_vocabulary().save(path)
+    return path
+
+
+def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
+    if not path.exists():
+        import numpy as np
+        from data.dataset import iter_frames
+        from eval.metrics import cell_ground_truth, merge_ground_truth
+        from models.cell_counts import CellConfig
+        gt = merge_ground_truth(cell_ground_truth(iter_frames(dataset, s), CellConfig().cell_size) for s in streams)
+        np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
+    return path
+
+
+def demo_config(port: int) -> FleetConfig:
+    """The compressed setting the bandwidth study recommends, under a per-robot budget."""
+    return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
+                       budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
+                       compression=CompressionConfig(dtype="float16", top_words=32, theta_top=3, theta_bits=8,
+                                                     compact_ids=True, send_coords=False, deflate=True,
+                                                     keyframe_every=5))
+
+
+def print_timeline(path: Path, seen: int, t0: float) -> int:
+    if not path.exists():
+        return seen
+    lines = path.read_text().splitlines()
+    for line in lines[seen:]:
+        r = json.loads(line)
+        ami = f"AMI {r['ami']:.3f}" if "ami" in r else "no ground truth"
+        print(f"[{time.monotonic() - t0:6.1f}s] fusion #{r['fusion']}: {r['robots']:2d} robots, {r['cells']:5d} cells, "
+              f"{r['labels']:2d} labels, {ami}", flush=True)
+    return len(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30, help="frames per robot (small world default is 70)")
+    ap.add_argument("--robots", type=int, default=12, help="run the first N of the world's 12 streams")
+    ap.add_argument("--snapshot-every", type=int, default=5)
+    ap.add_argument("--max-seconds", type=float, default=900)
+    ap.add_argument("--out", type=Path, default=Path("runs/fleet-demo"))
+    a = ap.parse_args(argv)
+    out = a.out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    print("preparing dataset, vocabulary and ground truth (cached after the first run)...", flush=True)
+    dataset = ensure_dataset(Path("datasets") / f"fleet-demo-env1-small-f{a.frames}", a.frames, 12)
+    streams = [f"r{i:02d}" for i in range(a.robots)]
+    vocab = ensure_vocabulary(out / "vocab.npz")
+    gt = ensure_ground_truth(dataset, [f"r{i:02d}" for i in range(12)], out / "ground_truth.npz")
+    cfg_path = demo_config(free_port()).save(out / "fleet.json")
+    node_out = out / "node"
+    if node_out.exists():  # a fresh mission each demo run (the cache would otherwise resume the last one)
+        import shutil
+        shutil.rmtree(node_out)
+    ready = out / "node.ready"
+    ready.unlink(missing_ok=True)
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    py = sys.executable
+    procs = {"node": subprocess.Popen([py, "eval/fuse.py", "--fleet", str(cfg_path), "--out", str(node_out),
+                                       "--gt", str(gt), "--ready-file", str(ready)], cwd=ROOT, env=env,
+                                      stdout=open(out / "node.log", "w"), stderr=subprocess.STDOUT)}
+    deadline = t0 + a.max_seconds
+    while not ready.exists() and time.monotonic() < deadline and procs["node"].poll() is None:
+        time.sleep(0.2)
+    print(f"fusion node up; starting {a.robots} robots (logs in {out}/rXX.log)", flush=True)
+    for s in streams:
+        procs[s] = subprocess.Popen([py, "train/online.py", "--dataset", str(dataset), "--stream", s,
+                                     "--out", str(out / s), "--vocab", str(vocab), "--fleet", str(cfg_path),
+                                     "--snapshot-every", str(a.snapshot_every), "--no-resume"], cwd=ROOT, env=env,
+                                    stdout=open(out / f"{s}.log", "w"), stderr=subprocess.STDOUT)
+    seen = 0
+    try:
+        while time.monotonic() < deadline and any(procs[s].poll() is None for s in streams):
+            seen = print_timeline(node_out / "timeline.jsonl", seen, t0)
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        print("interrupted: stopping robots and node", flush=True)
+    else:
+        failed = [s for s in streams if procs[s].poll() not in (0, None)]
+        if failed:
+            print(f"robots that failed: {failed} (see their logs)", flush=True)
+        time.sleep(min(6.0, max(0.0, deadline - time.monotonic())))  # let the last messages land and fuse
+    finally:
+        for s in streams:
+            if procs[s].poll() is None:
+                procs[s].kill()
+        procs["node"].send_signal(signal.SIGTERM)
+        try:
+            procs["node"].wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            procs["node"].kill()
+    print_timeline(node_out / "timeline.jsonl", seen, t0)
+    rep = json.loads((node_out / "report.json").read_text()) if (node_out / "report.json").exists() else {}
+    per = rep.get("bytes_per_robot", {})
+    if per:
+        mean = sum(v["bytes_per_exchange"] for v in per.values()) / len(per)
+        print(f"bytes per robot per exchange: mean {mean:.0f} over {len(per)} robots; counters {rep.get('counters')}")
+    print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
+          f"took {time.monotonic() - t0:.0f} s")
+    return 0 if rep.get("last_fusion") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,322 @@
+"""Fusion node: `python eval/fuse.py --fleet CONFIG --out DIR [--duration S] [--gt GT.npz]`.
+
+Subscribes to every robot's snapshot messages, keeps the newest snapshot per robot (by frame index, never going
+backwards), rejects bad messages with a logged reason and a counter, persists what it accepted under DIR/cache so
+a restarted node recovers the same fused map, and fuses with CLEAR every `fuse_every_s` (or on each update),
+writing DIR/fused.npz, DIR/fused.png, DIR/report.json and one line per fusion in DIR/timeline.jsonl.
+The transport-free core (FusionNode.receive/fuse) is what the fault tests drive byte by byte.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from train.fleet import FleetConfig
+from train.messages import MessageError, decode_snapshot, unpack_message
+from train.snapshot import Snapshot
+from train.transport import fleet_key, open_session, robot_from_key
+
+log = logging.getLogger("shoal.fuse")
+REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
+                  "key_mismatch", "unknown_vocab", "non_finite", "missing_base", "duplicate_robot")
+
+
+@dataclass
+class Verdict:
+    accepted: bool
+    reason: str          # "accepted", "stale" (older/duplicate, harmless) or one of REJECT_REASONS
+    robot: str | None = None
+    detail: str = ""
+
+
+@dataclass
+class RobotState:
+    instance: str
+    last_seen: float
+    keyframes: dict[int, Snapshot] = field(default_factory=dict)  # seq → decoded keyframe, for deltas
+
+
+def fuse_map(snaps: list[Snapshot], method: str):
+    """The one place the node calls fusion (the lead's eval.fusion)."""
+    from eval.fusion import fuse_snapshots
+    return fuse_snapshots(snaps, method=method)
+
+
+def load_ground_truth(path: str | Path):
+    from eval.metrics import CellGroundTruth
+    try:
+        z = np.load(path)
+        ids, cls = z["cell_ids"].astype(np.int64), z["classes"].astype(np.int64)
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"cannot read ground truth {path}: {e}") from None
+    order = np.argsort(ids)
+    return CellGroundTruth(ids[order], cls[order])
+
+
+class FusionNode:
+    KEEP_KEYFRAMES = 2  # per robot: a delta that arrives after the next keyframe can still be decoded
+
+    def __init__(self, cfg: FleetConfig, out_dir: str | Path, clock: Callable[[], float] = time.monotonic,
+                 fuse_fn: Callable = fuse_map, ground_truth=None):
+        self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
+        self.cache = self.out / "cache"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self.gt = ground_truth if ground_truth is not None else (
+            load_ground_truth(cfg.ground_truth) if cfg.ground_truth else None)
+        self.latest: dict[str, Snapshot] = {}
+        self.robots: dict[str, RobotState] = {}
+        self.vocab_hash = cfg.vocab_hash
+        self.counters: Counter = Counter()
+        self.bytes_in: dict[str, list[int]] = defaultdict(list)
+        self.dirty, self.last_fuse, self.fusions = False, -np.inf, 0
+        self.last_result: dict | None = None
+        self.recover()
+
+    # --- receiving -----------------------------------------------------------------------------------------
+    def receive(self, key: str, payload: bytes) -> Verdict:
+        v = self._judge(key, bytes(payload))
+        self.counters[v.reason] += 1
+        if v.reason in REJECT_REASONS:
+            log.warning("rejected message on %s: %s (%s)", key, v.reason, v.detail)
+        return v
+
+    def _judge(self, key: str, payload: bytes) -> Verdict:
+        now = self.clock()
+        try:
+            h, arrays = unpack_message(payload, self.cfg.max_message_bytes)
+        except MessageError as e:
+            return Verdict(False, e.reason, robot_from_key(key), str(e))
+        robot = str(h.get("robot"))
+        if h.get("mission") != self.cfg.mission:
+            return Verdict(False, "wrong_mission", robot, f"mission {h.get('mission')!r}")
+        if robot_from_key(key) != robot:
+            return Verdict(False, "key_mismatch", robot, f"key {key} carries robot {robot}")
+        vocab = self.vocab_hash  # fixed by the config, or by the first accepted message
+        if vocab is not None and h.get("vocab_hash") != vocab:
+            return Verdict(False, "unknown_vocab", robot, f"vocabulary {h.get('vocab_hash')} is not {vocab}")
+        state = self._owner(robot, str(h.get("instance")), now)
+        if state is None:
+            return Verdict(False, "duplicate_robot", robot,
+                           f"instance {h.get('instance')} while {self.robots[robot].instance} is live")
+        base = state.keyframes.get(int(h.get("base_seq", -1))) if h.get("kind") == "delta" else None
+        try:
+            snap = decode_snapshot(h, arrays, base)
+        except MessageError as e:
+            return Verdict(False, e.reason, robot, str(e))
+        state.last_seen = now
+        if h["kind"] == "key":
+            state.keyframes[int(h["seq"])] = snap
+            for s in sorted(state.keyframes)[:-self.KEEP_KEYFRAMES]:
+                del state.keyframes[s]
+        self.bytes_in[robot].append(len(payload))
+        cur = self.latest.get(robot)
+        if cur is not None and snap.frame_index <= cur.frame_index:
+            return Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}")
+        self._accept(snap, state)
+        return Verdict(True, "accepted", robot)
+
+    def _owner(self, robot: str, instance: str, now: float) -> RobotState | None:
+        """The robot's state if `instance` may speak for it: same instance, first one, or a restart (takeover)."""
+        st = self.robots.get(robot)
+        if st is None or st.instance == instance:
+            if st is None:
+                st = self.robots[robot] = RobotState(instance, now)
+            return st
+        if now - st.last_seen < self.cfg.takeover_after_s:
+            return None
+        log.info("robot %s: instance %s takes over from silent %s (restart)", robot, instance, st.instance)
+        st = self.robots[robot] = RobotState(instance, now)
+        return st
+
+    def _accept(self, snap: Snapshot, state: RobotState) -> None:
+        self.latest[snap.robot] = snap
+        self.vocab_hash = self.vocab_hash or snap.vocab_hash
+        snap.save(self.cache / f"{snap.robot}.npz")
+        self._save_state()
+        self.dirty = True
+
+    # --- cache ---------------------------------------------------------------------------------------------
+    def _save_state(self) -> None:
+        state = {"vocab_hash": self.vocab_hash,
+                 "robots": {r: {"instance": s.instance} for r, s in self.robots.items()}}
+        tmp = self.cache / "state.json.tmp"
+        tmp.write_text(json.dumps(state))
+        tmp.replace(self.cache / "state.json")
+
+    def recover(self) -> None:
+        """Reload accepted snapshots; a cached file that no longer reads is logged and skipped."""
+        p = self.cache / "state.json"
+        if not p.exists():
+            return
+        try:
+            state = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            log.warning("cache state %s unreadable (%s); starting empty", p, e)
+            return
+        self.vocab_hash = self.vocab_hash or state.get("vocab_hash")
+        now = self.clock()
+        for robot, info in state.get("robots", {}).items():
+            self.robots[robot] = RobotState(str(info["instance"]), now)
+            f = self.cache / f"{robot}.npz"
+            if f.exists():
+                try:
+                    self.latest[robot] = Snapshot.load(f)
+                except ValueError as e:
+                    log.warning("cache: skipping %s", e)
+        self.dirty = bool(self.latest)
+        log.info("recovered %d robots from %s", len(self.latest), self.cache)
+
+    # --- fusing --------------------------------------------------------------------------------------------
+    def maybe_fuse(self) -> dict | None:
+        now = self.clock()
+        if self.dirty and now - self.last_fuse >= self.cfg.fuse_every_s:
+            return self.fuse()
+        return None
+
+    def fuse(self) -> dict | None:
+        if not self.latest:
+            return None
+        snaps = [self.latest[r] for r in sorted(self.latest)]  # fixed order: same snapshots → same map
+        try:
+            fused = self.fuse_fn(snaps, self.cfg.fusion_method)
+        except ValueError as e:
+            log.error("fusion failed: %s", e)
+            self.counters["fusion_failed"] += 1
+            return None
+        self.last_fuse, self.dirty, self.fusions = self.clock(), False, self.fusions + 1
+        result = {"fusion": self.fusions, "robots": len(snaps), "cells": int(len(fused.cell_ids)),
+                  "labels": int(len(np.unique(fused.labels))) if len(fused.labels) else 0,
+                  "frames": {s.robot: int(s.frame_index) for s in snaps}}
+        if self.gt is not None:
+            from eval.metrics import score_map
+            score = score_map(fused.cell_ids, fused.labels, self.gt)
+            result.update(ami=score.ami, nmi=score.nmi, scored_cells=score.n_cells)
+        self.write_outputs(fused, result)
+        self.last_result = result
+        log.info("fused %s", {k: v for k, v in result.items() if k != "frames"})
+        return result
+
+    def report(self) -> dict:
+        return {"mission": self.cfg.mission, "vocab_hash": self.vocab_hash, "counters": dict(self.counters),
+                "bytes_per_robot": {r: {"messages": len(b), "bytes": int(sum(b)),
+                                        "bytes_per_exchange": float(np.mean(b))}
+                                    for r, b in sorted(self.bytes_in.items())},
+                "last_fusion": self.last_result}
+
+    def write_outputs(self, fused, result: dict) -> None:
+        np.savez_compressed(self.out / "fused.npz", cell_ids=fused.cell_ids, coords=fused.coords,
+                            labels=fused.labels, robot=fused.robot, weights=fused.weights,
+                            robots=np.array(fused.robots), method=np.array(fused.method))
+        with open(self.out / "timeline.jsonl", "a") as f:
+            f.write(json.dumps(dict(result, wall=time.time())) + "\n")
+        write_json(self.out / "report.json", dict(self.report(), last_fusion=result))
+        plot_fused(fused, result, self.out / "fused.png")
+
+
+def write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)  # readers (tests, dashboards) never see half a report
+
+
+def plot_fused(fused, result: dict, path: Path) -> None:
+    """Top view of the deduplicated fused map, one colour per global label."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    d = fused.deduplicated() if hasattr(fused, "deduplicated") else fused
+    fig, ax = plt.subplots(figsize=(5, 5))
+    if len(d.cell_ids):
+        ax.scatter(d.coords[:, 0], d.coords[:, 1], c=np.asarray(d.labels) % 20, cmap="tab20", vmin=0, vmax=19,
+                   s=4, marker="s", linewidths=0)
+    ax.set_aspect("equal")
+    ami = f", AMI {result['ami']:.3f}" if "ami" in result else ""
+    ax.set_title(f"fused map #{result['fusion']}: {result['robots']} robots, {result['cells']} cells{ami}",
+                 fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None, ground_truth=None,
+             ready_file: str | Path | None = None, fuse_fn: Callable = fuse_map,
+             stop: threading.Event | None = None) -> FusionNode:
+    """Serve until duration_s elapses, `stop` is set, or SIGINT/SIGTERM (main thread); a final fusion and the
+    report always get written."""
+    node = FusionNode(cfg, out, ground_truth=ground_truth, fuse_fn=fuse_fn)
+    inbox: queue.Queue = queue.Queue(maxsize=10000)
+    stop = stop or threading.Event()
+
+    def on_sample(sample):
+        try:
+            inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            node.counters["inbox_full"] += 1
+
+    def on_signal(*_):
+        stop.set()
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+    session = open_session(cfg.transport, "node")
+    sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
+    if ready_file:
+        Path(ready_file).write_text("ready\n")
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            try:
+                key, payload = inbox.get(timeout=0.1)
+                node.receive(key, payload)
+            except queue.Empty:
+                pass
+            node.maybe_fuse()
+    finally:
+        sub.undeclare()
+        session.close()
+        while not inbox.empty():
+            node.receive(*inbox.get_nowait())
+        if node.dirty:
+            node.fuse()
+        write_json(node.out / "report.json", node.report())
+        for s, h in old.items():
+            signal.signal(s, h)
+    return node
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fleet", required=True, help="fleet config JSON")
+    ap.add_argument("--out", required=True, help="output folder (fused map, report, cache)")
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes); overrides the config")
+    ap.add_argument("--ready-file", default=None, help="touched once subscribed (for scripts and tests)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
+    try:
+        cfg = FleetConfig.load(args.fleet)
+        gt = load_ground_truth(args.gt) if args.gt else None
+    except ValueError as e:
+        print(f"fuse.py: {e}", file=sys.stderr)
+        return 2
+    node = run_node(cfg, args.out, args.duration, gt, args.ready_file)
+    print(json.dumps(node.report(), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""Scoring: ground truth per cell (majority labelled class) and AMI/NMI of a map against it."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+from sklearn.metrics import adjusted_mutual_info_score, normalized_mutual_info_score
+
+from data.geometry import backproject, pixel_grid
+from data.types import Frame
+from models.cells import cell_keys, pack_cells
+
+
+@dataclass
+class CellGroundTruth:
+    """Sorted cell ids (M,) and the majority class (M,) of the labelled pixels that fall in each."""
+    cell_ids: np.ndarray
+    classes: np.ndarray
+
+    def lookup(self, ids: np.ndarray) -> np.ndarray:
+        """Ground-truth class of each id, -1 where the cell has no labelled pixel."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self.cell_ids) == 0:
+            return np.full(len(ids), -1, dtype=np.int64)
+        pos = np.clip(np.searchsorted(self.cell_ids, ids), 0, len(self.cell_ids) - 1)
+        return np.where(self.cell_ids[pos] == ids, self.classes[pos], -1)
+
+
+def frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.ndarray:
+    """(R, 3) rows (cell id, class, pixel count) for one frame's labelled pixels with depth."""
+    if frame.labels is None:
+        return np.zeros((0, 3), dtype=np.int64)
+    uv = pixel_grid(frame.camera, stride)
+    xyz, valid = backproject(frame.depth, frame.camera, frame.pose, uv)
+    cls = frame.labels[uv[:, 1].astype(np.int64), uv[:, 0].astype(np.int64)].astype(np.int64)
+    keep = valid & (cls >= 0)
+    if not keep.any():
+        return np.zeros((0, 3), dtype=np.int64)
+    ids = pack_cells(cell_keys(xyz[keep], cell_size))
+    pairs, counts = np.unique(np.stack([ids, cls[keep]], axis=1), axis=0, return_counts=True)
+    return np.concatenate([pairs, counts[:, None]], axis=1)
+
+
+def majority_vote(votes: np.ndarray) -> CellGroundTruth:
+    """Collapse (cell, class, count) rows into the majority class per cell (ties: lowest class id)."""
+    if len(votes) == 0:
+        return CellGroundTruth(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    pairs, inv = np.unique(votes[:, :2], axis=0, return_inverse=True)
+    counts = np.bincount(inv.ravel(), weights=votes[:, 2])
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))  # by cell, most votes first, then class
+    pairs = pairs[order]
+    first = np.ones(len(pairs), dtype=bool)
+    first[1:] = pairs[1:, 0] != pairs[:-1, 0]
+    return CellGroundTruth(pairs[first, 0].copy(), pairs[first, 1].copy())
+
+
+def cell_ground_truth(frames: Iterable[Frame], cell_size: float = 0.8, stride: int = 4) -> CellGroundTruth:
+    """Ground truth per cell from labelled frames (frames without labels add nothing)."""
+    chunks, pending = [], []
+    for f in frames:
+        pending.append(frame_label_votes(f, cell_size, stride))
+        if len(pending) >= 64:  # compact as we go so long streams stay small in memory
+            chunks.append(_compact(np.concatenate(pending)))
+            pending = []
+    chunks.append(np.concatenate(pending) if pending else np.zeros((0, 3), np.int64))
+    return majority_vote(_compact(np.concatenate(chunks)))
+
+
+def _compact(votes: np.ndarray) -> np.ndarray:
+    if len(votes) == 0:
+        return votes
+    pairs, inv = np.unique(votes[:, :2], axis=0, return_inverse=True)
+    return np.concatenate([pairs, np.bincount(inv.ravel(), weights=votes[:, 2]).astype(np.int64)[:, None]], axis=1)
+
+
+def merge_ground_truth(parts: Iterable[CellGroundTruth]) -> CellGroundTruth:
+    """Union of per-stream ground truths; a cell two streams disagree on keeps the first stream's class."""
+    ids, cls = [], []
+    for p in parts:
+        ids.append(p.cell_ids)
+        cls.append(p.classes)
+    if not ids:
+        return CellGroundTruth(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    ids, cls = np.concatenate(ids), np.concatenate(cls)
+    uniq, first = np.unique(ids, return_index=True)
+    return CellGroundTruth(uniq, cls[first])
+
+
+@dataclass
+class MapScore:
+    ami: float
+    nmi: float
+    n_cells: int
+
+
+def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> MapScore:
+    """AMI (average_method='max', as Sunshine scores) and NMI of map labels against per-cell ground truth.
+
+    Cells with no ground truth are left out; duplicate cells (several robots) are each scored, as the paper does.
+    """
+    labels = np.asarray(labels)
+    if len(labels) != len(cell_ids):
+        raise ValueError(f"{len(cell_ids)} cell ids but {len(labels)} labels")
+    truth = gt.lookup(cell_ids)
+    keep = truth >= 0
+    if keep.sum() < 2:
+        return MapScore(0.0, 0.0, int(keep.sum()))
+    t, p = truth[keep], labels[keep]
+    ami = adjusted_mutual_info_score(t, p, average_method="max")
+    nmi = normalized_mutual_info_score(t, p, average_method="geometric")
+    return MapScore(float(np.nan_to_num(ami)), float(np.nan_to_num(nmi)), int(keep.sum()))

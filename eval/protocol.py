@@ -1,0 +1,77 @@
+"""The paper's protocol on trained snapshots: random robot subsets × methods → AMI tables."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from eval.fusion import METHODS, FusionConfig, fuse_snapshots, merge_own_topics
+from eval.metrics import CellGroundTruth, score_map
+from train.snapshot import Snapshot
+
+
+@dataclass
+class ProtocolConfig:
+    trials: int = 10
+    methods: tuple[str, ...] = METHODS
+    max_robots: int | None = None  # None = every stream of the dataset
+    seed: int = 0
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+
+def robot_subset(streams: Sequence[str], n: int, trial: int, seed: int) -> list[str]:
+    """The n robots fused in a trial: a random draw, reproducible from (seed, trial, n)."""
+    rng = np.random.default_rng([seed, trial, n])
+    return [streams[i] for i in sorted(rng.choice(len(streams), size=n, replace=False))]
+
+
+def score_snapshot(snap: Snapshot, gt: CellGroundTruth) -> float:
+    return score_map(snap.local_map.cell_ids, snap.local_map.labels(), gt).ami
+
+
+def score_fusion(snaps: Sequence[Snapshot], method: str, gt: CellGroundTruth, cfg: FusionConfig) -> float:
+    fused = fuse_snapshots(snaps, method, cfg)
+    return score_map(fused.cell_ids, fused.labels, gt).ami
+
+
+def run_trial(snaps: dict[str, Snapshot], gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
+    """{method: {n: ami}} for one trial over robot counts 1..N."""
+    streams = sorted(snaps)
+    n_max = min(cfg.max_robots or len(streams), len(streams))
+    out: dict[str, dict[str, float]] = {m: {} for m in cfg.methods}
+    for n in range(1, n_max + 1):
+        chosen = [snaps[s] for s in robot_subset(streams, n, trial, cfg.seed)]
+        for m in cfg.methods:
+            out[m][str(n)] = score_fusion(chosen, m, gt, cfg.fusion)
+    return out
+
+
+def summarise_trials(trials: Sequence[dict]) -> dict:
+    """Per method and robot count: mean, std and the per-trial values (the results.json layout)."""
+    summary: dict = {}
+    for m in trials[0]:
+        summary[m] = {}
+        for n in trials[0][m]:
+            vals = [t[m][n] for t in trials]
+            summary[m][n] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "trials": vals}
+    return summary
+
+
+def single_scores(single: Snapshot, gt: CellGroundTruth) -> dict:
+    merged = merge_own_topics(single)
+    return {"single": score_snapshot(single, gt), "single-merged": score_snapshot(merged, gt)}
+
+
+def timeline(series: dict[str, list[Snapshot]], gt: CellGroundTruth, methods: Sequence[str],
+             cfg: FusionConfig, progress: Callable[[str], None] = lambda s: None) -> dict:
+    """fig 6: fused AMI of all robots' k-th periodic snapshots, per method, against frames per robot."""
+    n_steps = min(len(v) for v in series.values())
+    out = {"frames": [], **{m: [] for m in methods}}
+    for k in range(n_steps):
+        snaps = [series[s][k] for s in sorted(series)]
+        out["frames"].append(int(np.mean([s.frame_index + 1 for s in snaps])))
+        for m in methods:
+            out[m].append(score_fusion(snaps, m, gt, cfg))
+        progress(f"timeline {k + 1}/{n_steps}")
+    return out

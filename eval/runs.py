@@ -1,0 +1,114 @@
+"""Trained robot runs for an experiment: each robot (and the single-robot baseline) trained once, cached on disk.
+
+A run folder is keyed by a hash of the dataset, the robot configuration, the vocabulary and the frame limit, so a
+rerun reuses it and two configurations never collide; a run killed half-way resumes from its checkpoint.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from data.dataset import iter_frames, read_info
+from data.types import Frame
+from eval.metrics import CellGroundTruth, cell_ground_truth
+from train.config import RobotConfig, TrainConfig
+from train.messages import CompressionConfig, encode_snapshot
+from train.online import run_robot
+from train.snapshot import Snapshot
+from train.vocab import vocabulary_for_dataset
+
+SINGLE = "single"
+
+
+@dataclass
+class RunConfig:
+    run_root: Path = Path("runs")
+    max_frames: int | None = None     # first N frames of each stream (quick runs); None = all
+    robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
+    gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
+
+
+@dataclass
+class DatasetRuns:
+    name: str
+    root: Path
+    cell_size: float
+    final: dict[str, Snapshot]                   # stream → last snapshot of that robot
+    series: dict[str, list[Snapshot]]            # stream → periodic snapshots, in time order
+    single: Snapshot                             # one robot over every stream in sequence
+    single_series: list[Snapshot]
+
+
+def stream_frames(dataset: Path, stream: str, max_frames: int | None) -> Iterator[Frame]:
+    return itertools.islice(iter_frames(dataset, stream), max_frames)
+
+
+def all_frames(dataset: Path, streams: list[str], max_frames: int | None) -> Iterator[Frame]:
+    """The single robot's stream: every part in sequence, as the paper's single-robot baseline."""
+    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames) for s in streams)
+
+
+def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
+    info = read_info(dataset)
+    meta = json.dumps({"dataset": str(Path(dataset).resolve()), "info": (Path(dataset) / "dataset.json").read_text(),
+                       "robot": replace(cfg.robot, robot="").to_dict(), "vocab": vocab_hash,
+                       "max_frames": cfg.max_frames}, sort_keys=True, default=str)
+    return cfg.run_root / f"{info.name or Path(dataset).name}-{hashlib.sha256(meta.encode()).hexdigest()[:10]}"
+
+
+def train_one(frames: Callable[[], Iterator[Frame]], robot: str, out: Path, cfg: RunConfig, vocab) -> Snapshot:
+    """A finished run is loaded, an unfinished one resumed, a missing one trained."""
+    done = out / "DONE"
+    if done.is_file():
+        return Snapshot.load(out / "final_snapshot.npz")
+    snap = run_robot(frames, replace(cfg.robot, robot=robot), out, vocab=vocab)
+    done.write_text(json.dumps({"frames": int(snap.extra.get("frames_seen", snap.frame_index + 1))}))
+    return snap
+
+
+def load_series(out: Path) -> list[Snapshot]:
+    return [Snapshot.load(p) for p in sorted((out / "snapshots").glob("*.npz"))]
+
+
+def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print) -> DatasetRuns:
+    info = read_info(dataset)
+    vocab = vocabulary_for_dataset(str(dataset))
+    root = run_folder(dataset, cfg, vocab.hash)
+    final, series = {}, {}
+    for i, s in enumerate(info.streams):
+        progress(f"{info.name}: robot {s} ({i + 1}/{len(info.streams)}) → {root / s}")
+        final[s] = train_one(lambda s=s: stream_frames(dataset, s, cfg.max_frames), s, root / s, cfg, vocab)
+        series[s] = load_series(root / s)
+    progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
+    single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg, vocab)
+    return DatasetRuns(info.name or Path(dataset).name, root, float(single.cell_size), final, series, single,
+                       load_series(root / SINGLE))
+
+
+def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
+                     progress: Callable[[str], None] = print) -> CellGroundTruth:
+    """Majority labelled class per cell over every stream (cached beside the runs)."""
+    path = runs.root / "ground_truth.npz"
+    if path.is_file():
+        z = np.load(path)
+        return CellGroundTruth(z["cell_ids"], z["classes"])
+    progress(f"{runs.name}: ground truth per cell")
+    info = read_info(dataset)
+    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), runs.cell_size, cfg.gt_stride)
+    np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
+    return gt
+
+
+def exchange_bytes(snaps: list[Snapshot], method: str) -> int:
+    """Mean bytes of one robot's uncompressed snapshot message (descriptor + local map) on the wire.
+
+    Every method receives the same message; ID-based matching alone could do without the descriptor.
+    """
+    sizes = [len(encode_snapshot(s, "eval", "eval", 0, CompressionConfig())) for s in snaps]
+    return int(np.mean(sizes)) if sizes else 0

@@ -1,0 +1,108 @@
+"""TorchScript onboard module: image + depth + pose + camera → (cell ids, per-cell topic distributions).
+
+It runs one frame's whole pipeline (backbone, words, back-projection, cell counts, neighbour counts,
+encoder) with no project import at load time, so a robot needs only torch to run it.
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Tuple
+
+import torch
+from torch import nn
+
+from models.backbone import BackboneConfig, load_backbone
+from models.topic_model import TopicModel, encoder_input
+from models.vocabulary import Vocabulary
+from models.words import frame_words_tensor
+
+_OFF = 1 << 20          # models.cells packing: 21 bits per axis, offset so negatives fit
+_B1 = 1 << 21
+_B2 = 1 << 42
+
+
+class OnboardTopicMap(nn.Module):
+    def __init__(self, model: TopicModel, vocab: Vocabulary, cell_size: float, neighbour_radius: int,
+                 min_depth: float, max_depth: float):
+        super().__init__()
+        self.backbone = load_backbone(BackboneConfig(cut=vocab.cfg.backbone_cut))
+        mean, comps, centres = vocab.tensors()
+        self.register_buffer("mean", mean)
+        self.register_buffer("comps", comps)
+        self.register_buffer("centres", centres)
+        self.enc, self.mu, self.bn_mu = model.enc, model.mu, model.bn_mu
+        self.stride = self.backbone.stride
+        self.hue_bins, self.intensity_bins = vocab.cfg.hue_bins, vocab.cfg.intensity_bins
+        self.sat_threshold = vocab.cfg.sat_threshold
+        self.V, self.neighbour_input = vocab.size, model.cfg.neighbour_input
+        self.cell_size, self.radius = cell_size, neighbour_radius
+        self.min_depth, self.max_depth = min_depth, max_depth
+        self.eval()
+
+    def cells_of_blocks(self, depth: torch.Tensor, pose: torch.Tensor, camera: torch.Tensor, h: int, w: int
+                        ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Packed cell id of every block centre and its depth-valid mask (as data.geometry.backproject)."""
+        off = (self.stride - 1) / 2.0
+        us = torch.arange(w, dtype=torch.float64) * self.stride + off
+        vs = torch.arange(h, dtype=torch.float64) * self.stride + off
+        vv, uu = torch.meshgrid(vs, us, indexing="ij")
+        u, v = uu.reshape(-1), vv.reshape(-1)
+        ui = torch.clamp(torch.round(u).long(), 0, depth.shape[1] - 1)
+        vi = torch.clamp(torch.round(v).long(), 0, depth.shape[0] - 1)
+        z = depth[vi, ui].double()
+        valid = torch.isfinite(z) & (z > 0) & (z >= self.min_depth) & (z <= self.max_depth)
+        z = torch.where(valid, z, torch.zeros_like(z))
+        x = (u - camera[2]) / camera[0] * z
+        y = (v - camera[3]) / camera[1] * z
+        pts = torch.stack([x, y, z, torch.ones_like(z)], dim=1) @ pose.double().t()
+        keys = torch.floor(pts[:, :3] / self.cell_size).long() + _OFF
+        return keys[:, 0] * _B2 + keys[:, 1] * _B1 + keys[:, 2], valid
+
+    def neighbour_counts(self, uniq: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(counts)
+        k0, k1, k2 = uniq // _B2, (uniq // _B1) % _B1, uniq % _B1
+        for axis in range(3):
+            for d in range(1, self.radius + 1):
+                for s in [-1, 1]:
+                    a0 = k0 + s * d if axis == 0 else k0
+                    a1 = k1 + s * d if axis == 1 else k1
+                    a2 = k2 + s * d if axis == 2 else k2
+                    nid = a0 * _B2 + a1 * _B1 + a2
+                    pos = torch.clamp(torch.searchsorted(uniq, nid), 0, uniq.shape[0] - 1)
+                    hit = uniq[pos] == nid
+                    out += torch.where(hit[:, None], counts[pos], torch.zeros_like(counts))
+        return out
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, pose: torch.Tensor, camera: torch.Tensor
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """rgb (H, W, 3) uint8, depth (H, W) float metres, pose (4, 4) camera-to-world, camera (fx, fy, cx, cy)."""
+        x = rgb.permute(2, 0, 1).unsqueeze(0).float()
+        feat = self.backbone(x)
+        words = frame_words_tensor(feat, x, self.mean, self.comps, self.centres, self.stride, self.hue_bins,
+                                   self.intensity_bins, self.sat_threshold)[0]          # (3, h*w)
+        h, w = rgb.shape[0] // self.stride, rgb.shape[1] // self.stride
+        cell, valid = self.cells_of_blocks(depth, pose, camera, h, w)
+        keep = valid & (words[0] >= 0)
+        cell_k = cell[keep]
+        uniq, inv = torch.unique(cell_k, sorted=True, return_inverse=True)
+        counts = torch.zeros(uniq.shape[0], self.V)
+        ones = torch.ones(inv.shape[0])
+        for r in range(3):
+            counts.index_put_((inv, words[r][keep]), ones, accumulate=True)
+        nb = self.neighbour_counts(uniq, counts) if self.radius > 0 else torch.zeros_like(counts)
+        if uniq.shape[0] == 0:
+            return uniq, torch.zeros(0, self.mu.out_features)
+        hid = self.enc(encoder_input(counts, nb, self.neighbour_input))
+        return uniq, torch.softmax(self.bn_mu(self.mu(hid)), dim=1)
+
+
+def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) -> Path:
+    """Script and save the onboard module; cfg is a train.config.RobotConfig (cells settings)."""
+    c = cfg.cells
+    model = copy.deepcopy(model).eval()   # the onboard module shares layers with it: never flip the caller's mode
+    mod = torch.jit.script(OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mod.save(str(path))
+    return path

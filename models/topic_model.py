@@ -1,0 +1,117 @@
+"""Neural variational topic model (AVITM family, LDA-style decoder) over depth-cell word counts.
+
+Encoder: a cell's counts and its cross-neighbours' summed counts → logistic-normal posterior N(mu, diag σ²)
+over the softmax basis. Prior: Laplace approximation of Dirichlet(α). Decoder: p(w | θ) = θ · softmax(B),
+so topic k's word distribution is φ_k = softmax(B_k). Collapse guards (AVITM): batch-norm without scale on mu
+and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class TopicModelConfig:
+    num_topics: int = 8          # K, chosen by measurement on a training world (README notes)
+    hidden: int = 100
+    dropout: float = 0.2
+    alpha: float = 1.0           # symmetric Dirichlet prior concentration
+    neighbour_input: bool = True  # feed the cross-neighbour counts to the encoder (ROST's spatial prior)
+    max_doc_words: float = 300.0  # reconstruction counts are scaled down to at most this many words per cell
+    kl_weight: float = 1.0
+
+
+def laplace_prior(alpha: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance of the diagonal Laplace approximation of Dirichlet(alpha) in the softmax basis."""
+    K = alpha.shape[0]
+    log_a = torch.log(alpha)
+    mu = log_a - log_a.mean()
+    var = (1.0 / alpha) * (1.0 - 2.0 / K) + (1.0 / alpha).sum() / (K * K)
+    return mu, var
+
+
+def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor, prior_mu: torch.Tensor, prior_var: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, e^logvar) ‖ N(prior_mu, prior_var)) per row, summed over the K dimensions."""
+    var = torch.exp(logvar)
+    return 0.5 * ((var / prior_var) + (prior_mu - mu) ** 2 / prior_var - 1.0
+                  + torch.log(prior_var) - logvar).sum(dim=1)
+
+
+def encoder_input(counts: torch.Tensor, neighbour_counts: torch.Tensor, use_neighbours: bool) -> torch.Tensor:
+    """log1p of the counts (cells accumulate thousands of words; log keeps the input scale bounded)."""
+    x = torch.log1p(counts)
+    if use_neighbours:
+        x = torch.cat([x, torch.log1p(neighbour_counts)], dim=1)
+    return x
+
+
+class TopicModel(nn.Module):
+    def __init__(self, vocab_size: int, cfg: TopicModelConfig = TopicModelConfig()):
+        super().__init__()
+        self.cfg, self.V, self.K = cfg, vocab_size, cfg.num_topics
+        d_in = vocab_size * (2 if cfg.neighbour_input else 1)
+        self.enc = nn.Sequential(nn.Linear(d_in, cfg.hidden), nn.Softplus(),
+                                 nn.Linear(cfg.hidden, cfg.hidden), nn.Softplus(), nn.Dropout(cfg.dropout))
+        self.mu = nn.Linear(cfg.hidden, self.K)
+        self.logvar = nn.Linear(cfg.hidden, self.K)
+        self.bn_mu = nn.BatchNorm1d(self.K, affine=False)
+        self.bn_lv = nn.BatchNorm1d(self.K, affine=False)
+        self.theta_drop = nn.Dropout(cfg.dropout)
+        self.B = nn.Parameter(torch.randn(self.K, vocab_size) * math.sqrt(2.0 / (self.K + vocab_size)))
+        pm, pv = laplace_prior(torch.full((self.K,), float(cfg.alpha)))
+        self.register_buffer("prior_mu", pm)
+        self.register_buffer("prior_var", pv)
+
+    def encode(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        h = self.enc(encoder_input(counts, neighbour_counts, self.cfg.neighbour_input))
+        return self.bn_mu(self.mu(h)), self.bn_lv(self.logvar(h))
+
+    def topic_word(self) -> torch.Tensor:
+        """φ (K, V): each row a word distribution (rows sum to 1)."""
+        return torch.softmax(self.B, dim=1)
+
+    def theta(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
+        """Posterior-mean-logit topic distribution (M, K) (deterministic; used for maps and export)."""
+        mu, _ = self.encode(counts, neighbour_counts)
+        return torch.softmax(mu, dim=1)
+
+    def loss(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Negative ELBO per cell (averaged): reconstruction of the cell's own words + KL to the prior."""
+        mu, logvar = self.encode(counts, neighbour_counts)
+        z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
+        theta = torch.softmax(z, dim=1)
+        if self.training and self.cfg.dropout > 0:  # dropout on θ, renormalised so p(w|θ) stays a distribution
+            theta = self.theta_drop(theta)
+            theta = theta / theta.sum(dim=1, keepdim=True).clamp_min(1e-8)
+        p_w = theta @ self.topic_word()
+        n = counts.sum(dim=1, keepdim=True)
+        x = counts * torch.clamp(self.cfg.max_doc_words / n.clamp_min(1.0), max=1.0)
+        rec = -(x * torch.log(p_w + 1e-10)).sum(dim=1)
+        kl = gaussian_kl(mu, logvar, self.prior_mu, self.prior_var)
+        loss = (rec + self.cfg.kl_weight * kl).mean()
+        return {"loss": loss, "rec": rec.mean(), "kl": kl.mean()}
+
+
+def expected_topic_word_counts(model: TopicModel, counts: torch.Tensor, theta: torch.Tensor,
+                               chunk: int = 2048) -> torch.Tensor:
+    """K×V expected word counts: each observed word split over topics by its posterior responsibility."""
+    phi = model.topic_word()
+    out = torch.zeros_like(phi)
+    for s in range(0, counts.shape[0], chunk):
+        x, th = counts[s: s + chunk], theta[s: s + chunk]
+        p_w = (th @ phi).clamp_min(1e-12)                 # (m, V)
+        out += phi * (th.t() @ (x / p_w))                 # Σ_c θ_ck φ_kv x_cv / p_cv
+    return out
+
+
+def topics_used(theta: torch.Tensor) -> int:
+    """Number of topics that are the most likely topic of at least one cell."""
+    if theta.shape[0] == 0:
+        return 0
+    return int(torch.unique(theta.argmax(dim=1)).numel())

@@ -1,0 +1,146 @@
+"""Frame → visual words: one visual, one hue and one intensity word per stride×stride block of the image.
+
+Words per frame are cached under cache/words/<vocab hash>/, keyed by a hash of the image bytes, so reruns
+and the single robot that replays every stream reuse them.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from data.types import Frame
+from models.backbone import Backbone, BackboneConfig, load_backbone
+from models.vocabulary import Vocabulary, block_hsv, colour_word_ids, visual_word_ids
+
+
+@dataclass(frozen=True)
+class WordsConfig:
+    batch_frames: int = 4            # frames per backbone call (batching is ~2x cheaper per frame on CPU)
+    cache_dir: str = "cache/words"   # "" disables the cache
+    threads: int = 2
+
+
+@dataclass
+class Words:
+    """Words of one frame: pixel centres (N, 2) (u, v) and word ids (N,) int64 in [0, V)."""
+    pixels: np.ndarray
+    ids: np.ndarray
+    nan_skipped: int = 0     # feature locations dropped because the backbone gave non-finite values
+
+
+def block_centres(h: int, w: int, stride: int) -> np.ndarray:
+    """Pixel centres (h*w, 2) of the blocks a stride-`stride` feature map covers (same as data.geometry.pixel_grid)."""
+    off = (stride - 1) / 2.0
+    uu, vv = np.meshgrid(np.arange(w) * stride + off, np.arange(h) * stride + off)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def frame_words_tensor(feat: torch.Tensor, rgb: torch.Tensor, mean: torch.Tensor, comps: torch.Tensor,
+                       centres: torch.Tensor, stride: int, hue_bins: int, intensity_bins: int,
+                       sat_threshold: float) -> torch.Tensor:
+    """(B, C, h, w) features + (B, 3, H, W) image → (B, 3, h*w) word ids (visual, hue, intensity); -1 = none."""
+    B, C, h, w = feat.shape
+    h = min(h, rgb.shape[2] // stride)
+    w = min(w, rgb.shape[3] // stride)
+    f = feat[:, :, :h, :w].permute(0, 2, 3, 1).reshape(-1, C)
+    vis = visual_word_ids(f, mean, comps, centres)
+    hsv = block_hsv(rgb[:, :, : h * stride, : w * stride], stride).permute(0, 2, 3, 1).reshape(-1, 3)
+    hue, inten = colour_word_ids(hsv, centres.shape[0], hue_bins, intensity_bins, sat_threshold)
+    bad = vis < 0
+    hue = torch.where(bad, torch.full_like(hue, -1), hue)
+    inten = torch.where(bad, torch.full_like(inten, -1), inten)
+    return torch.stack([vis, hue, inten], dim=1).reshape(B, h * w, 3).permute(0, 2, 1)
+
+
+class WordExtractor:
+    """Frames → Words with the shared vocabulary; batches backbone calls and caches results on disk."""
+
+    def __init__(self, vocab: Vocabulary, cfg: WordsConfig = WordsConfig(), backbone: Optional[Backbone] = None):
+        self.vocab, self.cfg = vocab, cfg
+        self._backbone = backbone
+        self.stride = BackboneConfig(cut=vocab.cfg.backbone_cut).stride
+        self._mean, self._comps, self._centres = vocab.tensors()
+        self.cache_hits = 0
+
+    @property
+    def backbone(self) -> Backbone:
+        if self._backbone is None:  # lazy: a fully cached run never loads the CNN
+            self._backbone = load_backbone(BackboneConfig(cut=self.vocab.cfg.backbone_cut))
+        return self._backbone
+
+    def _cache_path(self, frame: Frame) -> Optional[Path]:
+        if not self.cfg.cache_dir:
+            return None
+        rgb = np.ascontiguousarray(frame.rgb)
+        key = hashlib.blake2b(rgb.tobytes() + str(rgb.shape).encode(), digest_size=16).hexdigest()
+        return Path(self.cfg.cache_dir) / self.vocab.hash / key[:2] / f"{key}.npy"
+
+    def _compute(self, frames: Sequence[Frame]) -> List[np.ndarray]:
+        for fr in frames:
+            if fr.rgb.ndim != 3 or fr.rgb.shape[2] != 3 or fr.rgb.dtype != np.uint8:
+                raise ValueError(f"frame {fr.stream}:{fr.index}: rgb must be (H, W, 3) uint8, got "
+                                 f"{fr.rgb.shape} {fr.rgb.dtype}")
+        shapes = {fr.rgb.shape for fr in frames}
+        if len(shapes) > 1:  # mixed sizes: one call per frame
+            return [a for fr in frames for a in self._compute([fr])]
+        torch.set_num_threads(self.cfg.threads)
+        x = torch.from_numpy(np.stack([np.ascontiguousarray(fr.rgb) for fr in frames])).permute(0, 3, 1, 2).float()
+        c = self.vocab.cfg
+        with torch.inference_mode():
+            ids = frame_words_tensor(self.backbone(x), x, self._mean, self._comps, self._centres, self.stride,
+                                     c.hue_bins, c.intensity_bins, c.sat_threshold)
+        return [a.numpy().astype(np.int16) for a in ids]
+
+    def grid_ids(self, frames: Sequence[Frame]) -> List[np.ndarray]:
+        """(3, h*w) int16 word ids per frame (row-major blocks), from the cache where possible."""
+        out: List[Optional[np.ndarray]] = [None] * len(frames)
+        paths = [self._cache_path(fr) for fr in frames]
+        todo = []
+        for i, p in enumerate(paths):
+            if p is not None and p.is_file():
+                try:
+                    out[i] = np.load(p)
+                    self.cache_hits += 1
+                    continue
+                except (OSError, ValueError):
+                    pass  # a broken cache file is recomputed
+            todo.append(i)
+        for s in range(0, len(todo), max(1, self.cfg.batch_frames)):
+            chunk = todo[s: s + self.cfg.batch_frames]
+            for i, ids in zip(chunk, self._compute([frames[i] for i in chunk])):
+                out[i] = ids
+                if paths[i] is not None:
+                    paths[i].parent.mkdir(parents=True, exist_ok=True)
+                    tmp = paths[i].with_name(paths[i].stem + ".tmp.npy")
+                    np.save(tmp, ids)
+                    tmp.replace(paths[i])
+        return out  # type: ignore[return-value]
+
+    def words_from_grid(self, frame: Frame, ids: np.ndarray) -> Words:
+        h, w = frame.rgb.shape[0] // self.stride, frame.rgb.shape[1] // self.stride
+        pix = np.tile(block_centres(h, w, self.stride), (3, 1))
+        flat = ids.reshape(-1).astype(np.int64)
+        ok = flat >= 0
+        return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((~ok).sum() // 3))
+
+    def extract_many(self, frames: Sequence[Frame]) -> List[Words]:
+        return [self.words_from_grid(fr, g) for fr, g in zip(frames, self.grid_ids(frames))]
+
+    def __call__(self, frame: Frame) -> Words:
+        return self.extract_many([frame])[0]
+
+    def iter_words(self, frames: Iterable[Frame]):
+        """(frame, words) pairs, batching `batch_frames` frames per backbone call."""
+        buf: List[Frame] = []
+        for fr in frames:
+            buf.append(fr)
+            if len(buf) >= self.cfg.batch_frames:
+                yield from zip(buf, self.extract_many(buf))
+                buf = []
+        if buf:
+            yield from zip(buf, self.extract_many(buf))

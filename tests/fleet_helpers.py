@@ -1,0 +1,41 @@
+"""Shared helpers for the fleet tests: tiny synthetic snapshots and free loopback ports."""
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+from models.cells import cell_centres, pack_cells
+from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_snapshot(robot="r00", frame_index=10, M=60, K=6, V=200, seed=0, vocab="vocab-A", grow=0) -> Snapshot:
+    """A robot's snapshot: cells along a strip (later frames add `grow` cells), K peaked topics over V words."""
+    rng = np.random.default_rng(seed)
+    n = M + grow
+    keys = np.stack([np.arange(n), np.full(n, seed), np.zeros(n, int)], 1)
+    ids = pack_cells(keys)
+    tw = rng.gamma(0.3, 20.0, (K, V)).astype(np.float32)
+    tw[np.arange(K), np.arange(K) * 7] += 500.0
+    # per-cell values drawn for a fixed maximum and sliced, so a grown map keeps its old cells unchanged
+    theta = rng.dirichlet(np.full(K, 0.2), 1000)[:n].astype(np.float32)
+    totals = rng.uniform(5, 50, 1000)[:n].astype(np.float32)
+    lm = LocalMap(ids, cell_centres(ids, 0.8).astype(np.float32), totals, theta)
+    return Snapshot(robot, frame_index, float(frame_index), vocab, 0.8, TopicDescriptor(tw, tw.sum(1)), lm)
+
+
+def simple_fuse(snaps, method):
+    """Deterministic stand-in fusion for node-logic tests: global label = local argmax, robots concatenated."""
+    from types import SimpleNamespace
+    cat = lambda f: np.concatenate([f(s) for s in snaps])  # noqa: E731
+    return SimpleNamespace(cell_ids=cat(lambda s: s.local_map.cell_ids), coords=cat(lambda s: s.local_map.coords),
+                           labels=cat(lambda s: s.local_map.labels()),
+                           robot=cat(lambda s: np.full(len(s.local_map.cell_ids), snaps.index(s))),
+                           weights=cat(lambda s: s.local_map.word_totals), robots=[s.robot for s in snaps],
+                           method=method)

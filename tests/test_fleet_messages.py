@@ -1,0 +1,100 @@
+"""Wire format and compression: round trips, bounds, deltas."""
+import numpy as np
+import pytest
+
+from fleet_helpers import make_snapshot
+from train.messages import (CompressionConfig, Encoder, MessageError, decode_snapshot, pack_message,
+                            unpack_message)
+
+
+def roundtrip(snap, cfg, enc=None):
+    enc = enc or Encoder("m", cfg)
+    data = enc.encode(snap)
+    return data, decode_snapshot(*unpack_message(data))
+
+
+def test_uncompressed_roundtrip_is_exact():
+    s = make_snapshot()
+    data, d = roundtrip(s, CompressionConfig())
+    np.testing.assert_allclose(d.descriptor.topic_word, s.descriptor.topic_word, rtol=1e-6)
+    np.testing.assert_array_equal(d.local_map.cell_ids, s.local_map.cell_ids)
+    np.testing.assert_array_equal(d.local_map.theta, s.local_map.theta)
+    np.testing.assert_allclose(d.local_map.word_totals, s.local_map.word_totals, rtol=1e-6)
+    assert (d.robot, d.frame_index, d.vocab_hash) == (s.robot, s.frame_index, s.vocab_hash)
+
+
+def test_compression_shrinks_and_keeps_labels():
+    s = make_snapshot(M=300, V=500)
+    full, _ = roundtrip(s, CompressionConfig())
+    cfg = CompressionConfig(dtype="float16", top_words=20, theta_top=1, compact_ids=True, send_coords=False,
+                            deflate=True)
+    small, d = roundtrip(s, cfg)
+    assert len(small) < len(full) / 5
+    np.testing.assert_array_equal(d.local_map.labels(), s.local_map.labels())
+    np.testing.assert_allclose(d.local_map.coords, s.local_map.coords, atol=1e-5)  # derived from ids
+    # each topic keeps exactly its 20 heaviest words
+    for k in range(s.descriptor.num_topics):
+        top = set(np.argsort(-s.descriptor.topic_word[k])[:20])
+        assert set(np.flatnonzero(d.descriptor.topic_word[k])) == top
+
+
+def test_word_mass_keeps_fewest_words_covering_fraction():
+    s = make_snapshot()
+    _, d = roundtrip(s, CompressionConfig(word_mass=0.5))
+    for k in range(s.descriptor.num_topics):
+        kept = d.descriptor.topic_word[k]
+        assert kept.sum() >= 0.5 * s.descriptor.topic_word[k].sum() - 1e-3
+        assert (kept > 0).sum() < s.descriptor.topic_word.shape[1]
+
+
+def test_float16_large_counts_do_not_overflow():
+    s = make_snapshot()
+    s.descriptor.topic_word[0, 0] = 1e7
+    _, d = roundtrip(s, CompressionConfig(dtype="float16"))
+    assert np.isfinite(d.descriptor.topic_word).all()
+    assert d.descriptor.topic_word[0, 0] == pytest.approx(1e7, rel=1e-3)
+
+
+def test_deltas_are_smaller_and_rebuild_the_snapshot():
+    cfg = CompressionConfig(keyframe_every=4)
+    enc = Encoder("m", cfg)
+    s0 = make_snapshot(frame_index=1, M=200)
+    key = enc.encode(s0)
+    s1 = make_snapshot(frame_index=2, M=200, grow=10)  # same cells + 10 new; same rng → rows unchanged
+    delta = enc.encode(s1)
+    h, a = unpack_message(delta)
+    assert h["kind"] == "delta" and len(delta) < len(key) / 3
+    base = decode_snapshot(*unpack_message(key))
+    with pytest.raises(MessageError) as e:
+        decode_snapshot(h, a, None)
+    assert e.value.reason == "missing_base"
+    d = decode_snapshot(h, a, base)
+    assert set(d.local_map.cell_ids) == set(s1.local_map.cell_ids)
+    order = np.argsort(d.local_map.cell_ids)
+    np.testing.assert_array_equal(d.local_map.labels()[order], s1.local_map.labels()[np.argsort(s1.local_map.cell_ids)])
+
+
+def test_every_corruption_is_caught():
+    data = Encoder("m").encode(make_snapshot())
+    reasons = {}
+    for name, bad, limit in [("truncated", data[:-7], None), ("oversized", data, len(data) - 1),
+                             ("checksum", data[:40] + bytes([data[40] ^ 1]) + data[41:], None),
+                             ("wrong_schema", b"XXXX" + data[4:], None), ("truncated", data[:5], None)]:
+        with pytest.raises(MessageError) as e:
+            unpack_message(bad, limit or 1 << 22)
+        reasons[name] = e.value.reason
+    assert reasons == {k: k for k in reasons}
+
+
+def test_wrong_schema_version_in_header():
+    h = {"schema": "shoal-msg/999", "snapshot_schema": "shoal-snapshot/1"}
+    with pytest.raises(MessageError) as e:
+        unpack_message(pack_message(h, {"x": np.zeros(3, np.float32)}))
+    assert e.value.reason == "wrong_schema"
+
+
+def test_encoder_refuses_nan_and_decoder_flags_nan():
+    s = make_snapshot()
+    s.descriptor.topic_word[1, 3] = np.nan
+    with pytest.raises(ValueError):
+        Encoder("m").encode(s)

@@ -1,0 +1,130 @@
+"""Fusion-node logic fed raw bytes (no transport): ordering faults, bad messages, restart from cache."""
+import json
+
+import numpy as np
+import pytest
+
+from eval.fuse import FusionNode, fuse_map
+from fleet_helpers import make_snapshot, simple_fuse
+from train.fleet import FleetConfig
+from train.messages import CompressionConfig, Encoder, encode_snapshot, pack_message, unpack_message
+from train.transport import snapshot_key
+
+
+class Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def node_for(tmp_path, clock=None, fuse_fn=simple_fuse, **kw):
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, **kw)
+    return FusionNode(cfg, tmp_path / "node", clock=clock or Clock(), fuse_fn=fuse_fn)
+
+
+def key(robot):
+    return snapshot_key("m", robot)
+
+
+def test_drop_duplicate_reorder_keeps_newest_never_backwards(tmp_path):
+    node = node_for(tmp_path)
+    enc = Encoder("m")
+    msgs = [enc.encode(make_snapshot("r00", frame_index=f)) for f in (10, 20, 30, 40)]
+    arrivals = [msgs[1], msgs[1], msgs[3], msgs[0], msgs[3]]  # msgs[2] dropped, dups, reordered
+    held = []
+    for m in arrivals:
+        node.receive(key("r00"), m)
+        held.append(node.latest["r00"].frame_index)
+    assert held == [20, 20, 40, 40, 40]
+    assert node.counters["accepted"] == 2 and node.counters["stale"] == 3
+    assert all(b <= a for b, a in zip(held, held[1:]))
+
+
+def test_deltas_survive_lost_delta_and_reordering(tmp_path):
+    node = node_for(tmp_path)
+    enc = Encoder("m", CompressionConfig(keyframe_every=3))
+    msgs = [enc.encode(make_snapshot("r00", frame_index=f, grow=f)) for f in range(1, 7)]  # K d d K d d
+    for i in (0, 2, 3, 1, 5):  # delta 1 arrives late (stale), delta 4 lost
+        node.receive(key("r00"), msgs[i])
+    assert node.latest["r00"].frame_index == 6
+    assert len(node.latest["r00"].local_map.cell_ids) == len(make_snapshot(grow=6).local_map.cell_ids)
+    assert node.counters["missing_base"] == 0
+
+
+def bad_messages(good: bytes, nan: bytes) -> dict:
+    h, a = unpack_message(good)
+    h2 = dict(h)
+    h2["snapshot_schema"] = "shoal-snapshot/0"
+    return {"truncated": good[: len(good) // 2], "oversized": good + b"\0" * 50_000,
+            "wrong_schema": pack_message(h2, a), "non_finite": nan,
+            "unknown_vocab": Encoder("m").encode(make_snapshot("r01", vocab="vocab-B"))}
+
+
+def test_bad_messages_rejected_with_reason_and_fleet_goes_on(tmp_path, caplog):
+    node = node_for(tmp_path, max_message_bytes=40_000)
+    good = Encoder("m").encode(make_snapshot("r01", frame_index=5))
+    assert node.receive(key("r01"), good).accepted  # fixes the mission vocabulary
+    nan_snap = make_snapshot("r02")
+    nan_snap.descriptor.topic_word[0, 0] = np.nan
+    nan = encode_snapshot(nan_snap, "m", "inst", 0, CompressionConfig())  # bypasses the encoder's check
+    bad = bad_messages(good, nan)
+    for reason, payload in bad.items():
+        robot = "r02" if reason == "non_finite" else "r01"
+        v = node.receive(key(robot), payload)
+        assert (v.accepted, v.reason) == (False, reason)
+        assert reason in caplog.text
+    assert node.receive(key("r03"), good).reason == "key_mismatch"
+    # the fleet goes on: a newer good message is accepted and fused
+    assert node.receive(key("r01"), Encoder("m").encode(make_snapshot("r01", frame_index=6))).reason \
+        == "duplicate_robot"  # a second process claiming r01 while the first is live
+    node.clock.t += node.cfg.takeover_after_s + 1  # the first instance went silent: a restart takes over
+    assert node.receive(key("r01"), Encoder("m").encode(make_snapshot("r01", frame_index=7))).accepted
+    assert node.fuse()["robots"] == 1
+    for reason in bad:
+        assert node.counters[reason] == 1
+    assert node.counters["duplicate_robot"] == 1
+
+
+def test_config_vocab_hash_fixes_vocabulary(tmp_path):
+    node = node_for(tmp_path, vocab_hash="vocab-B")
+    assert node.receive(key("r00"), Encoder("m").encode(make_snapshot("r00"))).reason == "unknown_vocab"
+    assert node.receive(key("r00"), Encoder("m").encode(make_snapshot("r00", vocab="vocab-B"))).accepted
+
+
+def test_node_restart_recovers_cache_and_same_fused_map(tmp_path):
+    node = node_for(tmp_path, fuse_fn=fuse_map)  # the real CLEAR fusion
+    encs = {}
+    for r in range(3):
+        enc = encs[r] = Encoder("m", CompressionConfig(dtype="float16", top_words=30))
+        for f in (1, 2):
+            node.receive(key(f"r{r:02d}"), enc.encode(make_snapshot(f"r{r:02d}", frame_index=f, seed=r, grow=f)))
+    first = node.fuse()
+    before = np.load(tmp_path / "node" / "fused.npz")
+    ids, labels = before["cell_ids"].copy(), before["labels"].copy()
+    del node  # the node dies; a new one starts on the same folder
+    node2 = node_for(tmp_path, fuse_fn=fuse_map)
+    assert {r: s.frame_index for r, s in node2.latest.items()} == {"r00": 2, "r01": 2, "r02": 2}
+    second = node2.fuse()
+    after = np.load(tmp_path / "node" / "fused.npz")
+    np.testing.assert_array_equal(after["cell_ids"], ids)
+    np.testing.assert_array_equal(after["labels"], labels)
+    assert (first["cells"], first["frames"]) == (second["cells"], second["frames"])
+    # the still-running robots keep their identity, and the node still never goes backwards
+    assert node2.receive(key("r00"), encs[0].encode(make_snapshot("r00", frame_index=1))).reason == "stale"
+    assert node2.receive(key("r01"), Encoder("m").encode(make_snapshot("r01", frame_index=9))).reason \
+        == "duplicate_robot"
+    assert node2.vocab_hash == "vocab-A"
+    report = json.loads((tmp_path / "node" / "report.json").read_text())
+    assert report["last_fusion"]["robots"] == 3
+
+
+def test_bytes_per_robot_per_exchange_is_reported(tmp_path):
+    node = node_for(tmp_path)
+    enc = Encoder("m")
+    msgs = [enc.encode(make_snapshot("r00", frame_index=f)) for f in (1, 2)]
+    for m in msgs:
+        node.receive(key("r00"), m)
+    rep = node.report()["bytes_per_robot"]["r00"]
+    assert rep["messages"] == 2 and rep["bytes_per_exchange"] == pytest.approx(np.mean([len(m) for m in msgs]))

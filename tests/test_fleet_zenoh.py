@@ -1,0 +1,116 @@
+"""Real Zenoh on loopback (peer mode, multicast scouting off, explicit tcp/127.0.0.1 endpoints, free ports)."""
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from eval.fuse import run_node
+from fleet_helpers import free_port, make_snapshot, simple_fuse
+from train.fleet import FleetConfig, FleetPublisher
+from train.messages import CompressionConfig
+from train.transport import BudgetedPublisher, TokenBucket, TransportConfig, fleet_key, open_session
+
+
+def loopback_cfg(**kw) -> FleetConfig:
+    port = free_port()
+    return FleetConfig(mission="t", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), **kw)
+
+
+def wait_until(cond, timeout=10.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def test_token_bucket_drop_and_delay_are_counted():
+    clock = {"t": 0.0}
+    now = lambda: clock["t"]  # noqa: E731
+    sent = []
+    pub = BudgetedPublisher(sent.append, rate=1000, burst=1000, policy="drop", clock=now)
+    assert pub.publish(b"x" * 800) and not pub.publish(b"x" * 800)  # 200 tokens left
+    clock["t"] = 1.0
+    assert pub.publish(b"x" * 800)
+    slept = []
+    dpub = BudgetedPublisher(sent.append, rate=1000, burst=1000, policy="delay", max_delay_s=1.0, clock=now,
+                             sleep=lambda s: (slept.append(s), clock.__setitem__("t", clock["t"] + s)))
+    assert dpub.publish(b"x" * 1000) and dpub.publish(b"x" * 500)
+    assert slept == [pytest.approx(0.5)] and dpub.stats.delayed == 1
+    assert dpub.publish(b"x" * 5000)  # larger than the burst: waits for a full bucket (1 s), then goes in debt
+    assert slept[-1] == pytest.approx(1.0)
+    assert not dpub.publish(b"x" * 100)  # the debt (4 s) exceeds max_delay_s: dropped, counted
+    assert (dpub.stats.delayed, dpub.stats.dropped) == (2, 1)
+    assert (pub.stats.sent, pub.stats.dropped, pub.stats.bytes_sent) == (2, 1, 1600)
+    assert TokenBucket(10, 10, now).wait_time(20) == 0.0  # a full bucket lets an oversize message go
+
+
+def test_pub_sub_roundtrip_over_loopback():
+    cfg = loopback_cfg(compression=CompressionConfig(dtype="float16", top_words=20))
+    node_session = open_session(cfg.transport, "node")
+    got = []
+    sub = node_session.declare_subscriber(fleet_key("t"), lambda s: got.append((str(s.key_expr),
+                                                                              s.payload.to_bytes())))
+    pub = FleetPublisher(cfg, "r00")
+    try:
+        snap = make_snapshot("r00", frame_index=3)
+        assert wait_until(lambda: (pub.on_snapshot(snap), bool(got))[1], timeout=10)
+        key, payload = got[0]
+        assert key == "shoal/t/robot/r00/snapshot"
+        assert len(payload) == pub.out.stats.sizes[0]
+    finally:
+        pub.close()
+        sub.undeclare()
+        node_session.close()
+
+
+def test_node_over_zenoh_then_restart_recovers_same_map(tmp_path):
+    cfg = loopback_cfg(fuse_every_s=0.2)
+    out = tmp_path / "node"
+
+    def start_node():
+        stop = threading.Event()
+        res = {}
+        th = threading.Thread(target=lambda: res.setdefault("node", run_node(
+            cfg, out, duration_s=30, fuse_fn=simple_fuse, stop=stop, ready_file=tmp_path / "ready")))
+        th.start()
+        assert wait_until(lambda: (tmp_path / "ready").exists())
+        return stop, th, res
+
+    stop, th, res = start_node()
+    pubs = [FleetPublisher(cfg, f"r{i:02d}") for i in range(2)]
+    try:
+        for f in (1, 2, 3):
+            for i, p in enumerate(pubs):
+                p.on_snapshot(make_snapshot(p.robot, frame_index=f, seed=i, grow=f))
+            time.sleep(0.15)
+        assert wait_until(lambda: (out / "report.json").exists())
+        # keep publishing the last frame until a fusion holds it for both robots (the first messages may be
+        # lost while the link comes up; that is the fault model)
+        def both_at_3():
+            for i, p in enumerate(pubs):
+                p.on_snapshot(make_snapshot(p.robot, frame_index=3, seed=i, grow=3))
+            rep = json.loads((out / "report.json").read_text())
+            return (rep.get("last_fusion") or {}).get("frames") == {"r00": 3, "r01": 3}
+        assert wait_until(both_at_3)
+    finally:
+        stop.set()
+        th.join(timeout=15)
+    first = np.load(out / "fused.npz")
+    ids, labels = first["cell_ids"].copy(), first["labels"].copy()
+    node1 = res["node"]
+    assert node1.counters["accepted"] >= 2 and set(node1.latest) == {"r00", "r01"}
+    (tmp_path / "ready").unlink()
+    stop, th, res = start_node()  # restart: nothing new is published, the cache alone rebuilds the map
+    time.sleep(0.5)
+    stop.set()
+    th.join(timeout=15)
+    for p in pubs:
+        p.close()
+    second = np.load(out / "fused.npz")
+    np.testing.assert_array_equal(second["cell_ids"], ids)
+    np.testing.assert_array_equal(second["labels"], labels)
+    assert {r: s.frame_index for r, s in res["node"].latest.items()} == {"r00": 3, "r01": 3}

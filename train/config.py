@@ -1,0 +1,38 @@
+"""Configuration of one robot's online run: one dataclass per stage, gathered in RobotConfig."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from models.cell_counts import CellConfig
+from models.topic_model import TopicModelConfig
+from models.words import WordsConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps_per_frame: int = 4        # optimisation steps after each frame, on the replay buffer
+    batch_cells: int = 128          # cells per step (BatchNorm needs real minibatches)
+    newest_fraction: float = 0.5    # share of each batch drawn from the cells the newest frame touched
+    min_cells: int = 16             # no step before the map holds this many cells
+    lr: float = 2e-3
+    beta1: float = 0.99             # AVITM's high-momentum Adam (a component-collapse guard)
+    beta2: float = 0.999
+    grad_clip: float = 20.0
+    snapshot_every: int = 50        # frames between snapshots
+    checkpoint_every: int = 50      # frames between Lightning checkpoints (resume points)
+    seed: int = 0
+    threads: int = 2
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    robot: str = "r00"
+    vocab_path: str = ""            # a models.vocabulary.Vocabulary .npz (or pass vocab= to run_robot)
+    words: WordsConfig = field(default_factory=WordsConfig)
+    cells: CellConfig = field(default_factory=CellConfig)
+    model: TopicModelConfig = field(default_factory=TopicModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

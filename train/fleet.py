@@ -1,0 +1,115 @@
+"""Fleet configuration (one JSON file shared by robots and fusion node) and the robot-side snapshot publisher."""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder
+from train.snapshot import Snapshot
+from train.transport import BudgetedPublisher, TransportConfig, open_session, snapshot_key
+
+log = logging.getLogger("shoal.fleet")
+
+
+@dataclass
+class FleetConfig:
+    mission: str = "shoal"
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    budget_bytes_per_s: float | None = None   # per robot; None = unlimited
+    burst_bytes: int = 256 * 1024             # token-bucket depth
+    budget_policy: str = "drop"               # drop | delay (then drop after max_delay_s)
+    max_delay_s: float = 2.0
+    max_message_bytes: int = DEFAULT_MAX_BYTES
+    compression: CompressionConfig = field(default_factory=CompressionConfig)
+    vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
+    fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
+    fusion_method: str = "clear-cos-auto"
+    takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
+                                              # has been silent this long (then it is a restart and takes over)
+    ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FleetConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown fleet config keys {sorted(unknown)}")
+        d = dict(d)
+        d["transport"] = TransportConfig.from_dict(d.get("transport", {}))
+        d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
+        cfg = cls(**d)
+        if cfg.budget_policy not in ("drop", "delay"):
+            raise ValueError(f"budget_policy must be drop or delay, got {cfg.budget_policy!r}")
+        return cfg
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FleetConfig":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read fleet config {path}: {e}") from None
+        try:
+            return cls.from_dict(d)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=2))
+        return path
+
+
+class FleetPublisher:
+    """Robot side: encode each snapshot (keyframes/deltas), publish it under the budget, count every byte."""
+
+    def __init__(self, cfg: FleetConfig, robot: str, session=None):
+        self.cfg, self.robot = cfg, robot
+        self.session = session if session is not None else open_session(cfg.transport, "robot")
+        self._own_session = session is None
+        self.pub = self.session.declare_publisher(snapshot_key(cfg.mission, robot))
+        self.encoder = Encoder(cfg.mission, cfg.compression)
+        self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
+                                     cfg.max_delay_s)
+
+    def _put(self, payload: bytes) -> None:
+        self.pub.put(payload)
+
+    def on_snapshot(self, snap: Snapshot) -> bool:
+        if snap.robot != self.robot:
+            raise ValueError(f"fleet publisher for {self.robot} was handed a snapshot of robot {snap.robot}")
+        was_key_base = self.encoder.base_seq
+        data = self.encoder.encode(snap)
+        if len(data) > self.cfg.max_message_bytes:
+            log.warning("robot %s: %d-byte message over the %d limit, not sent (compress more)", self.robot,
+                        len(data), self.cfg.max_message_bytes)
+            self.out.stats.dropped += 1
+            self.encoder.base, self.encoder.base_seq = None, -1
+            return False
+        ok = self.out.publish(data)
+        if not ok and self.encoder.base_seq != was_key_base:  # a lost keyframe: make the next one a keyframe
+            self.encoder.base, self.encoder.base_seq = None, -1
+        return ok
+
+    def report(self) -> dict:
+        s = self.out.stats
+        return {"robot": self.robot, "instance": self.encoder.instance, "sent": s.sent, "dropped": s.dropped,
+                "delayed": s.delayed, "bytes_sent": s.bytes_sent,
+                "bytes_per_exchange": s.bytes_sent / s.sent if s.sent else 0.0}
+
+    def close(self) -> None:
+        log.info("robot %s fleet traffic: %s", self.robot, self.report())
+        self.pub.undeclare()
+        if self._own_session:
+            self.session.close()
+
+
+def fleet_hook(config: str | Path | FleetConfig, robot_id: str) -> FleetPublisher:
+    """What train/online.py calls for `--fleet CONFIG`: an object with on_snapshot(snapshot) and close()."""
+    cfg = config if isinstance(config, FleetConfig) else FleetConfig.load(config)
+    return FleetPublisher(cfg, robot_id)

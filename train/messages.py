@@ -1,0 +1,339 @@
+"""Wire format of a snapshot message: versioned, checksummed, size-bounded, optionally compressed.
+
+Layout (little endian):  MAGIC(4) | version u16 | flags u16 | header_len u32 | body_len u32 | crc32 u32
+                         | header (UTF-8 JSON) | body (arrays back to back, zlib'd when flags & 1)
+The crc32 covers header + body, so any flipped or missing byte is caught before anything is parsed.
+The header lists each array as [name, dtype, shape]; arrays follow in that order.
+
+Compression (CompressionConfig) trades bytes for fidelity: float16 values with a per-row scale (no overflow),
+sparse top words per topic (top-N and/or a mass fraction), cell ids as int16 offsets, θ as top-k topics quantised
+to 8 bits, coords derived from cell ids, and deltas against the last *keyframe* (not the last message, so one lost
+delta never breaks the next; a lost keyframe only costs deltas until the next one).
+"""
+from __future__ import annotations
+
+import json
+import struct
+import uuid
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.cells import cell_centres, pack_cells, unpack_cells
+from train.snapshot import SCHEMA as SNAPSHOT_SCHEMA, LocalMap, Snapshot, TopicDescriptor
+
+MAGIC = b"SHOL"
+VERSION = 1
+MSG_SCHEMA = "shoal-msg/1"
+PREFIX = struct.Struct("<4sHHIII")
+FLAG_ZLIB = 1
+DEFAULT_MAX_BYTES = 4 << 20
+
+
+class MessageError(ValueError):
+    """A message a node must reject; `reason` is the counter it is filed under."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass
+class CompressionConfig:
+    """Defaults = uncompressed (float32 everything, dense descriptor, full θ, every message a keyframe)."""
+    dtype: str = "float32"            # float32 | float16 for descriptor / θ / word totals
+    top_words: int = 0                # keep at most N words per topic (0 = all)
+    word_mass: float = 1.0            # keep the fewest words covering this fraction of each topic's mass
+    theta_top: int = 0                # keep the k most probable topics per cell (0 = all K)
+    theta_bits: int = 32              # 8 = θ quantised to uint8 (with theta_top), 16 = float16, 32 = float32
+    compact_ids: bool = False         # cell ids as int16 offsets from the smallest key (6 instead of 8 bytes)
+    send_coords: bool = True          # False: receiver derives coords from cell ids (cell centres)
+    keyframe_every: int = 1           # 1 = no deltas; N = a keyframe every N messages, deltas in between
+    delta_tol: float = 0.02           # a topic row / cell is resent when its L1 change exceeds this
+    deflate: bool = False             # zlib the body
+
+    def __post_init__(self):
+        if self.dtype not in ("float32", "float16"):
+            raise ValueError(f"compression dtype must be float32 or float16, got {self.dtype!r}")
+        if self.theta_bits not in (8, 16, 32):
+            raise ValueError(f"theta_bits must be 8, 16 or 32, got {self.theta_bits}")
+        if self.theta_bits == 8 and self.theta_top == 0:
+            raise ValueError("theta_bits=8 needs theta_top > 0 (quantised top-k topics)")
+        if not 0 < self.word_mass <= 1 or self.top_words < 0 or self.keyframe_every < 1:
+            raise ValueError(f"bad compression settings {self}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CompressionConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown compression keys {sorted(unknown)}")
+        return cls(**d)
+
+
+# --- framing -----------------------------------------------------------------------------------------------
+def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = False) -> bytes:
+    """Frame a header and named arrays (no validation: also used by tests to build bad messages)."""
+    header = dict(header, arrays=[[k, a.dtype.str, list(a.shape)] for k, a in arrays.items()])
+    hb = json.dumps(header, separators=(",", ":")).encode()
+    body = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    if deflate:
+        body = zlib.compress(body, 6)
+    crc = zlib.crc32(hb + body)
+    return PREFIX.pack(MAGIC, VERSION, FLAG_ZLIB if deflate else 0, len(hb), len(body), crc) + hb + body
+
+
+def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[dict, dict[str, np.ndarray]]:
+    """Check size, magic, version, lengths, checksum and schema; return (header, arrays)."""
+    if len(data) > max_bytes:
+        raise MessageError("oversized", f"{len(data)} bytes > limit {max_bytes}")
+    if len(data) < PREFIX.size:
+        raise MessageError("truncated", f"{len(data)} bytes, shorter than the {PREFIX.size}-byte prefix")
+    magic, version, flags, hlen, blen, crc = PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise MessageError("wrong_schema", f"magic {magic!r} is not {MAGIC!r}")
+    if version != VERSION:
+        raise MessageError("wrong_schema", f"wire version {version}, this node reads {VERSION}")
+    if len(data) != PREFIX.size + hlen + blen:
+        kind = "truncated" if len(data) < PREFIX.size + hlen + blen else "malformed"
+        raise MessageError(kind, f"{len(data)} bytes but prefix announces {PREFIX.size + hlen + blen}")
+    payload = data[PREFIX.size:]
+    if zlib.crc32(payload) != crc:
+        raise MessageError("checksum", "crc32 mismatch")
+    try:
+        header = json.loads(payload[:hlen].decode())
+        body = payload[hlen:]
+        if flags & FLAG_ZLIB:
+            body = zlib.decompress(body, bufsize=max_bytes)
+            if len(body) > 8 * max_bytes:
+                raise ValueError("inflated body too large")
+        if header.get("schema") != MSG_SCHEMA or header.get("snapshot_schema") != SNAPSHOT_SCHEMA:
+            raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
+        arrays, off = {}, 0
+        for name, dt, shape in header["arrays"]:
+            dt = np.dtype(dt)
+            n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+            if dt.hasobject or off + n > len(body):
+                raise ValueError(f"array {name} runs past the body")
+            arrays[name] = np.frombuffer(body, dtype=dt, count=n // dt.itemsize, offset=off).reshape(shape)
+            off += n
+        if off != len(body):
+            raise ValueError(f"{len(body) - off} trailing body bytes")
+    except MessageError:
+        raise
+    except Exception as e:  # json, zlib, dtype and shape errors all mean a malformed message
+        raise MessageError("malformed", f"{type(e).__name__}: {e}") from None
+    return header, arrays
+
+
+# --- descriptor ----------------------------------------------------------------------------------------------
+def keep_words(row: np.ndarray, cfg: CompressionConfig) -> np.ndarray:
+    """Indices (sorted) of the words a topic row keeps: top-N and/or the fewest covering `word_mass`."""
+    order = np.argsort(-row, kind="stable")
+    n = len(row) if cfg.top_words == 0 else min(cfg.top_words, len(row))
+    if cfg.word_mass < 1.0:
+        total = row.sum()
+        if total > 0:
+            n = min(n, int(np.searchsorted(np.cumsum(row[order]), cfg.word_mass * total)) + 1)
+    keep = order[:n]
+    return np.sort(keep[row[keep] > 0])
+
+
+def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dict[str, np.ndarray]:
+    """Topic rows `rows` of (K, V) counts: a float32 scale per row, values/scale in cfg.dtype, dense or sparse."""
+    V = tw.shape[1]
+    sub = tw[rows].astype(np.float64)
+    scale = np.maximum(sub.max(axis=1, initial=0.0), 1e-30)
+    out = {"tw_rows": rows.astype(np.uint16), "tw_scale": scale.astype(np.float32)}
+    if cfg.top_words == 0 and cfg.word_mass >= 1.0:
+        out["tw_dense"] = (sub / scale[:, None]).astype(cfg.dtype)
+        return out
+    kept = [keep_words(r, cfg) for r in sub]
+    idx = np.concatenate(kept) if kept else np.zeros(0, np.int64)
+    vals = np.concatenate([sub[i, k] / scale[i] for i, k in enumerate(kept)]) if kept else np.zeros(0)
+    out["tw_nnz"] = np.array([len(k) for k in kept], dtype=np.uint32)
+    out["tw_idx"] = idx.astype(np.uint16 if V <= 65536 else np.uint32)
+    out["tw_val"] = vals.astype(cfg.dtype)
+    return out
+
+
+def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
+    """Write the rows a message carries into `tw` (K, V) in place."""
+    rows, scale = a["tw_rows"].astype(np.int64), a["tw_scale"].astype(np.float64)
+    if rows.size and rows.max() >= tw.shape[0]:
+        raise ValueError(f"topic row {rows.max()} out of range K={tw.shape[0]}")
+    if "tw_dense" in a:
+        tw[rows] = a["tw_dense"].astype(np.float64) * scale[:, None]
+        return
+    nnz = a["tw_nnz"].astype(np.int64)
+    if len(nnz) != len(rows) or nnz.sum() != len(a["tw_idx"]):
+        raise ValueError("sparse descriptor counts do not add up")
+    starts = np.concatenate([[0], np.cumsum(nnz)])
+    tw[rows] = 0.0
+    for i, r in enumerate(rows):
+        sl = slice(starts[i], starts[i + 1])
+        tw[r, a["tw_idx"][sl].astype(np.int64)] = a["tw_val"][sl].astype(np.float64) * scale[i]
+
+
+# --- local map -----------------------------------------------------------------------------------------------
+def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[dict, dict[str, np.ndarray]]:
+    """Cells `sel` of a local map: ids, word totals, θ (full or quantised top-k), coords if asked."""
+    ids = m.cell_ids[sel].astype(np.int64)
+    meta, out = {}, {}
+    keys = unpack_cells(ids)
+    lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
+    if cfg.compact_ids and len(keys) and (keys - lo).max() < 65536:
+        out["cell_keys"] = (keys - lo).astype(np.uint16)
+        meta["key_origin"] = [int(v) for v in lo]
+    else:
+        out["cell_ids"] = ids
+    wt = m.word_totals[sel].astype(np.float64)
+    meta["wt_scale"] = float(max(wt.max(initial=0.0), 1e-30))
+    out["word_totals"] = (wt / meta["wt_scale"]).astype(cfg.dtype)
+    theta = m.theta[sel].astype(np.float64)
+    if cfg.theta_top:
+        k = min(cfg.theta_top, theta.shape[1])
+        top = np.argsort(-theta, axis=1, kind="stable")[:, :k]
+        val = np.take_along_axis(theta, top, axis=1)
+        out["theta_idx"] = top.astype(np.uint8 if theta.shape[1] <= 256 else np.uint16)
+        if k > 1:  # with k = 1 the value is implied (the cell's argmax, renormalised to 1)
+            out["theta_val"] = (np.round(np.clip(val, 0, 1) * 255).astype(np.uint8) if cfg.theta_bits == 8
+                                else val.astype(np.float16 if cfg.theta_bits == 16 else np.float32))
+    else:
+        out["theta"] = theta.astype(np.float32 if cfg.theta_bits == 32 else np.float16)
+    if cfg.send_coords:
+        out["coords"] = m.coords[sel].astype(np.float32)
+    return meta, out
+
+
+def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) -> LocalMap:
+    if "cell_keys" in a:
+        ids = pack_cells(a["cell_keys"].astype(np.int64) + np.asarray(h["key_origin"], np.int64))
+    else:
+        ids = a["cell_ids"].astype(np.int64)
+    M = len(ids)
+    wt = a["word_totals"].astype(np.float64) * float(h["wt_scale"])
+    if "theta" in a:
+        theta = a["theta"].astype(np.float32).reshape(M, K)
+    else:
+        idx = a["theta_idx"].astype(np.int64)
+        if idx.size and idx.max() >= K:
+            raise ValueError(f"θ topic index {idx.max()} out of range K={K}")
+        val = (np.ones(idx.shape) if "theta_val" not in a else
+               a["theta_val"].astype(np.float64) / (255.0 if a["theta_val"].dtype == np.uint8 else 1.0))
+        theta = np.zeros((M, K), np.float64)
+        np.put_along_axis(theta, idx, val, axis=1)
+        theta = (theta / np.maximum(theta.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    coords = a["coords"].astype(np.float32) if "coords" in a else cell_centres(ids, cell_size).astype(np.float32)
+    return LocalMap(ids, coords, wt.astype(np.float32), theta)
+
+
+# --- whole messages ------------------------------------------------------------------------------------------
+@dataclass
+class Encoder:
+    """One robot process's sender: numbers messages, keeps the keyframe its deltas refer to."""
+    mission: str
+    cfg: CompressionConfig = field(default_factory=CompressionConfig)
+    instance: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    seq: int = 0
+    base: Snapshot | None = None      # what a receiver reconstructed from our last keyframe
+    base_seq: int = -1
+
+    def encode(self, snap: Snapshot) -> bytes:
+        snap.validate()
+        delta = self.base is not None and self.seq % self.cfg.keyframe_every != 0 and _can_delta(self.base, snap)
+        data = encode_snapshot(snap, self.mission, self.instance, self.seq, self.cfg,
+                               base=self.base if delta else None, base_seq=self.base_seq)
+        if not delta:  # the receiver's view of a keyframe is its decode, lossy parts included
+            self.base, self.base_seq = decode_snapshot(*unpack_message(data, max(len(data), 1))), self.seq
+        self.seq += 1
+        return data
+
+
+def _can_delta(base: Snapshot, snap: Snapshot) -> bool:
+    """Deltas only add/overwrite cells and rows, so the base must be a subset of the new snapshot."""
+    return (base.descriptor.topic_word.shape == snap.descriptor.topic_word.shape
+            and np.isin(base.local_map.cell_ids, snap.local_map.cell_ids).all())
+
+
+def changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
+    a, b = snap.descriptor.topic_word.astype(np.float64), base.descriptor.topic_word.astype(np.float64)
+    na, nb = a.sum(1), b.sum(1)
+    shape_change = np.abs(a / np.maximum(na, 1e-12)[:, None] - b / np.maximum(nb, 1e-12)[:, None]).sum(1)
+    mass_change = np.abs(na - nb) / np.maximum(np.maximum(na, nb), 1e-12)
+    return np.flatnonzero((shape_change > tol) | (mass_change > tol))
+
+
+def changed_cells(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
+    """Indices into snap's cells that are new, or whose argmax, θ (L1) or word total moved by more than tol."""
+    m, b = snap.local_map, base.local_map
+    if len(b.cell_ids) == 0:
+        return np.arange(len(m.cell_ids))
+    order = np.argsort(b.cell_ids)
+    j = order[np.clip(np.searchsorted(b.cell_ids[order], m.cell_ids), 0, len(order) - 1)]
+    known = b.cell_ids[j] == m.cell_ids
+    th_change = np.abs(m.theta - b.theta[j]).sum(1)
+    wt_change = np.abs(m.word_totals - b.word_totals[j]) / np.maximum(m.word_totals, 1e-12)
+    moved = (th_change > tol) | (wt_change > tol) | (m.labels() != b.labels()[j])
+    return np.flatnonzero(~known | moved)
+
+
+def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: CompressionConfig,
+                    base: Snapshot | None = None, base_seq: int = -1) -> bytes:
+    K, V = snap.descriptor.topic_word.shape
+    if base is None:
+        rows, cells = np.arange(K), np.arange(len(snap.local_map.cell_ids))
+    else:
+        rows, cells = changed_rows(base, snap, cfg.delta_tol), changed_cells(base, snap, cfg.delta_tol)
+    arrays = {"topic_weights": snap.descriptor.topic_weights.astype(np.float32)}
+    arrays.update(encode_rows(snap.descriptor.topic_word, rows, cfg))
+    meta, cell_arrays = encode_cells(snap.local_map, cells, cfg)
+    arrays.update(cell_arrays)
+    header = {"schema": MSG_SCHEMA, "snapshot_schema": snap.schema, "mission": mission, "robot": snap.robot,
+              "instance": instance, "seq": int(seq), "kind": "key" if base is None else "delta",
+              "base_seq": int(base_seq) if base is not None else -1, "frame_index": int(snap.frame_index),
+              "t": float(snap.t), "vocab_hash": snap.vocab_hash, "cell_size": float(snap.cell_size),
+              "K": int(K), "V": int(V), "extra": snap.extra, **meta}
+    return pack_message(header, arrays, deflate=cfg.deflate)
+
+
+def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot | None = None) -> Snapshot:
+    """Rebuild a Snapshot; a delta needs the keyframe it names. Raises MessageError."""
+    h = header
+    try:
+        K, V = int(h["K"]), int(h["V"])
+        if h["kind"] == "delta":
+            if base is None:
+                raise MessageError("missing_base", f"delta {h['seq']} needs keyframe {h['base_seq']}")
+            tw = base.descriptor.topic_word.astype(np.float64).copy()
+        else:
+            tw = np.zeros((K, V), np.float64)
+        decode_rows(arrays, tw)
+        cells = decode_cells(h, arrays, K, float(h["cell_size"]))
+        if h["kind"] == "delta":
+            cells = _overlay(base.local_map, cells)
+        snap = Snapshot(robot=str(h["robot"]), frame_index=int(h["frame_index"]), t=float(h["t"]),
+                        vocab_hash=str(h["vocab_hash"]), cell_size=float(h["cell_size"]),
+                        descriptor=TopicDescriptor(tw.astype(np.float32), arrays["topic_weights"].astype(np.float32)),
+                        local_map=cells, schema=str(h["snapshot_schema"]), extra=dict(h.get("extra") or {}))
+    except MessageError:
+        raise
+    except Exception as e:
+        raise MessageError("malformed", f"{type(e).__name__}: {e}") from None
+    try:
+        return snap.validate()
+    except ValueError as e:
+        raise MessageError("non_finite" if "non-finite" in str(e) else "malformed", str(e)) from None
+
+
+def _overlay(base: LocalMap, new: LocalMap) -> LocalMap:
+    """Base cells, overwritten/extended by the cells a delta carries."""
+    keep = ~np.isin(base.cell_ids, new.cell_ids)
+    cat = lambda f: np.concatenate([f(base)[keep], f(new)])  # noqa: E731
+    return LocalMap(cat(lambda m: m.cell_ids), cat(lambda m: m.coords), cat(lambda m: m.word_totals),
+                    cat(lambda m: m.theta))
+
+
+def message_size_report(sizes: list[int]) -> dict:
+    return {"messages": len(sizes), "bytes": int(sum(sizes)),
+            "bytes_per_exchange": float(np.mean(sizes)) if sizes else 0.0}

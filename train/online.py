@@ -1,0 +1,152 @@
+"""One robot's online run: frames → words → cells → online topic model, with snapshots and resumable checkpoints.
+
+    python train/online.py --dataset DIR --stream r00 --out RUN/r00 [--vocab V.npz] [--export PATH]
+
+Programmatic: run_robot(frames, cfg, out_dir, vocab=...) -> final Snapshot. Re-running on the same out_dir
+resumes from out_dir/checkpoints/last.ckpt (frames already mapped are skipped, no mapped cell is lost).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import warnings
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import lightning as L
+import torch
+
+from models.vocabulary import Vocabulary
+from models.words import WordExtractor
+from train.callbacks import ResumeCheckpoint, SnapshotCallback
+from train.config import RobotConfig
+from train.module import OnlineTopicModule, checkpoint_frames_seen
+from train.snapshot import Snapshot
+from train.stream import FrameSource, RobotStream, stream_loader
+
+log = logging.getLogger(__name__)
+CKPT_DIR, CKPT_NAME = "checkpoints", "last"
+
+
+def checkpoint_path(out_dir: str | Path) -> Path:
+    return Path(out_dir) / CKPT_DIR / f"{CKPT_NAME}.ckpt"
+
+
+def resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabulary:
+    if vocab is not None:
+        return vocab
+    if not cfg.vocab_path:
+        raise ValueError("no vocabulary: pass vocab= or set RobotConfig.vocab_path (build one with "
+                         "models.vocabulary.build_vocabulary on a training world)")
+    return Vocabulary.load(cfg.vocab_path)
+
+
+def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback) -> L.Trainer:
+    ckpt = ResumeCheckpoint(cfg.train.checkpoint_every, checkpoint_path(out))
+    return L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, callbacks=[snap_cb, ckpt], enable_checkpointing=False,
+                     enable_progress_bar=cfg.train.progress, enable_model_summary=False,
+                     num_sanity_val_steps=0, limit_val_batches=0, log_every_n_steps=1,
+                     default_root_dir=str(out))
+
+
+def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab: Optional[Vocabulary] = None,
+              hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None, export: str | Path | None = None,
+              resume: bool = True) -> Snapshot:
+    """Run one robot over `frames` (an iterable, or a callable returning one); returns the final snapshot."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    voc = resolve_vocabulary(cfg, vocab)
+    torch.set_num_threads(cfg.train.threads)
+    module = OnlineTopicModule(voc.size, voc.hash, cfg)
+    ckpt_path = checkpoint_path(out)
+    start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
+    stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
+    snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks)
+    (out / "config.json").write_text(json.dumps(dict(cfg.to_dict(), vocab_hash=voc.hash), indent=1))
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    trainer = make_trainer(cfg, out, snap_cb)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*(does not have many workers|IterableDataset|"
+                                "that has `__len__`|Total length of|checkpoint callback).*")
+        trainer.fit(module, train_dataloaders=stream_loader(stream),
+                    ckpt_path=str(ckpt_path) if start > 0 else None)
+    if module.frames_seen == 0:
+        raise ValueError(f"robot {cfg.robot}: the stream yielded no frames")
+    if len(module.cell_map) == 0:
+        raise ValueError(f"robot {cfg.robot}: {module.frames_seen} frames but none had valid depth "
+                         f"({module.stats})")
+    ResumeCheckpoint(1, ckpt_path).save(trainer)
+    snap = snap_cb.last if (snap_cb.last is not None and snap_cb.last.extra.get("frames_seen") == module.frames_seen) \
+        else snap_cb.emit(module, "final_snapshot.npz")
+    if export:
+        from models.export import export_onboard
+        export_onboard(module.model, voc, cfg, export)
+    return snap
+
+
+def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_hash: str) -> OnlineTopicModule:
+    """Benchmark path: the same module and Trainer on precomputed per-frame payloads (no snapshots/checkpoints)."""
+    from torch.utils.data import DataLoader
+    from train.stream import _identity
+    torch.set_num_threads(cfg.train.threads)
+    module = OnlineTopicModule(vocab_size, vocab_hash, cfg)
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    trainer = L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                        limit_val_batches=0)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore")
+        trainer.fit(module, train_dataloaders=DataLoader(payloads, batch_size=None, collate_fn=_identity))
+    return module
+
+
+def dataset_frames(dataset: str, stream: str):
+    """Frames of one stream of a shoal-rgbd dataset folder (the data package's reader)."""
+    from data.dataset import StreamDataset
+    return StreamDataset(dataset, stream)  # re-iterable, skips (and counts) unreadable frames
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", required=True, help="shoal-rgbd dataset folder")
+    ap.add_argument("--stream", required=True, help="stream (robot) id, e.g. r00")
+    ap.add_argument("--out", required=True, help="output folder for snapshots and checkpoints")
+    ap.add_argument("--vocab", default="", help="vocabulary .npz (default: built from a training world)")
+    ap.add_argument("--export", default="", help="write a TorchScript onboard module here")
+    ap.add_argument("--no-resume", action="store_true")
+    ap.add_argument("--snapshot-every", type=int, default=None)
+    ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet.py)")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = RobotConfig(robot=a.stream)
+    if a.snapshot_every:
+        cfg = replace(cfg, train=replace(cfg.train, snapshot_every=a.snapshot_every))
+    from train.vocab import vocabulary_for_dataset
+    voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
+    try:
+        fleet = None
+        if a.fleet:
+            from train.fleet import fleet_hook
+            fleet = fleet_hook(a.fleet, a.stream)
+        try:
+            snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, a.out, vocab=voc,
+                             export=a.export or None, resume=not a.no_resume,
+                             hooks=[fleet.on_snapshot] if fleet else None)
+        finally:
+            if fleet:
+                fleet.close()
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"robot": snap.robot, "frame_index": snap.frame_index, "cells": len(snap.local_map.cell_ids),
+                      "vocab_hash": snap.vocab_hash, **snap.extra}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Zenoh transport: sessions from a config, shoal key expressions, a bandwidth-budgeted publisher.
+
+Tests run peer mode on loopback with multicast scouting off and explicit tcp/127.0.0.1:PORT endpoints, so no
+packet leaves the machine; a real network only changes the endpoint strings in the fleet config.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import zenoh
+
+log = logging.getLogger("shoal.transport")
+
+
+@dataclass
+class TransportConfig:
+    """`listen` endpoints are opened by the fusion node, robots `connect` to them (default: the same list)."""
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] | None = None
+    multicast_scouting: bool = False
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TransportConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown transport keys {sorted(unknown)}")
+        cfg = cls(**d)
+        if cfg.mode not in ("peer", "client", "router"):
+            raise ValueError(f"transport mode must be peer, client or router, got {cfg.mode!r}")
+        return cfg
+
+
+def zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
+    """role 'node' listens on cfg.listen; role 'robot' listens nowhere and connects to cfg.connect or cfg.listen."""
+    if role not in ("node", "robot"):
+        raise ValueError(f"role must be node or robot, got {role!r}")
+    z = zenoh.Config()
+    z.insert_json5("mode", json.dumps(cfg.mode))
+    z.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    listen = cfg.listen if role == "node" else []
+    connect = [] if role == "node" else (cfg.connect if cfg.connect is not None else cfg.listen)
+    z.insert_json5("listen/endpoints", json.dumps(listen))
+    z.insert_json5("connect/endpoints", json.dumps(connect))
+    return z
+
+
+def open_session(cfg: TransportConfig, role: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config(cfg, role))
+
+
+def snapshot_key(mission: str, robot: str) -> str:
+    for part, what in ((mission, "mission"), (robot, "robot id")):
+        if not part or any(c in part for c in "/*$?#"):
+            raise ValueError(f"{what} {part!r} cannot be used in a key expression")
+    return f"shoal/{mission}/robot/{robot}/snapshot"
+
+
+def fleet_key(mission: str) -> str:
+    return f"shoal/{mission}/robot/*/snapshot"
+
+
+def robot_from_key(key: str) -> str | None:
+    parts = str(key).split("/")
+    return parts[3] if len(parts) == 5 and parts[0] == "shoal" and parts[2] == "robot" else None
+
+
+class TokenBucket:
+    """`rate` bytes/s refill up to `burst` bytes. A message larger than the burst may go when the bucket is full
+    (the debt is paid back by waiting), so the long-run rate stays at `rate` and large keyframes are not banned."""
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic):
+        if rate <= 0 or burst <= 0:
+            raise ValueError(f"token bucket needs positive rate and burst, got {rate}, {burst}")
+        self.rate, self.burst, self.clock = float(rate), float(burst), clock
+        self.tokens, self.last = float(burst), clock()
+
+    def _refill(self) -> None:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+
+    def wait_time(self, n: int) -> float:
+        """Seconds until `n` bytes may be sent (0 = now)."""
+        self._refill()
+        need = min(float(n), self.burst)
+        return max(0.0, (need - self.tokens) / self.rate)
+
+    def consume(self, n: int) -> None:
+        self._refill()
+        self.tokens -= n
+
+
+@dataclass
+class PublishStats:
+    sent: int = 0
+    dropped: int = 0
+    delayed: int = 0
+    bytes_sent: int = 0
+    delay_s: float = 0.0
+    sizes: list[int] = field(default_factory=list)
+
+
+class BudgetedPublisher:
+    """Publishes payloads under a bytes/s budget. policy 'drop': skip what does not fit now; 'delay': wait up to
+    max_delay_s for tokens, then drop. Every outcome is counted; rate=None means no budget."""
+
+    def __init__(self, put: Callable[[bytes], None], rate: float | None, burst: float, policy: str = "drop",
+                 max_delay_s: float = 2.0, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        if policy not in ("drop", "delay"):
+            raise ValueError(f"budget policy must be drop or delay, got {policy!r}")
+        self.put, self.policy, self.max_delay_s, self.sleep = put, policy, max_delay_s, sleep
+        self.bucket = TokenBucket(rate, burst, clock) if rate else None
+        self.stats = PublishStats()
+
+    def publish(self, payload: bytes) -> bool:
+        n = len(payload)
+        if self.bucket is not None:
+            wait = self.bucket.wait_time(n)
+            if wait > 0 and (self.policy == "drop" or wait > self.max_delay_s):
+                self.stats.dropped += 1
+                log.info("budget: dropped a %d-byte message (would wait %.2fs)", n, wait)
+                return False
+            if wait > 0:
+                self.stats.delayed += 1
+                self.stats.delay_s += wait
+                self.sleep(wait)
+            self.bucket.consume(n)
+        self.put(payload)
+        self.stats.sent += 1
+        self.stats.bytes_sent += n
+        self.stats.sizes.append(n)
+        return True
