@@ -13,7 +13,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components
 
-from .matching import (Matching, as_dense_affinity, check_positive, check_view_sizes, is_sparse_input,
+from .matching import (Matching, as_dense_affinity, check_positive, check_shape, check_view_sizes, is_sparse_input,
                        matching_from_labels, resolve_device, resolve_dtype, view_index)
 
 SPARSE_MIN_ITEMS = 2000      # method="auto" switches to the sparse path from this many items on
@@ -239,7 +239,13 @@ def match(affinity, view_sizes, *, num_objects: int | None = None, eig_threshold
     assignment: "greedy" (the reference's) or "hungarian". method: "auto" (sparse from SPARSE_MIN_ITEMS
     items on), "dense" or "sparse". Result tensors live on `device`, else the input's device.
     """
-    n = affinity.shape[0] if hasattr(affinity, "shape") and len(affinity.shape) >= 1 else None
+    if not (isinstance(affinity, (torch.Tensor, np.ndarray)) or is_sparse_input(affinity)):
+        try:
+            affinity = np.asarray(affinity, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"affinity is not a numeric array: {err}") from None
+    check_shape(tuple(affinity.shape))
+    n = affinity.shape[0]
     view_sizes = check_view_sizes(view_sizes, n)
     check_options(n, view_sizes, num_objects, eig_threshold, distinct, assignment, method)
     dev, dtype = resolve_device(affinity, device), resolve_dtype(affinity)

@@ -2,15 +2,14 @@
 
 Per connected component this keeps every eigenpair below the threshold plus at least as many of the smallest
 as the universe-size rule might ask for, so the estimate of m and the embedding equal the dense path's.
-Small components are solved densely (batched torch eigh); large ones by Lanczos (`scipy.sparse.linalg.eigsh`),
-asking for more eigenpairs until the largest one returned clears the threshold.
+Small components are solved densely (batched torch eigh); large ones by Chebyshev-filtered subspace
+iteration, growing the block until it holds every eigenvalue below the threshold with a margin.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 
 from .matching import as_sparse_affinity
 from .multiway import (EigenBlocks, batched_eigh, component_labels, embed, estimate_universe_size,
@@ -64,24 +63,56 @@ def count_to_keep(values: np.ndarray, need: int, threshold: float | None) -> int
     return min(values.shape[-1], max(need, below))
 
 
-def partial_eigh(block: sp.csr_matrix, need: int, threshold: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest eigenpairs of one large component: at least `need`, and all below `threshold`."""
+def chebyshev_filter(m: sp.csr_matrix, x: np.ndarray, degree: int, cut: float, top: float) -> np.ndarray:
+    """p(M)·X with p the degree-d Chebyshev polynomial that stays within ±1 on [cut, top] and grows fast
+    below `cut` (scaled three-term recurrence of Zhou & Saad, so nothing overflows; M's spectrum starts at 0)."""
+    half, centre = (top - cut) / 2, (top + cut) / 2
+    sigma = sigma1 = half / (0.0 - centre)
+    prev, cur = x, (m @ x - centre * x) * (sigma1 / half)
+    for _ in range(degree - 1):
+        sigma2 = 1 / (2 / sigma1 - sigma)
+        prev, cur = cur, (m @ cur - centre * cur) * (2 * sigma2 / half) - (sigma * sigma2) * prev
+        sigma = sigma2
+    return cur
+
+
+def rayleigh_ritz(m: sp.csr_matrix, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ritz values/vectors of M on span(X), ascending, and each pair's residual norm ‖Mv − θv‖."""
+    q, _ = np.linalg.qr(x)
+    mq = m @ q
+    theta, w = np.linalg.eigh(q.T @ mq)
+    v, mv = q @ w, mq @ w
+    return theta, v, np.linalg.norm(mv - v * theta, axis=0)
+
+
+def partial_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol: float = 1e-9,
+                 degree: int = 12, max_rounds: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest eigenpairs of one large component: at least `need`, and all below `threshold`.
+
+    Chebyshev-filtered subspace iteration. Lanczos (eigsh) resolves every eigenvector of the tight cluster
+    near 0 one by one and is slow there; this only needs the cluster's invariant subspace, which the filter
+    separates from the rest of the spectrum (L_nrm's spectrum lies in [0, 2)) in a few rounds."""
     s = block.shape[0]
-    k = min(s - 1, max(need, 16))
-    v0 = np.random.default_rng(0).standard_normal(s)  # fixed start vector: reproducible answers
-    while True:
-        try:
-            vals, vecs = eigsh(block, k=k, which="SA", v0=v0, ncv=min(s, max(2 * k + 1, k + 32)), tol=1e-10)
-        except ArpackNoConvergence:
-            vals = None
-        if vals is None or (threshold is not None and vals.max() < threshold and k >= s - 1):
-            vals, vecs = np.linalg.eigh(block.toarray())  # last resort: the whole component
-        order = np.argsort(vals, kind="stable")
-        vals, vecs = vals[order], vecs[:, order]
-        if threshold is None or vals.max() >= threshold or vals.shape[0] == s:
-            keep = count_to_keep(vals, need, threshold)
-            return vals[:keep], vecs[:, :keep]
-        k = min(s - 1, 2 * k)
+    rng = np.random.default_rng(0)  # fixed start: reproducible answers
+    guard = 16
+    k = min(s, max(need, 16) + guard)
+    x = rng.standard_normal((s, k))
+    theta, v, res = rayleigh_ritz(block, x)
+    for _ in range(max_rounds):
+        below = int((theta < threshold).sum()) if threshold is not None else 0
+        want = min(s, max(need, below))
+        if want + guard > k and k < s:  # the block must hold every wanted pair plus a margin
+            extra = min(s, want + guard + k // 2) - k
+            x, k = np.hstack([v, rng.standard_normal((s, extra))]), k + extra
+            theta, v, res = rayleigh_ritz(block, x)
+            continue
+        check = min(want + 1, k)  # one past the wanted ones shows no other eigenvalue hides below τ
+        if (res[:want] <= tol).all() and (check == want or res[want] <= 1e3 * tol or theta[want] - res[want] >= (
+                threshold if threshold is not None else -np.inf)):
+            return theta[:want], v[:, :want]
+        cut = float(theta[-1])
+        theta, v, res = rayleigh_ritz(block, chebyshev_filter(block, v, degree, cut, 2.0))
+    raise RuntimeError(f"sparse eigensolver did not converge on a component of {s} items")
 
 
 def block_eigendecomposition_sparse(lap_nrm: sp.csr_matrix, adjacency: sp.csr_matrix, need: int,

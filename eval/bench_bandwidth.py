@@ -6,7 +6,8 @@ RUN holds one folder per robot with snapshots/*.npz (the series a robot would se
 Each setting encodes every robot's series through the real wire format (keyframes + deltas where configured),
 decodes it as the fusion node does, fuses the robots' last decoded snapshots with CLEAR and scores the map:
 against ground truth when given, else against the uncompressed fused map. It prints one row per setting, the
-smallest setting within 2% of the uncompressed AMI, and writes a curve PNG + JSON under --out.
+smallest setting within 2% of the uncompressed AMI (also requiring the map to agree with the uncompressed one,
+AMI-to-uncompressed ≥ 0.98), and writes a curve PNG + JSON under --out.
 """
 from __future__ import annotations
 
@@ -40,15 +41,21 @@ SETTINGS: dict[str, CompressionConfig] = {
     "mass 0.5, θ top3 q8": C(word_mass=0.5, theta_top=3, theta_bits=8, **SMALL),
     "top32 words, θ argmax": C(top_words=32, theta_top=1, **SMALL),
     "top16 words, θ argmax": C(top_words=16, theta_top=1, **SMALL),
+    "top4 words, θ argmax": C(top_words=4, theta_top=1, **SMALL),
+    "top2 words, θ argmax": C(top_words=2, theta_top=1, **SMALL),
+    "top1 word, θ argmax": C(top_words=1, theta_top=1, **SMALL),
     "top32, θ top3 q8, delta/5": C(top_words=32, theta_top=3, theta_bits=8, keyframe_every=5, **SMALL),
     "top16, θ argmax, delta/5": C(top_words=16, theta_top=1, keyframe_every=5, **SMALL),
+    "top32, θ top3 q8, delta/5 tol.1": C(top_words=32, theta_top=3, theta_bits=8, keyframe_every=5, delta_tol=0.1,
+                                         **SMALL),
+    "top16, θ argmax, delta/5 tol.25": C(top_words=16, theta_top=1, keyframe_every=5, delta_tol=0.25, **SMALL),
 }
 
 
-def load_series(run: Path) -> dict[str, list[Snapshot]]:
-    """Per robot folder: its snapshots in frame order (final_snapshot.npz last if it is newer)."""
+def load_series(run: Path, pattern: str = "r[0-9]*") -> dict[str, list[Snapshot]]:
+    """Per robot folder (matching `pattern`): its snapshots in frame order (final_snapshot.npz last if newer)."""
     series = {}
-    for d in sorted(p for p in run.iterdir() if p.is_dir()):
+    for d in sorted(p for p in run.glob(pattern) if p.is_dir()):
         files = sorted((d / "snapshots").glob("*.npz")) if (d / "snapshots").is_dir() else []
         if (d / "final_snapshot.npz").exists():
             files.append(d / "final_snapshot.npz")
@@ -82,12 +89,13 @@ def transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int],
     return sizes, last
 
 
-def score(fused, gt, reference) -> float:
+def agreement(fused, reference) -> float:
+    """AMI of this fused map's labels against the uncompressed fused map's (same cells, same order)."""
     from sklearn.metrics import adjusted_mutual_info_score
-    from eval.metrics import score_map
-    if gt is not None:
-        return score_map(fused.cell_ids, fused.labels, gt).ami
-    return float(adjusted_mutual_info_score(reference.labels, fused.labels, average_method="max"))
+    if not np.array_equal(np.sort(fused.cell_ids), np.sort(reference.cell_ids)):
+        return float("nan")
+    a, b = np.argsort(fused.cell_ids, kind="stable"), np.argsort(reference.cell_ids, kind="stable")
+    return float(adjusted_mutual_info_score(reference.labels[b], fused.labels[a], average_method="max"))
 
 
 def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
@@ -104,17 +112,24 @@ def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
             reference = fused
         rows.append({"setting": name, "bytes_per_exchange": float(np.mean(sizes)),
                      "bytes_last": float(np.mean([len(Encoder("b", cfg).encode(x[-1])) for x in series.values()])),
-                     "ami": score(fused, gt, reference), "cells": int(len(fused.cell_ids)),
+                     "agreement": agreement(fused, reference), "cells": int(len(fused.cell_ids)),
                      "seconds": time.perf_counter() - t0, "config": asdict(cfg)})
         r = rows[-1]
+        if gt is not None:
+            from eval.metrics import score_map
+            r["ami_gt"] = score_map(fused.cell_ids, fused.labels, gt).ami
+        r["ami"] = r.get("ami_gt", r["agreement"])  # the study's score: vs ground truth when there is one
         print(f"{name:30s} {r['bytes_per_exchange']:10.0f} B/exchange  {r['bytes_last']:10.0f} B keyframe  "
-              f"AMI {r['ami']:.4f}", flush=True)
+              f"AMI {r['ami']:.4f}  agreement {r['agreement']:.4f}", flush=True)
     return rows
 
 
-def smallest_within(rows: list[dict], tol: float = 0.02) -> dict:
+def smallest_within(rows: list[dict], tol: float = 0.02, need_agreement: bool = True) -> dict:
+    """Smallest setting whose AMI is within ±tol (relative) of uncompressed; with need_agreement also whose map
+    agrees with the uncompressed one (agreement ≥ 1 - tol), so a lucky score on a changed map does not count."""
     ref = rows[0]["ami"]
-    ok = [r for r in rows if r["ami"] >= (1 - tol) * ref]
+    ok = [r for r in rows if abs(r["ami"] - ref) <= tol * abs(ref)
+          and (not need_agreement or r["agreement"] >= 1 - tol)]
     return min(ok, key=lambda r: r["bytes_per_exchange"])
 
 
@@ -128,9 +143,10 @@ def plot_curve(rows: list[dict], best: dict, title: str, path: Path) -> None:
     ax.scatter(x, y, s=18)
     for r in rows:
         ax.annotate(r["setting"], (r["bytes_per_exchange"], r["ami"]), fontsize=5, alpha=0.8)
-    ax.axhline(0.98 * rows[0]["ami"], ls="--", c="grey", lw=0.8, label="98% of uncompressed AMI")
+    for f in (0.98, 1.02):
+        ax.axhline(f * rows[0]["ami"], ls="--", c="grey", lw=0.8, label="uncompressed AMI ±2%" if f < 1 else None)
     ax.scatter([best["bytes_per_exchange"]], [best["ami"]], s=60, facecolors="none", edgecolors="r",
-               label=f"smallest within 2%: {best['bytes_per_exchange']:.0f} B")
+               label=f"smallest within 2%, same map: {best['bytes_per_exchange']:.0f} B")
     ax.set_xscale("log")
     ax.set_xlabel("bytes per robot per exchange")
     ax.set_ylabel("fused-map AMI")
@@ -148,10 +164,11 @@ def main(argv=None) -> int:
     ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes)")
     ap.add_argument("--dataset", default=None, help="dataset folder: ground truth from its labelled frames")
     ap.add_argument("--method", default="clear-cos-auto")
+    ap.add_argument("--robots", default="r[0-9]*", help="glob of the robot folders inside --run")
     ap.add_argument("--out", type=Path, default=Path("reports/bandwidth"))
     a = ap.parse_args(argv)
     try:
-        series = load_series(a.run)
+        series = load_series(a.run, a.robots)
         gt = load_ground_truth(a.gt) if a.gt else (dataset_ground_truth(a.dataset, series) if a.dataset else None)
     except ValueError as e:
         print(f"bench_bandwidth: {e}", file=sys.stderr)
@@ -159,12 +176,15 @@ def main(argv=None) -> int:
     print(f"{len(series)} robots, {sum(len(s) for s in series.values())} snapshots; AMI "
           f"{'vs ground truth' if gt is not None else 'vs the uncompressed fused map'}")
     rows = sweep(series, gt, a.method)
-    best = smallest_within(rows)
-    print(f"smallest within 2% of uncompressed AMI ({rows[0]['ami']:.4f}): {best['setting']} — "
-          f"{best['bytes_per_exchange']:.0f} B/exchange ({rows[0]['bytes_per_exchange'] / best['bytes_per_exchange']:.1f}x "
-          f"smaller), AMI {best['ami']:.4f}")
+    best, by_score = smallest_within(rows), smallest_within(rows, need_agreement=False)
+    ref = rows[0]
+    for what, r in (("AMI within 2% and same map (agreement >= 0.98)", best), ("AMI within 2% only", by_score)):
+        print(f"smallest with {what}: {r['setting']} — {r['bytes_per_exchange']:.0f} B/exchange "
+              f"({ref['bytes_per_exchange'] / r['bytes_per_exchange']:.1f}x smaller than {ref['bytes_per_exchange']:.0f}),"
+              f" AMI {r['ami']:.4f} vs {ref['ami']:.4f}, agreement {r['agreement']:.3f}")
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "bandwidth.json").write_text(json.dumps({"rows": rows, "best": best["setting"]}, indent=1))
+    (a.out / "bandwidth.json").write_text(json.dumps({"rows": rows, "best": best["setting"],
+                                                           "best_by_ami_only": by_score["setting"]}, indent=1))
     plot_curve(rows, best, f"{a.run.name}: {len(series)} robots, {a.method}", a.out / "bandwidth_curve.png")
     print(f"wrote {a.out / 'bandwidth_curve.png'} and {a.out / 'bandwidth.json'}")
     return 0

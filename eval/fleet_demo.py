@@ -63,9 +63,8 @@ def demo_config(port: int) -> FleetConfig:
     """The compressed setting the bandwidth study recommends, under a per-robot budget."""
     return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
                        budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
-                       compression=CompressionConfig(dtype="float16", top_words=32, theta_top=3, theta_bits=8,
-                                                     compact_ids=True, send_coords=False, deflate=True,
-                                                     keyframe_every=5))
+                       compression=CompressionConfig(dtype="float16", top_words=16, theta_top=1, compact_ids=True,
+                                                     send_coords=False, deflate=True))
 
 
 def print_timeline(path: Path, seen: int, t0: float) -> int:

@@ -38,6 +38,7 @@ class OnboardTopicMap(nn.Module):
         self.V, self.neighbour_input = vocab.size, model.cfg.neighbour_input
         self.cell_size, self.radius = cell_size, neighbour_radius
         self.min_depth, self.max_depth = min_depth, max_depth
+        self.off, self.b1, self.b2 = _OFF, _B1, _B2
         self.eval()
 
     def cells_of_blocks(self, depth: torch.Tensor, pose: torch.Tensor, camera: torch.Tensor, h: int, w: int
@@ -56,19 +57,19 @@ class OnboardTopicMap(nn.Module):
         x = (u - camera[2]) / camera[0] * z
         y = (v - camera[3]) / camera[1] * z
         pts = torch.stack([x, y, z, torch.ones_like(z)], dim=1) @ pose.double().t()
-        keys = torch.floor(pts[:, :3] / self.cell_size).long() + _OFF
-        return keys[:, 0] * _B2 + keys[:, 1] * _B1 + keys[:, 2], valid
+        keys = torch.floor(pts[:, :3] / self.cell_size).long() + self.off
+        return keys[:, 0] * self.b2 + keys[:, 1] * self.b1 + keys[:, 2], valid
 
     def neighbour_counts(self, uniq: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         out = torch.zeros_like(counts)
-        k0, k1, k2 = uniq // _B2, (uniq // _B1) % _B1, uniq % _B1
+        k0, k1, k2 = uniq // self.b2, (uniq // self.b1) % self.b1, uniq % self.b1
         for axis in range(3):
             for d in range(1, self.radius + 1):
                 for s in [-1, 1]:
                     a0 = k0 + s * d if axis == 0 else k0
                     a1 = k1 + s * d if axis == 1 else k1
                     a2 = k2 + s * d if axis == 2 else k2
-                    nid = a0 * _B2 + a1 * _B1 + a2
+                    nid = a0 * self.b2 + a1 * self.b1 + a2
                     pos = torch.clamp(torch.searchsorted(uniq, nid), 0, uniq.shape[0] - 1)
                     hit = uniq[pos] == nid
                     out += torch.where(hit[:, None], counts[pos], torch.zeros_like(counts))
@@ -101,8 +102,28 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) 
     """Script and save the onboard module; cfg is a train.config.RobotConfig (cells settings)."""
     c = cfg.cells
     model = copy.deepcopy(model).eval()   # the onboard module shares layers with it: never flip the caller's mode
-    mod = torch.jit.script(OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth))
+    onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth)
+    for p in onboard.parameters():
+        p.requires_grad_(False)   # inference only: outputs are plain tensors
+    mod = torch.jit.script(onboard)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     mod.save(str(path))
     return path
+
+
+@torch.no_grad()
+def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backbone=None) -> Tuple:
+    """The eager pipeline on one frame (what the onboard module must reproduce): (cell ids, θ) numpy."""
+    from models.cell_counts import CellMap, count_frame_words
+    from models.words import WordExtractor, WordsConfig
+    words = WordExtractor(vocab, WordsConfig(cache_dir=""), backbone)(frame)
+    cm = CellMap(vocab.size, cells.cell_size)
+    rows = cm.add(count_frame_words(words, frame, vocab.size, cells), 1)
+    was = model.training
+    model.eval()
+    x = torch.from_numpy(cm.counts[rows])
+    nb = torch.from_numpy(cm.neighbour_counts(rows, cells.neighbour_radius))
+    theta = model.theta(x, nb)
+    model.train(was)
+    return cm.ids[rows], theta.numpy()

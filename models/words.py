@@ -88,12 +88,14 @@ class WordExtractor:
         shapes = {fr.rgb.shape for fr in frames}
         if len(shapes) > 1:  # mixed sizes: one call per frame
             return [a for fr in frames for a in self._compute([fr])]
-        torch.set_num_threads(self.cfg.threads)
+        prev = torch.get_num_threads()
+        torch.set_num_threads(self.cfg.threads)   # the CNN gains from 2 threads; the topic model does not
         x = torch.from_numpy(np.stack([np.ascontiguousarray(fr.rgb) for fr in frames])).permute(0, 3, 1, 2).float()
         c = self.vocab.cfg
         with torch.inference_mode():
             ids = frame_words_tensor(self.backbone(x), x, self._mean, self._comps, self._centres, self.stride,
                                      c.hue_bins, c.intensity_bins, c.sat_threshold)
+        torch.set_num_threads(prev)
         return [a.numpy().astype(np.int16) for a in ids]
 
     def grid_ids(self, frames: Sequence[Frame]) -> List[np.ndarray]:

@@ -98,3 +98,10 @@ def test_encoder_refuses_nan_and_decoder_flags_nan():
     s.descriptor.topic_word[1, 3] = np.nan
     with pytest.raises(ValueError):
         Encoder("m").encode(s)
+
+
+def test_quantised_top_k_theta_keeps_every_cell_label():
+    s = make_snapshot(M=400)
+    _, d = roundtrip(s, CompressionConfig(theta_top=3, theta_bits=8))
+    np.testing.assert_array_equal(d.local_map.labels(), s.local_map.labels())
+    np.testing.assert_allclose(d.local_map.theta.sum(1), 1.0, atol=1e-5)

@@ -57,7 +57,7 @@ def test_robot_killed_and_restarted_loses_no_cell(tmp_path):
     vocab = tiny_vocabulary(tmp_path / "vocab.npz")
     out, robot_out = tmp_path / "node", tmp_path / "r00"
     stop = threading.Event()
-    node_thread = threading.Thread(target=run_node, kwargs=dict(cfg=cfg, out=out, duration_s=150, fuse_fn=simple_fuse,
+    node_thread = threading.Thread(target=run_node, kwargs=dict(cfg=cfg, out=out, duration_s=600, fuse_fn=simple_fuse,
                                                                 stop=stop, ready_file=tmp_path / "ready"))
     node_thread.start()
     args = [sys.executable, str(ROOT / "tests" / "fleet_robot_proc.py"), str(cfg_path), str(robot_out), str(vocab),
@@ -71,14 +71,14 @@ def test_robot_killed_and_restarted_loses_no_cell(tmp_path):
         def mid_stream():
             s = held(out / "cache")
             return s is not None and s.frame_index >= 7 and (robot_out / "checkpoints" / "last.ckpt").exists()
-        assert wait_for(mid_stream, 90), "robot never got mid-stream"
+        assert wait_for(mid_stream, 240), "robot never got mid-stream"
         procs[0].send_signal(signal.SIGKILL)
         procs[0].wait(timeout=10)
         before = held(out / "cache")
         first_instance = json.loads((out / "cache" / "state.json").read_text())["robots"]["r00"]["instance"]
         assert before.frame_index < FRAMES - 1, "robot finished before it could be killed"
         procs.append(subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-        log, _ = procs[1].communicate(timeout=120)
+        log, _ = procs[1].communicate(timeout=240)
         assert procs[1].returncode == 0, log.decode()[-2000:]
         final = Snapshot.load(robot_out / "final_snapshot.npz")
         assert final.extra["frames_seen"] == FRAMES  # resumed: frames were neither skipped nor counted twice

@@ -21,7 +21,7 @@ class TrainConfig:
     snapshot_every: int = 50        # frames between snapshots
     checkpoint_every: int = 50      # frames between Lightning checkpoints (resume points)
     seed: int = 0
-    threads: int = 2
+    threads: int = 1                # torch threads for the small model (more only adds spin-wait on 2 cores)
     progress: bool = True
 
 

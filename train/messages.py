@@ -221,6 +221,8 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
             raise ValueError(f"θ topic index {idx.max()} out of range K={K}")
         val = (np.ones(idx.shape) if "theta_val" not in a else
                a["theta_val"].astype(np.float64) / (255.0 if a["theta_val"].dtype == np.uint8 else 1.0))
+        # quantisation can tie the top values; a tiny rank bonus keeps the sender's argmax (the cell's label)
+        val = val + 1e-6 * (idx.shape[1] - np.arange(idx.shape[1]))
         theta = np.zeros((M, K), np.float64)
         np.put_along_axis(theta, idx, val, axis=1)
         theta = (theta / np.maximum(theta.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)

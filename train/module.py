@@ -1,7 +1,6 @@
 """LightningModule: the topic model, its loss, the robot's cell map and the replay-buffer online updates."""
 from __future__ import annotations
 
-import copy
 import logging
 
 import lightning as L
@@ -79,7 +78,7 @@ class OnlineTopicModule(L.LightningModule):
         out = self.model.loss(x, nb)
         if not torch.isfinite(out["loss"]):
             return self.rollback("loss")
-        self._good_state = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(opt.optimizer.state_dict()))
+        self._good_state = [t.detach().clone() for t in self.model.state_dict().values()]
         opt.zero_grad()
         self.manual_backward(out["loss"])
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
@@ -93,9 +92,10 @@ class OnlineTopicModule(L.LightningModule):
         self.stats["nan_steps"] += 1
         log.warning("robot %s: non-finite %s at frame %d; step skipped (%d so far)", self.cfg.robot, what,
                     self.frames_seen, self.stats["nan_steps"])
-        if self._good_state is not None:
-            self.model.load_state_dict(self._good_state[0])
-            self.optimizers().optimizer.load_state_dict(self._good_state[1])
+        if self._good_state is not None:   # back to the weights before the bad step; Adam moments restart
+            for t, good in zip(self.model.state_dict().values(), self._good_state):
+                t.copy_(good)
+            self.optimizers().optimizer.state.clear()
         return None
 
     # --- the local map and the snapshot ------------------------------------------------------------------

@@ -1,0 +1,123 @@
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.backbone import load_backbone
+from models.vocabulary import VocabConfig, build_vocabulary
+from models.words import WordsConfig
+from train.config import RobotConfig, TrainConfig
+from train.module import OnlineTopicModule
+from train.online import run_robot, train_on_payloads
+from train.snapshot import SCHEMA, Snapshot
+from train.synthetic import synthetic_frames
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def vocab(tmp_path_factory):
+    v = build_vocabulary(synthetic_frames(8, x0=-40), load_backbone(),
+                         VocabConfig(num_visual_words=16, max_samples=3000, max_frames=8))
+    v.save(tmp_path_factory.mktemp("voc") / "vocab.npz")
+    return v
+
+
+def cfg_for(tmp_path, **train):
+    t = replace(TrainConfig(snapshot_every=5, checkpoint_every=5, progress=False, batch_cells=32, min_cells=4), **train)
+    return RobotConfig(robot="r07", words=WordsConfig(cache_dir=str(tmp_path / "words")), train=t)
+
+
+def test_short_run_writes_valid_snapshots_and_calls_hooks(vocab, tmp_path):
+    got = []
+    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path), tmp_path / "run", vocab=vocab, hooks=[got.append])
+    files = sorted((tmp_path / "run" / "snapshots").glob("*.npz"))
+    assert [f.name for f in files] == ["000005.npz", "000010.npz"]
+    for f in files + [tmp_path / "run" / "final_snapshot.npz"]:
+        s = Snapshot.load(f)
+        assert s.schema == SCHEMA and s.robot == "r07" and s.vocab_hash == vocab.hash
+    assert len(got) == 3 and got[-1].frame_index == 11
+    assert snap.descriptor.topic_word.shape == (8, vocab.size)
+    assert np.allclose(snap.local_map.theta.sum(axis=1), 1.0, atol=1e-5)
+    assert snap.extra["frames_seen"] == 12 and snap.extra["nan_steps"] == 0 and snap.extra["topics_used"] >= 1
+    assert np.isclose(snap.descriptor.topic_word.sum(), snap.local_map.word_totals.sum(), rtol=1e-3)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["vocab_hash"] == vocab.hash
+
+
+KILL_SCRIPT = """
+import os, sys
+from dataclasses import replace
+from models.vocabulary import Vocabulary
+from models.words import WordsConfig
+from train.config import RobotConfig, TrainConfig
+from train.online import run_robot
+from train.synthetic import synthetic_frames
+voc = Vocabulary.load(sys.argv[1])
+t = TrainConfig(snapshot_every=5, checkpoint_every=5, progress=False, batch_cells=32, min_cells=4)
+cfg = RobotConfig(robot="r07", words=WordsConfig(cache_dir=sys.argv[3]), train=t)
+def frames():
+    for f in synthetic_frames(16):
+        if f.index == 12:
+            os._exit(9)   # like a kill -9: no clean shutdown
+        yield f
+run_robot(frames, cfg, sys.argv[2], vocab=voc)
+"""
+
+
+def test_killed_robot_resumes_without_losing_cells(vocab, tmp_path):
+    vpath = tmp_path / "v.npz"
+    vocab.save(vpath)
+    r = subprocess.run([sys.executable, "-c", KILL_SCRIPT, str(vpath), str(tmp_path / "run"), str(tmp_path / "w")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 9, r.stderr[-2000:]
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert ck["shoal"]["frames_seen"] == 10
+    before = set(ck["shoal"]["map_ids"].tolist())
+    snap = run_robot(lambda: synthetic_frames(16), cfg_for(tmp_path), tmp_path / "run", vocab=vocab)
+    assert snap.extra["frames_seen"] == 16
+    assert before <= set(snap.local_map.cell_ids.tolist())
+    ref = run_robot(lambda: synthetic_frames(16), cfg_for(tmp_path), tmp_path / "ref", vocab=vocab)
+    assert np.array_equal(np.sort(ref.local_map.cell_ids), np.sort(snap.local_map.cell_ids))
+    assert np.isclose(ref.local_map.word_totals.sum(), snap.local_map.word_totals.sum())
+    # resuming with another vocabulary is refused
+    other = build_vocabulary(synthetic_frames(8, x0=-40), load_backbone(),
+                             VocabConfig(num_visual_words=16, max_samples=3000, max_frames=8, seed=5))
+    with pytest.raises(ValueError, match="vocabulary"):
+        run_robot(lambda: synthetic_frames(20), cfg_for(tmp_path), tmp_path / "run", vocab=other)
+
+
+def test_empty_stream_and_depthless_stream_are_errors(vocab, tmp_path):
+    with pytest.raises(ValueError, match="no frames"):
+        run_robot(lambda: iter(()), cfg_for(tmp_path), tmp_path / "e", vocab=vocab)
+
+    def no_depth():
+        for f in synthetic_frames(3):
+            f.depth[:] = 0
+            yield f
+    with pytest.raises(ValueError, match="valid depth"):
+        run_robot(no_depth, cfg_for(tmp_path), tmp_path / "d", vocab=vocab)
+    with pytest.raises(ValueError, match="no vocabulary"):
+        run_robot(lambda: synthetic_frames(3), cfg_for(tmp_path), tmp_path / "n")
+
+
+def test_depthless_frames_and_non_finite_steps_are_counted(vocab, tmp_path):
+    from models.cell_counts import CellConfig
+    from models.words import WordExtractor
+    from train.stream import RobotStream
+    frames = list(synthetic_frames(10))
+    frames[3].depth[:] = 0
+    payloads = list(RobotStream(frames, WordExtractor(vocab, WordsConfig(cache_dir="")), CellConfig()))
+    cc = payloads[7]["counts"]
+    cc.counts = cc.counts.astype(np.float32)
+    cc.counts.data[:] = np.inf    # poisoned counts: the loss is non-finite, the step must be rolled back
+    cfg = cfg_for(tmp_path)
+    m = train_on_payloads(payloads, cfg, vocab.size, vocab.hash)
+    assert m.stats["no_depth_frames"] == 1
+    assert m.stats["nan_steps"] >= 1
+    assert all(torch.isfinite(p).all() for p in m.model.parameters())
