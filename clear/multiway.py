@@ -13,8 +13,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components
 
-from .matching import (Matching, as_dense_affinity, check_positive, check_shape, check_view_sizes, is_sparse_input,
-                       matching_from_labels, resolve_device, resolve_dtype, view_index)
+from .matching import (Matching, as_dense_affinity, check_positive, check_shape, check_view_sizes,
+                       is_sparse_input, matching_from_labels, resolve_device, resolve_dtype, view_index)
 
 SPARSE_MIN_ITEMS = 2000      # method="auto" switches to the sparse path from this many items on
 PIVOT_GRAM_MAX_ITEMS = 4096  # below this, pivot search precomputes |U Uᵀ| (n² memory) instead of n matvecs

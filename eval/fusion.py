@@ -17,8 +17,15 @@ RECOMMENDED = "clear-cos-auto"
 
 @dataclass
 class FusionConfig:
-    """How topics are matched. `auto_merge_own` lets one robot's duplicate topics merge (distinct=False)."""
+    """Settings of shoal's own variant (clear-<metric>-auto); defaults chosen on a training world (README).
+
+    auto_tau: None = the label-free valley of the similarity histogram, a number = that fixed τ.
+    weighting: "none", or "lift" = descriptors divided by the team's mean word distribution before the
+    similarity, so words every terrain shares (colour casts, blur) stop making unrelated topics look alike.
+    """
     auto_merge_own: bool = True
+    auto_tau: float | None = None
+    weighting: str = "none"
     hungarian_max_distance: float | None = None
 
 
@@ -96,16 +103,29 @@ def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConf
         dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[metric]
         m = clear.match_hungarian(_distributions(X), sizes, metric=dist, max_distance=cfg.hungarian_max_distance)
         return m.labels.cpu().numpy()
-    sim = clear.similarity(_distributions(X), metric="cos" if kind == "spectral" else metric)
-    sim = sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+    P = _distributions(X)
     if kind == "spectral":
-        return clear.match_spectral(sim, sizes).labels.cpu().numpy()
+        return clear.match_spectral(_similarity(P, "cos"), sizes).labels.cpu().numpy()
     if tau == "auto":
-        graph = clear.association_graph(sim, pick_threshold(sim, sizes))
-        m = clear.match(graph, sizes, distinct=not cfg.auto_merge_own)
+        sim = _similarity(reweight(P, cfg.weighting), metric)
+        t = pick_threshold(sim, sizes) if cfg.auto_tau is None else cfg.auto_tau
+        m = clear.match(clear.association_graph(sim, t), sizes, distinct=not cfg.auto_merge_own)
     else:
-        m = clear.match(clear.association_graph(sim, float(tau)), sizes)
+        m = clear.match(clear.association_graph(_similarity(P, metric), float(tau)), sizes)
     return m.labels.cpu().numpy()
+
+
+def reweight(P: np.ndarray, weighting: str) -> np.ndarray:
+    if weighting == "none":
+        return P
+    if weighting == "lift":
+        return P / (P.mean(axis=0, keepdims=True) + 1e-6)
+    raise ValueError(f"unknown descriptor weighting {weighting!r} (none | lift)")
+
+
+def _similarity(P: np.ndarray, metric: str) -> np.ndarray:
+    sim = clear.similarity(P, metric=metric)
+    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
 
 
 def pick_threshold(sim: np.ndarray, sizes: Sequence[int]) -> float:
@@ -152,8 +172,7 @@ def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: Fu
 def merge_own_topics(snap: Snapshot, tau: float | str = "auto") -> Snapshot:
     """'single-merged': one robot's duplicate topics merged by the same CLEAR step (distinct=False, one view)."""
     used = snap.descriptor.used_topics(snap.local_map)
-    sim = clear.similarity(_distributions(snap.descriptor.topic_word[used].astype(np.float64)), metric="cos")
-    sim = sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+    sim = _similarity(_distributions(snap.descriptor.topic_word[used].astype(np.float64)), "cos")
     t = pick_threshold(sim, [len(used)]) if tau == "auto" else float(tau)
     labels = clear.match(clear.association_graph(sim, t), [len(used)], distinct=False).labels.cpu().numpy()
     table = np.zeros(snap.descriptor.num_topics, dtype=np.int64)

@@ -54,9 +54,18 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None) -> Ite
     return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames) for s in streams)
 
 
+def code_version() -> str:
+    """Hash of the model and training code, so a cached run never outlives the code that made it."""
+    h = hashlib.sha256()
+    for pkg in ("models", "train"):
+        for f in sorted((Path(__file__).resolve().parents[1] / pkg).glob("*.py")):
+            h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
     info = read_info(dataset)
-    meta = json.dumps({"dataset": str(Path(dataset).resolve()), "info": (Path(dataset) / "dataset.json").read_text(),
+    meta = json.dumps({"code": code_version(), "dataset": str(Path(dataset).resolve()), "info": (Path(dataset) / "dataset.json").read_text(),
                        "robot": replace(cfg.robot, robot="").to_dict(), "vocab": vocab_hash,
                        "max_frames": cfg.max_frames}, sort_keys=True, default=str)
     return cfg.run_root / f"{info.name or Path(dataset).name}-{hashlib.sha256(meta.encode()).hexdigest()[:10]}"

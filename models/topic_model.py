@@ -23,7 +23,7 @@ class TopicModelConfig:
     dropout: float = 0.2
     alpha: float = 1.0           # symmetric Dirichlet prior concentration
     neighbour_input: bool = True  # feed the cross-neighbour counts to the encoder (ROST's spatial prior)
-    max_doc_words: float = 300.0  # reconstruction counts are scaled down to at most this many words per cell
+    max_doc_words: float = 3000.0  # reconstruction counts scaled down to at most this many words per cell (measured: 300 < 1000 < 3000 ≈ no cap)
     kl_weight: float = 1.0
 
 

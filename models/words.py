@@ -22,7 +22,7 @@ from models.vocabulary import Vocabulary, block_hsv, colour_word_ids, visual_wor
 class WordsConfig:
     batch_frames: int = 4            # frames per backbone call (batching is ~2x cheaper per frame on CPU)
     cache_dir: str = "cache/words"   # "" disables the cache
-    threads: int = 2
+    threads: int = 1                 # 2 threads only pay on a quiet machine: under load torch spin-waits (measured 20x slower)
 
 
 @dataclass
