@@ -6,8 +6,9 @@
     DATASET/r00/depth/000000.png   16-bit, metres = value × depth_scale, 0 = no depth
     DATASET/r00/labels/000000.png  optional, 8- or 16-bit, the type's largest value = unlabelled
 
-Bad frames (corrupt/missing PNG, depth NaN/zero/wrong size, missing pose row, ...) are skipped, logged and
-counted per reason in `StreamDataset.skipped`; a bad dataset.json or poses.csv header is a ValueError.
+Bad frames (corrupt/missing PNG, depth NaN/zero/wrong size, missing or malformed pose row, ...) are skipped,
+logged and counted once, under one reason, in `StreamDataset.skipped`; a bad dataset.json or poses.csv header
+is a ValueError.
 """
 from __future__ import annotations
 
@@ -88,15 +89,17 @@ def parse_pose_row(row: list) -> tuple[int, float, np.ndarray]:
     return idx, float(vals[0]), pose
 
 
-def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], int]:
-    """{frame: (t, pose)} and the number of malformed rows (logged; their frames count as missing poses)."""
+def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], dict[int, str]]:
+    """{frame: (t, pose)} and {frame: what is wrong} for malformed rows (logged here, counted by the reader
+    when it skips the frame). A row whose frame column is unreadable names no frame: it is only logged, and
+    its frame counts as a missing pose row."""
     if not path.is_file():
         raise ValueError(f"{path}: missing poses.csv")
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     if not rows or [c.strip() for c in rows[0]] != POSE_HEADER:
         raise ValueError(f"{path}: header must be {','.join(POSE_HEADER)}")
-    poses, bad = {}, 0
+    poses, bad = {}, {}
     for n, row in enumerate(rows[1:], start=2):
         if not row:
             continue
@@ -104,8 +107,10 @@ def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], int]:
             idx, t, pose = parse_pose_row(row)
             poses[idx] = (t, pose)
         except ValueError as e:
-            bad += 1
             log.warning("%s line %d: bad pose row (%s), skipped", path, n, e)
+            frame = row[0].strip()
+            if frame.isdigit():
+                bad[int(frame)] = f"line {n}: {e}"
     return poses, bad
 
 
@@ -265,13 +270,15 @@ class StreamDataset(IterableDataset):
         log.warning("%s/%s frame %06d skipped: %s%s%s", self.info.root.name, self.stream, n, key,
                     f": {detail}" if detail else "", f" ({file})" if file else "")
 
-    def frame_numbers(self, poses: dict) -> list[int]:
+    def frame_numbers(self, poses: dict, bad_rows: Mapping[int, str]) -> list[int]:
         files = {frame_number(p) for p in (self.dir / "rgb").glob("*.png")} - {None}
-        return sorted(files | set(poses))
+        return sorted(files | set(poses) | set(bad_rows))
 
-    def load(self, n: int, poses: dict) -> Optional[Frame]:
+    def load(self, n: int, poses: dict, bad_rows: Mapping[int, str]) -> Optional[Frame]:
         cam, name = self.info.camera, f"{n:06d}.png"
         if n not in poses:
+            if n in bad_rows:
+                return self.skip(n, "bad pose row", bad_rows[n], self.dir / "poses.csv")
             return self.skip(n, "missing pose row", file=self.dir / "poses.csv")
         rgb_path, depth_path = self.dir / "rgb" / name, self.dir / "depth" / name
         bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR) if rgb_path.is_file() else None
@@ -305,11 +312,9 @@ class StreamDataset(IterableDataset):
             raise ValueError("StreamDataset is a time series: use num_workers <= 1")
         self.skipped = Counter()
         poses, bad_rows = read_poses(self.dir / "poses.csv")
-        if bad_rows:
-            self.skipped["bad pose row"] += bad_rows
         last_t = -np.inf
-        for n in self.frame_numbers(poses):
-            fr = self.load(n, poses)
+        for n in self.frame_numbers(poses, bad_rows):
+            fr = self.load(n, poses, bad_rows)
             if fr is None:
                 continue
             if not fr.t > last_t:

@@ -16,7 +16,7 @@ import argparse
 import logging
 import sys
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -131,9 +131,25 @@ def nearest(stamps: np.ndarray, t: float) -> tuple[int, float]:
     return j, float(abs(stamps[j] - t))
 
 
-def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, np.ndarray, list, np.ndarray, np.ndarray]:
-    """Camera, depth stamps + images (in memory, sorted), pose stamps + matrices (sorted)."""
-    camera, d_t, d_img, p_t, p_m = None, [], [], [], []
+@dataclass
+class DepthIndex:
+    """Depth messages by time: sorted stamps and the raw (still serialised) messages, decoded only when an
+    RGB frame pairs with one, so a long bag's depth images are never all held decoded in memory."""
+    stamps: np.ndarray
+    raw: list            # (connection, serialised bytes) per stamp
+    _cached: tuple = field(default=(-1, None), init=False, repr=False)  # consecutive RGB frames share one
+
+    def image(self, reader, i: int) -> np.ndarray:
+        """Decoded depth image i (metres); ValueError for an undecodable message."""
+        if self._cached[0] != i:
+            conn, raw = self.raw[i]
+            self._cached = (i, decode_depth(reader.deserialize(raw, conn.msgtype)))
+        return self._cached[1]
+
+
+def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, DepthIndex, np.ndarray, np.ndarray]:
+    """Camera, the depth index (stamps sorted), pose stamps + matrices (sorted)."""
+    camera, d_t, d_raw, p_t, p_m = None, [], [], [], []
     side = conns["camera_info"] + conns["depth"] + conns["pose"]
     for conn, _, raw in reader.messages(connections=side):
         msg = reader.deserialize(raw, conn.msgtype)
@@ -141,7 +157,7 @@ def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, np.ndarray
             if conn.topic == conns["camera_info"][0].topic:
                 camera = camera or camera_from_info(msg)
             elif conn.topic == conns["depth"][0].topic:
-                d_img.append(decode_depth(msg))
+                d_raw.append((conn, raw))
                 d_t.append(stamp_of(msg))
             else:
                 p_m.append(pose_matrix(msg))
@@ -151,67 +167,75 @@ def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, np.ndarray
     if camera is None:
         raise ValueError(f"{bag}: no CameraInfo message on {conns['camera_info'][0].topic}")
     od, op = np.argsort(d_t, kind="stable"), np.argsort(p_t, kind="stable")
-    return (camera, np.asarray(d_t)[od], [d_img[i] for i in od], np.asarray(p_t)[op],
-            np.asarray(p_m).reshape(-1, 4, 4)[op])
+    return (camera, DepthIndex(np.asarray(d_t, np.float64)[od], [d_raw[i] for i in od]),
+            np.asarray(p_t, np.float64)[op], np.asarray(p_m).reshape(-1, 4, 4)[op])
 
 
-def bag_frames(bag, cfg: BagImportConfig, skipped: Counter) -> tuple[Camera, Iterator[Frame]]:
-    """The camera and a generator of paired Frames; skips are counted into `skipped` per reason."""
-    bag = Path(bag)
-    reader = open_reader(bag)
-    reader.open()
-    conns = check_topics(reader, cfg, bag)
-    camera, d_t, d_img, p_t, p_m = read_side_topics(reader, conns, bag)
+def paired_frames(reader, conns: dict, cfg: BagImportConfig, camera: Camera, depth: DepthIndex,
+                  p_t: np.ndarray, p_m: np.ndarray, skipped: Counter, bag: Path) -> Iterator[Frame]:
+    """Frames of the RGB topic paired with the nearest depth image and pose; skips counted into `skipped`.
+    Reads from `reader`, which the caller keeps open while this is consumed."""
     extr = np.eye(4) if cfg.body_to_camera is None else np.asarray(cfg.body_to_camera, np.float64)
 
     def skip(n: int, key: str, detail: str) -> None:
         skipped[key] += 1
         log.warning("%s: %s image %d skipped: %s: %s", bag, cfg.rgb, n, key, detail)
 
-    def gen() -> Iterator[Frame]:
-        index, last_t = 0, -np.inf
+    index, last_t = 0, -np.inf
+    for n, (conn, _, raw) in enumerate(reader.messages(connections=conns["rgb"])):
+        msg = reader.deserialize(raw, conn.msgtype)
+        t = stamp_of(msg)
         try:
-            for n, (conn, _, raw) in enumerate(reader.messages(connections=conns["rgb"])):
-                msg = reader.deserialize(raw, conn.msgtype)
-                t = stamp_of(msg)
-                try:
-                    rgb = decode_rgb(msg)
-                except ValueError as e:
-                    skip(n, "bad rgb", str(e))
-                    continue
-                if rgb.shape[:2] != (camera.height, camera.width):
-                    skip(n, "bad rgb", f"size {rgb.shape[1]}x{rgb.shape[0]} != camera {camera.width}x{camera.height}")
-                    continue
-                di, ddt = nearest(d_t, t)
-                pi, pdt = nearest(p_t, t)
-                if ddt > cfg.max_dt:
-                    skip(n, "no depth", f"nearest depth {ddt:.3f} s away at t={t:.3f}")
-                    continue
-                if pdt > cfg.max_dt:
-                    skip(n, "no pose", f"nearest pose {pdt:.3f} s away at t={t:.3f}")
-                    continue
-                bad = check_depth(d_img[di], camera)
-                if bad:
-                    skip(n, "bad depth", bad)
-                    continue
-                if not t > last_t:
-                    skip(n, "time not increasing", f"t={t:.6f} after {last_t:.6f}")
-                    continue
-                last_t = t
-                yield Frame(rgb, d_img[di], p_m[pi] @ extr, camera, None, t, index, cfg.stream)
-                index += 1
-        finally:
-            reader.close()
-
-    return camera, gen()
+            rgb = decode_rgb(msg)
+        except ValueError as e:
+            skip(n, "bad rgb", str(e))
+            continue
+        if rgb.shape[:2] != (camera.height, camera.width):
+            skip(n, "bad rgb", f"size {rgb.shape[1]}x{rgb.shape[0]} != camera {camera.width}x{camera.height}")
+            continue
+        di, ddt = nearest(depth.stamps, t)
+        pi, pdt = nearest(p_t, t)
+        if ddt > cfg.max_dt:
+            skip(n, "no depth", f"nearest depth {ddt:.3f} s away at t={t:.3f}")
+            continue
+        if pdt > cfg.max_dt:
+            skip(n, "no pose", f"nearest pose {pdt:.3f} s away at t={t:.3f}")
+            continue
+        try:
+            d = depth.image(reader, di)
+        except ValueError as e:
+            skip(n, "bad depth", f"depth message at {depth.stamps[di]:.3f}: {e}")
+            continue
+        bad = check_depth(d, camera)
+        if bad:
+            skip(n, "bad depth", bad)
+            continue
+        if not t > last_t:
+            skip(n, "time not increasing", f"t={t:.6f} after {last_t:.6f}")
+            continue
+        last_t = t
+        yield Frame(rgb, d, p_m[pi] @ extr, camera, None, t, index, cfg.stream)
+        index += 1
 
 
 def import_bag(bag, out, cfg: BagImportConfig, name: str = "") -> tuple[DatasetInfo, Counter]:
-    """Write the bag as a one-stream dataset at `out`; returns its info and the skip counts."""
+    """Write the bag as a one-stream dataset at `out`; returns its info and the skip counts.
+
+    The reader is a context manager around the whole import: it is closed on every path, including a
+    missing topic, a bag without CameraInfo or an error while writing.
+    """
+    from rosbags.highlevel import AnyReaderError
+    bag = Path(bag)
     skipped: Counter = Counter()
-    camera, frames = bag_frames(bag, cfg, skipped)
-    info = write_dataset(out, {cfg.stream: frames}, name=name or Path(bag).stem, camera=camera,
-                         depth_scale=cfg.depth_scale)
+    try:
+        with open_reader(bag) as reader:
+            conns = check_topics(reader, cfg, bag)
+            camera, depth, p_t, p_m = read_side_topics(reader, conns, bag)
+            frames = paired_frames(reader, conns, cfg, camera, depth, p_t, p_m, skipped, bag)
+            info = write_dataset(out, {cfg.stream: frames}, name=name or bag.stem, camera=camera,
+                                 depth_scale=cfg.depth_scale)
+    except AnyReaderError as e:   # unreadable or unsupported bag: a clear error naming it, not a traceback
+        raise ValueError(f"{bag}: cannot read bag: {e}") from None
     return info, skipped
 
 

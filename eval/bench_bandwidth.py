@@ -81,7 +81,7 @@ def transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int],
     for s in series:
         data = enc.encode(s)
         sizes.append(len(data))
-        h, a = unpack_message(data, max(len(data), 1))
+        h, a = unpack_message(data, max(len(data), 1), max_body=sys.maxsize)  # our own message: no bomb
         snap = decode_snapshot(h, a, keyframes.get(h["base_seq"]) if h["kind"] == "delta" else None)
         if h["kind"] == "key":
             keyframes[h["seq"]] = snap
@@ -191,10 +191,12 @@ def main(argv=None) -> int:
 
 
 def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
-    from data.dataset import iter_frames
-    from eval.metrics import cell_ground_truth, merge_ground_truth
+    """Majority class per cell over the label votes of every stream of the dataset pooled (as the experiment)."""
+    from data.dataset import read_info
+    from eval.metrics import cell_ground_truth
+    from eval.runs import all_frames
     cell = next(iter(series.values()))[-1].cell_size
-    return merge_ground_truth(cell_ground_truth(iter_frames(dataset, r), cell) for r in sorted(series))
+    return cell_ground_truth(all_frames(Path(dataset), read_info(dataset).streams, None), cell)
 
 
 if __name__ == "__main__":

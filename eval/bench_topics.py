@@ -67,7 +67,7 @@ def run_lda(payloads, K: int, V: int, tcfg: TrainConfig, cell_size: float):
         seen += 1
         if p["counts"] is None:
             continue
-        rows = cmap.add(p["counts"], seen)
+        rows = cmap.add(p["counts"])
         if len(cmap) < tcfg.min_cells:
             continue
         for _ in range(tcfg.steps_per_frame):

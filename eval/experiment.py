@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.fusion import METHODS, RECOMMENDED, fuse_snapshots
+from eval.fusion import METHODS, RECOMMENDED, fuse_snapshots, parse_method
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map
-from eval.protocol import ProtocolConfig, run_trial, single_scores, summarise_trials, timeline
+from eval.protocol import ProtocolConfig, frames_seen, run_trial, single_scores, summarise_trials, timeline
 from eval.report import write_results
 from eval.runs import RunConfig, exchange_bytes, ground_truth_for, train_dataset
 from train.snapshot import Snapshot
@@ -53,7 +53,7 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         partial.write_text(json.dumps(done))
         log(f"{name}: trial {trial + 1}/{cfg.protocol.trials} fused in {time.time() - t0:.1f}s")
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
-    single = single_scores(runs.single, gt)
+    single = single_scores(runs.single, gt, cfg.protocol.fusion)
     entry = {
         "ami": summarise_trials(trials),
         "single": {"mean": single["single"], "std": 0.0},
@@ -74,7 +74,7 @@ def figures(name: str, runs, gt: CellGroundTruth, entry: dict, out: Path, cfg: E
     plot_maps(gt, fused, runs.cell_size, f"{name}: ground truth and fused maps ({len(snaps)} robots)", out / f"fig5_{name}.png")
     if runs.series and min(len(v) for v in runs.series.values()) > 0:
         tl = timeline(runs.series, gt, cfg.timeline_methods, cfg.protocol.fusion, progress=log)
-        single_tl = {"frames": [s.frame_index / len(runs.series) for s in runs.single_series],
+        single_tl = {"frames": [frames_seen(s) / len(runs.series) for s in runs.single_series],
                      "ami": [score_map(s.local_map.cell_ids, s.local_map.labels(), gt).ami for s in runs.single_series]}
         entry["timeline"] = tl
         plot_ami_vs_frames(tl, single_tl, f"{name}: fused AMI vs images per robot", out / f"fig6_{name}.png")
@@ -90,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
     a = ap.parse_args(argv)
+    for m in a.methods:  # refuse a typo before hours of training, not after
+        try:
+            parse_method(m)
+        except ValueError as e:
+            ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
                            RunConfig(run_root=a.runs, max_frames=a.max_frames))
     results = {"recommended": RECOMMENDED, "datasets": {}}

@@ -49,12 +49,13 @@ def ensure_vocabulary(path: Path) -> Path:
 
 
 def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
+    """Majority class per cell over the label votes of every stream pooled, as the experiment scores maps."""
     if not path.exists():
         import numpy as np
-        from data.dataset import iter_frames
-        from eval.metrics import cell_ground_truth, merge_ground_truth
+        from eval.metrics import cell_ground_truth
+        from eval.runs import all_frames
         from models.cell_counts import CellConfig
-        gt = merge_ground_truth(cell_ground_truth(iter_frames(dataset, s), CellConfig().cell_size) for s in streams)
+        gt = cell_ground_truth(all_frames(dataset, streams, None), CellConfig().cell_size)
         np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
     return path
 
@@ -77,6 +78,26 @@ def print_timeline(path: Path, seen: int, t0: float) -> int:
         print(f"[{time.monotonic() - t0:6.1f}s] fusion #{r['fusion']}: {r['robots']:2d} robots, {r['cells']:5d} cells, "
               f"{r['labels']:2d} labels, {ami}", flush=True)
     return len(lines)
+
+
+def stop_all(procs: dict[str, subprocess.Popen]) -> None:
+    """Kill the robots, SIGTERM the node (it writes a final fusion and report), and reap every process."""
+    for name, p in procs.items():
+        if name != "node" and p.poll() is None:
+            p.kill()
+    for name, p in procs.items():
+        if name != "node":
+            p.wait()
+    node = procs.get("node")
+    if node is None:
+        return
+    if node.poll() is None:
+        node.send_signal(signal.SIGTERM)
+    try:
+        node.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        node.kill()
+        node.wait()
 
 
 def main(argv=None) -> int:
@@ -103,40 +124,44 @@ def main(argv=None) -> int:
     ready = out / "node.ready"
     ready.unlink(missing_ok=True)
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    py = sys.executable
-    procs = {"node": subprocess.Popen([py, "eval/fuse.py", "--fleet", str(cfg_path), "--out", str(node_out),
-                                       "--gt", str(gt), "--ready-file", str(ready)], cwd=ROOT, env=env,
-                                      stdout=open(out / "node.log", "w"), stderr=subprocess.STDOUT)}
-    deadline = t0 + a.max_seconds
-    while not ready.exists() and time.monotonic() < deadline and procs["node"].poll() is None:
-        time.sleep(0.2)
-    print(f"fusion node up; starting {a.robots} robots (logs in {out}/rXX.log)", flush=True)
-    for s in streams:
-        procs[s] = subprocess.Popen([py, "train/online.py", "--dataset", str(dataset), "--stream", s,
-                                     "--out", str(out / s), "--vocab", str(vocab), "--fleet", str(cfg_path),
-                                     "--snapshot-every", str(a.snapshot_every), "--no-resume"], cwd=ROOT, env=env,
-                                    stdout=open(out / f"{s}.log", "w"), stderr=subprocess.STDOUT)
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []  # log files handed to the children; closed here once they are gone
     seen = 0
+
+    def start(name: str, args: list[str]) -> None:
+        logs.append(open(out / f"{name}.log", "w"))
+        procs[name] = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=logs[-1],
+                                       stderr=subprocess.STDOUT)
+
+    deadline = t0 + a.max_seconds
     try:
+        start("node", ["eval/fuse.py", "--fleet", str(cfg_path), "--out", str(node_out), "--gt", str(gt),
+                       "--ready-file", str(ready)])
+        while not ready.exists() and time.monotonic() < deadline and procs["node"].poll() is None:
+            time.sleep(0.2)
+        if not ready.exists():
+            rc = procs["node"].poll()
+            why = f"exited with code {rc}" if rc is not None else f"not ready within {a.max_seconds:.0f} s"
+            print(f"fusion node {why}; not starting robots (see {out}/node.log)", file=sys.stderr, flush=True)
+            return 1
+        print(f"fusion node up; starting {a.robots} robots (logs in {out}/rXX.log)", flush=True)
+        for s in streams:
+            start(s, ["train/online.py", "--dataset", str(dataset), "--stream", s, "--out", str(out / s),
+                      "--vocab", str(vocab), "--fleet", str(cfg_path), "--snapshot-every", str(a.snapshot_every),
+                      "--no-resume"])
         while time.monotonic() < deadline and any(procs[s].poll() is None for s in streams):
             seen = print_timeline(node_out / "timeline.jsonl", seen, t0)
             time.sleep(1.0)
-    except KeyboardInterrupt:
-        print("interrupted: stopping robots and node", flush=True)
-    else:
         failed = [s for s in streams if procs[s].poll() not in (0, None)]
         if failed:
             print(f"robots that failed: {failed} (see their logs)", flush=True)
         time.sleep(min(6.0, max(0.0, deadline - time.monotonic())))  # let the last messages land and fuse
+    except KeyboardInterrupt:
+        print("interrupted: stopping robots and node", flush=True)
     finally:
-        for s in streams:
-            if procs[s].poll() is None:
-                procs[s].kill()
-        procs["node"].send_signal(signal.SIGTERM)
-        try:
-            procs["node"].wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            procs["node"].kill()
+        stop_all(procs)
+        for f in logs:
+            f.close()
     print_timeline(node_out / "timeline.jsonl", seen, t0)
     rep = json.loads((node_out / "report.json").read_text()) if (node_out / "report.json").exists() else {}
     per = rep.get("bytes_per_robot", {})

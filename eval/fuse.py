@@ -30,7 +30,8 @@ from train.transport import fleet_key, open_session, robot_from_key
 
 log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
-                  "key_mismatch", "unknown_vocab", "non_finite", "missing_base", "duplicate_robot")
+                  "key_mismatch", "unknown_vocab", "wrong_cell_size", "wrong_vocab_size", "no_topics",
+                  "non_finite", "missing_base", "duplicate_robot")
 
 
 @dataclass
@@ -46,6 +47,7 @@ class RobotState:
     instance: str
     last_seen: float
     keyframes: dict[int, Snapshot] = field(default_factory=dict)  # seq → decoded keyframe, for deltas
+    key_seq: int = -1    # the newest keyframe, also cached on disk so deltas still decode after a node restart
 
 
 def fuse_map(snaps: list[Snapshot], method: str):
@@ -78,6 +80,8 @@ class FusionNode:
         self.latest: dict[str, Snapshot] = {}
         self.robots: dict[str, RobotState] = {}
         self.vocab_hash = cfg.vocab_hash
+        self.cell_size: float | None = None   # like the vocabulary (when the config leaves it open), the first
+        self.vocab_size: int | None = None    # accepted snapshot fixes the mission's cell size and V
         self.counters: Counter = Counter()
         self.bytes_in: dict[str, list[int]] = defaultdict(list)
         self.dirty, self.last_fuse, self.fusions = False, -np.inf, 0
@@ -86,7 +90,10 @@ class FusionNode:
 
     # --- receiving -----------------------------------------------------------------------------------------
     def receive(self, key: str, payload: bytes) -> Verdict:
-        v = self._judge(key, bytes(payload))
+        try:
+            v = self._judge(key, bytes(payload))
+        except Exception as e:  # a header field of the wrong type, say: one bad message, never a dead node
+            v = Verdict(False, "malformed", robot_from_key(key), f"{type(e).__name__}: {e}")
         self.counters[v.reason] += 1
         if v.reason in REJECT_REASONS:
             log.warning("rejected message on %s: %s (%s)", key, v.reason, v.detail)
@@ -115,17 +122,30 @@ class FusionNode:
             snap = decode_snapshot(h, arrays, base)
         except MessageError as e:
             return Verdict(False, e.reason, robot, str(e))
+        bad = self._misfit(snap)
+        if bad is not None:
+            return Verdict(False, bad[0], robot, bad[1])
         state.last_seen = now
         if h["kind"] == "key":
-            state.keyframes[int(h["seq"])] = snap
-            for s in sorted(state.keyframes)[:-self.KEEP_KEYFRAMES]:
-                del state.keyframes[s]
+            self._keep_keyframe(robot, state, int(h["seq"]), snap)
         self.bytes_in[robot].append(len(payload))
         cur = self.latest.get(robot)
         if cur is not None and snap.frame_index <= cur.frame_index:
             return Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}")
         self._accept(snap, state)
         return Verdict(True, "accepted", robot)
+
+    def _misfit(self, snap: Snapshot) -> tuple[str, str] | None:
+        """(reason, detail) if the snapshot cannot be fused with the mission's others; one such robot would
+        otherwise make every later fusion fail."""
+        V = snap.descriptor.topic_word.shape[1]
+        if self.cell_size is not None and not np.isclose(snap.cell_size, self.cell_size, rtol=1e-6, atol=0):
+            return "wrong_cell_size", f"cell size {snap.cell_size} is not the mission's {self.cell_size}"
+        if self.vocab_size is not None and V != self.vocab_size:
+            return "wrong_vocab_size", f"V={V} words is not the mission's {self.vocab_size}"
+        if len(snap.descriptor.used_topics(snap.local_map)) == 0:
+            return "no_topics", f"frame {snap.frame_index}: no used topic (no weight on any cell's argmax)"
+        return None
 
     def _owner(self, robot: str, instance: str, now: float) -> RobotState | None:
         """The robot's state if `instance` may speak for it: same instance, first one, or a restart (takeover)."""
@@ -140,17 +160,33 @@ class FusionNode:
         st = self.robots[robot] = RobotState(instance, now)
         return st
 
+    def _keep_keyframe(self, robot: str, state: RobotState, seq: int, snap: Snapshot) -> None:
+        state.keyframes[seq] = snap
+        for s in sorted(state.keyframes)[:-self.KEEP_KEYFRAMES]:
+            del state.keyframes[s]
+        if seq > state.key_seq:
+            snap.save(self.cache / f"{robot}.key.npz")
+            state.key_seq = seq
+            self._save_state()
+
     def _accept(self, snap: Snapshot, state: RobotState) -> None:
         self.latest[snap.robot] = snap
         self.vocab_hash = self.vocab_hash or snap.vocab_hash
+        self._fix_mission(snap)
         snap.save(self.cache / f"{snap.robot}.npz")
         self._save_state()
         self.dirty = True
 
+    def _fix_mission(self, snap: Snapshot) -> None:
+        if self.cell_size is None:
+            self.cell_size = float(snap.cell_size)
+        if self.vocab_size is None:
+            self.vocab_size = int(snap.descriptor.topic_word.shape[1])
+
     # --- cache ---------------------------------------------------------------------------------------------
     def _save_state(self) -> None:
-        state = {"vocab_hash": self.vocab_hash,
-                 "robots": {r: {"instance": s.instance} for r, s in self.robots.items()}}
+        state = {"vocab_hash": self.vocab_hash, "cell_size": self.cell_size, "vocab_size": self.vocab_size,
+                 "robots": {r: {"instance": s.instance, "key_seq": s.key_seq} for r, s in self.robots.items()}}
         tmp = self.cache / "state.json.tmp"
         tmp.write_text(json.dumps(state))
         tmp.replace(self.cache / "state.json")
@@ -162,21 +198,44 @@ class FusionNode:
             return
         try:
             state = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+            cell_size = None if state.get("cell_size") is None else float(state["cell_size"])
+            vocab_size = None if state.get("vocab_size") is None else int(state["vocab_size"])
+            robots = {str(r): (str(info["instance"]), int(info.get("key_seq", -1)))
+                      for r, info in state.get("robots", {}).items()}
+        except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
             log.warning("cache state %s unreadable (%s); starting empty", p, e)
             return
         self.vocab_hash = self.vocab_hash or state.get("vocab_hash")
+        self.cell_size, self.vocab_size = cell_size, vocab_size
         now = self.clock()
-        for robot, info in state.get("robots", {}).items():
-            self.robots[robot] = RobotState(str(info["instance"]), now)
+        for robot, (instance, key_seq) in robots.items():
+            st = self.robots[robot] = RobotState(instance, now)
+            self._recover_keyframe(robot, st, key_seq)
             f = self.cache / f"{robot}.npz"
             if f.exists():
                 try:
-                    self.latest[robot] = Snapshot.load(f)
+                    snap = Snapshot.load(f)
                 except ValueError as e:
                     log.warning("cache: skipping %s", e)
+                    continue
+                bad = self._misfit(snap)
+                if bad is not None:
+                    log.warning("cache: skipping %s (%s: %s)", f, *bad)
+                    continue
+                self.latest[robot] = snap
+                self._fix_mission(snap)  # caches written before cell size / V were kept in state.json
         self.dirty = bool(self.latest)
         log.info("recovered %d robots from %s", len(self.latest), self.cache)
+
+    def _recover_keyframe(self, robot: str, st: RobotState, key_seq: int) -> None:
+        f = self.cache / f"{robot}.key.npz"
+        if key_seq < 0 or not f.exists():
+            return
+        try:
+            st.keyframes[key_seq] = Snapshot.load(f)
+            st.key_seq = key_seq
+        except ValueError as e:
+            log.warning("cache: skipping keyframe %s (later deltas wait for the next keyframe)", e)
 
     # --- fusing --------------------------------------------------------------------------------------------
     def maybe_fuse(self) -> dict | None:
@@ -190,11 +249,15 @@ class FusionNode:
             return None
         snaps = [self.latest[r] for r in sorted(self.latest)]  # fixed order: same snapshots → same map
         try:
-            fused = self.fuse_fn(snaps, self.cfg.fusion_method)
-        except ValueError as e:
-            log.error("fusion failed: %s", e)
-            self.counters["fusion_failed"] += 1
+            return self._fuse(snaps)
+        except Exception:  # whatever fusion, scoring or writing throws, the node goes on receiving
+            log.exception("fusion of %s failed", {s.robot: s.frame_index for s in snaps})
+            self.counters["fusion_errors"] += 1
+            self.last_fuse, self.dirty = self.clock(), False  # same inputs would fail again: wait for news
             return None
+
+    def _fuse(self, snaps: list[Snapshot]) -> dict:
+        fused = self.fuse_fn(snaps, self.cfg.fusion_method)
         self.last_fuse, self.dirty, self.fusions = self.clock(), False, self.fusions + 1
         result = {"fusion": self.fusions, "robots": len(snaps), "cells": int(len(fused.cell_ids)),
                   "labels": int(len(np.unique(fused.labels))) if len(fused.labels) else 0,
@@ -252,6 +315,16 @@ def plot_fused(fused, result: dict, path: Path) -> None:
     tmp.replace(path)
 
 
+def close_transport(session, sub) -> None:
+    """Undeclare the subscriber (if any) and always close the session, even when undeclaring fails."""
+    try:
+        if sub is not None:
+            sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+
+
 def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None, ground_truth=None,
              ready_file: str | Path | None = None, fuse_fn: Callable = fuse_map,
              stop: threading.Event | None = None) -> FusionNode:
@@ -271,13 +344,16 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
         stop.set()
 
     main_thread = threading.current_thread() is threading.main_thread()
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
-    session = open_session(cfg.transport, "node")
-    sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
-    if ready_file:
-        Path(ready_file).write_text("ready\n")
-    t_end = None if duration_s is None else time.monotonic() + duration_s
+    old: dict = {}
+    session = sub = None
     try:
+        for s in (signal.SIGINT, signal.SIGTERM) if main_thread else ():
+            old[s] = signal.signal(s, on_signal)
+        session = open_session(cfg.transport, "node")
+        sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
+        if ready_file:
+            Path(ready_file).write_text("ready\n")
+        t_end = None if duration_s is None else time.monotonic() + duration_s
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             try:
                 key, payload = inbox.get(timeout=0.1)
@@ -286,15 +362,16 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
                 pass
             node.maybe_fuse()
     finally:
-        sub.undeclare()
-        session.close()
-        while not inbox.empty():
-            node.receive(*inbox.get_nowait())
-        if node.dirty:
-            node.fuse()
-        write_json(node.out / "report.json", node.report())
-        for s, h in old.items():
-            signal.signal(s, h)
+        try:
+            close_transport(session, sub)
+            while not inbox.empty():
+                node.receive(*inbox.get_nowait())
+            if node.dirty:
+                node.fuse()
+            write_json(node.out / "report.json", node.report())
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
     return node
 
 

@@ -1,6 +1,7 @@
 """Fusion: robots' snapshots + a matching method → one map with global labels (FusedMap)."""
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 from typing import Sequence
 
@@ -13,6 +14,7 @@ from train.snapshot import Snapshot, TopicDescriptor
 METHODS = ("clear-cos-auto", "clear-cos-0.75", "clear-to-0.75", "hungarian-l1", "hungarian-l2",
            "hungarian-cos", "spectral", "id")
 RECOMMENDED = "clear-cos-auto"
+log = logging.getLogger("shoal.fusion")
 
 
 @dataclass
@@ -24,8 +26,8 @@ class FusionConfig:
     similarity, so words every terrain shares (colour casts, blur) stop making unrelated topics look alike.
     """
     auto_merge_own: bool = True
-    auto_tau: float | None = None
-    weighting: str = "none"
+    auto_tau: float | None = 0.85
+    weighting: str = "lift"
     hungarian_max_distance: float | None = None
 
 
@@ -132,7 +134,8 @@ def pick_threshold(sim: np.ndarray, sizes: Sequence[int]) -> float:
     """Label-free τ from the similarity distribution; one robot alone uses its own topics' pairs."""
     try:
         return clear.auto_threshold(sim, sizes if len(sizes) > 1 else None)
-    except ValueError:  # too few or identical similarities: no valley to find
+    except ValueError as e:  # too few or identical similarities: no valley to find
+        log.warning("automatic τ unavailable (%s); using τ = %.2f", e, clear.DEFAULT_TAU)
         return clear.DEFAULT_TAU
 
 
@@ -155,25 +158,38 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
 
 
 def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig()) -> FusedMap:
-    """Concatenate every robot's cells, each labelled by its local argmax topic's global label."""
+    """Concatenate every robot's cells, each labelled by its local argmax topic's global label.
+
+    Robots with an empty map have nothing to fuse and are left out (logged)."""
     check_compatible(snaps)
+    empty = [s.robot for s in snaps if len(s.local_map.cell_ids) == 0]
+    if empty:
+        log.warning("fusion: robots %s have empty maps and are left out", empty)
+        snaps = [s for s in snaps if len(s.local_map.cell_ids)]
+        if not snaps:
+            raise ValueError("no robot has a non-empty map to fuse")
     tables = topic_tables(snaps, method, cfg)
-    parts = [(t[s.local_map.labels()], s) for t, s in zip(tables, snaps)]
-    cat = lambda f: np.concatenate([f(lab, s) for lab, s in parts])  # noqa: E731
+    labels = np.concatenate([t[s.local_map.labels()] for t, s in zip(tables, snaps)]).astype(np.int64)
+    keep = labels >= 0  # a cell whose topic has no weight (inconsistent input) has no global label
+    if not keep.all():
+        log.warning("fusion: %d cells whose topic carries no weight are left out", int((~keep).sum()))
+    cat = lambda f, dt: np.concatenate([f(s).astype(dt) for s in snaps])[keep]  # noqa: E731
     return FusedMap(
-        cell_ids=cat(lambda lab, s: s.local_map.cell_ids.astype(np.int64)),
-        coords=cat(lambda lab, s: s.local_map.coords.astype(np.float64)),
-        labels=cat(lambda lab, s: lab.astype(np.int64)),
-        robot=cat(lambda lab, s: np.full(len(lab), snaps.index(s), dtype=np.int64)),
-        weights=cat(lambda lab, s: s.local_map.word_totals.astype(np.float64)),
-        robots=[s.robot for s in snaps], method=method)
+        cell_ids=cat(lambda s: s.local_map.cell_ids, np.int64), coords=cat(lambda s: s.local_map.coords, np.float64),
+        labels=labels[keep],
+        robot=np.concatenate([np.full(len(s.local_map.cell_ids), i, np.int64) for i, s in enumerate(snaps)])[keep],
+        weights=cat(lambda s: s.local_map.word_totals, np.float64), robots=[s.robot for s in snaps], method=method)
 
 
-def merge_own_topics(snap: Snapshot, tau: float | str = "auto") -> Snapshot:
-    """'single-merged': one robot's duplicate topics merged by the same CLEAR step (distinct=False, one view)."""
+def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig()) -> Snapshot:
+    """'single-merged': one robot's duplicate topics merged by the same CLEAR step as clear-cos-auto
+    (same weighting and τ, distinct=False, one view) — the fair single-robot comparison."""
     used = snap.descriptor.used_topics(snap.local_map)
-    sim = _similarity(_distributions(snap.descriptor.topic_word[used].astype(np.float64)), "cos")
-    t = pick_threshold(sim, [len(used)]) if tau == "auto" else float(tau)
+    if len(used) == 0:
+        raise ValueError(f"robot {snap.robot}: an empty map has no topics to merge")
+    P = _distributions(snap.descriptor.topic_word[used].astype(np.float64))
+    sim = _similarity(reweight(P, cfg.weighting), "cos")
+    t = pick_threshold(sim, [len(used)]) if cfg.auto_tau is None else cfg.auto_tau
     labels = clear.match(clear.association_graph(sim, t), [len(used)], distinct=False).labels.cpu().numpy()
     table = np.zeros(snap.descriptor.num_topics, dtype=np.int64)
     table[used] = labels

@@ -7,7 +7,7 @@ from typing import Iterable
 import numpy as np
 from sklearn.metrics import adjusted_mutual_info_score, normalized_mutual_info_score
 
-from data.geometry import backproject, pixel_grid
+from data.geometry import backproject, pixel_grid, pixel_index
 from data.types import Frame
 from models.cells import cell_keys, pack_cells
 
@@ -33,7 +33,8 @@ def frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.nda
         return np.zeros((0, 3), dtype=np.int64)
     uv = pixel_grid(frame.camera, stride)
     xyz, valid = backproject(frame.depth, frame.camera, frame.pose, uv)
-    cls = frame.labels[uv[:, 1].astype(np.int64), uv[:, 0].astype(np.int64)].astype(np.int64)
+    u, v = pixel_index(uv, frame.camera)  # the very pixel whose depth placed the point
+    cls = frame.labels[v, u].astype(np.int64)
     keep = valid & (cls >= 0)
     if not keep.any():
         return np.zeros((0, 3), dtype=np.int64)
@@ -72,19 +73,6 @@ def _compact(votes: np.ndarray) -> np.ndarray:
         return votes
     pairs, inv = np.unique(votes[:, :2], axis=0, return_inverse=True)
     return np.concatenate([pairs, np.bincount(inv.ravel(), weights=votes[:, 2]).astype(np.int64)[:, None]], axis=1)
-
-
-def merge_ground_truth(parts: Iterable[CellGroundTruth]) -> CellGroundTruth:
-    """Union of per-stream ground truths; a cell two streams disagree on keeps the first stream's class."""
-    ids, cls = [], []
-    for p in parts:
-        ids.append(p.cell_ids)
-        cls.append(p.classes)
-    if not ids:
-        return CellGroundTruth(np.zeros(0, np.int64), np.zeros(0, np.int64))
-    ids, cls = np.concatenate(ids), np.concatenate(cls)
-    uniq, first = np.unique(ids, return_index=True)
-    return CellGroundTruth(uniq, cls[first])
 
 
 @dataclass

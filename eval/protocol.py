@@ -58,9 +58,14 @@ def summarise_trials(trials: Sequence[dict]) -> dict:
     return summary
 
 
-def single_scores(single: Snapshot, gt: CellGroundTruth) -> dict:
-    merged = merge_own_topics(single)
+def single_scores(single: Snapshot, gt: CellGroundTruth, cfg: FusionConfig = FusionConfig()) -> dict:
+    merged = merge_own_topics(single, cfg)
     return {"single": score_snapshot(single, gt), "single-merged": score_snapshot(merged, gt)}
+
+
+def frames_seen(snap: Snapshot) -> int:
+    """Frames a robot had processed at this snapshot (frame_index restarts when one robot chains streams)."""
+    return int(snap.extra.get("frames_seen", snap.frame_index + 1))
 
 
 def timeline(series: dict[str, list[Snapshot]], gt: CellGroundTruth, methods: Sequence[str],
@@ -70,7 +75,7 @@ def timeline(series: dict[str, list[Snapshot]], gt: CellGroundTruth, methods: Se
     out = {"frames": [], **{m: [] for m in methods}}
     for k in range(n_steps):
         snaps = [series[s][k] for s in sorted(series)]
-        out["frames"].append(int(np.mean([s.frame_index + 1 for s in snaps])))
+        out["frames"].append(int(np.mean([frames_seen(s) for s in snaps])))
         for m in methods:
             out[m].append(score_fusion(snaps, m, gt, cfg))
         progress(f"timeline {k + 1}/{n_steps}")

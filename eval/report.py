@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from eval.fusion import FusionConfig
+
 ROWS = [  # (method key, row name, similarity/distance) in the paper's order, shoal's rows after
     ("id", "ID-based matching", "—"),
     ("hungarian-l1", "Hungarian matching", "L1 distance"),
@@ -12,7 +14,7 @@ ROWS = [  # (method key, row name, similarity/distance) in the paper's order, sh
     ("spectral", "Spectral (Pachauri 2013)", "cosine similarity"),
     ("clear-to-0.75", "CLEAR, τ = 0.75", "topic overlap"),
     ("clear-cos-0.75", "CLEAR, τ = 0.75 (paper)", "cosine similarity"),
-    ("clear-cos-auto", "CLEAR, automatic τ + own-topic merge (shoal)", "cosine similarity"),
+    ("clear-cos-auto", "CLEAR, shoal's default ({auto})", "cosine similarity"),
     ("single", "Single robot", "—"),
     ("single-merged", "Single robot, own topics merged", "cosine similarity"),
 ]
@@ -35,8 +37,16 @@ def table1(results: dict) -> str:
             cells.append("—" if v is None else f"{v['mean']:.3f} ({v.get('std', 0.0):.3f})")
         if any(c != "—" for c in cells):
             mark = " **(recommended)**" if key == results.get("recommended") else ""
+            row = row.format(auto=describe_auto(FusionConfig()))
             lines.append(f"| {row}{mark} | {metric} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def describe_auto(c: FusionConfig) -> str:
+    tau = "histogram-valley τ" if c.auto_tau is None else f"τ = {c.auto_tau:g}"
+    parts = [tau] + ([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + \
+        (["own-topic merge"] if c.auto_merge_own else [])
+    return ", ".join(parts)
 
 
 def _n_max(results: dict, name: str) -> int:

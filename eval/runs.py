@@ -16,11 +16,12 @@ import numpy as np
 
 from data.dataset import iter_frames, read_info
 from data.types import Frame
+from eval.fusion import parse_method
 from eval.metrics import CellGroundTruth, cell_ground_truth
 from train.config import RobotConfig, TrainConfig
 from train.messages import CompressionConfig, encode_snapshot
 from train.online import run_robot
-from train.snapshot import Snapshot
+from train.snapshot import Snapshot, TopicDescriptor
 from train.vocab import vocabulary_for_dataset
 
 SINGLE = "single"
@@ -41,7 +42,7 @@ class DatasetRuns:
     cell_size: float
     final: dict[str, Snapshot]                   # stream → last snapshot of that robot
     series: dict[str, list[Snapshot]]            # stream → periodic snapshots, in time order
-    single: Snapshot                             # one robot over every stream in sequence
+    single: Snapshot | None                      # one robot over every stream in sequence (None: not run)
     single_series: list[Snapshot]
 
 
@@ -85,7 +86,8 @@ def load_series(out: Path) -> list[Snapshot]:
     return [Snapshot.load(p) for p in sorted((out / "snapshots").glob("*.npz"))]
 
 
-def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print) -> DatasetRuns:
+def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print,
+                  with_single: bool = True) -> DatasetRuns:
     info = read_info(dataset)
     vocab = vocabulary_for_dataset(str(dataset))
     root = run_folder(dataset, cfg, vocab.hash)
@@ -94,10 +96,13 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
         progress(f"{info.name}: robot {s} ({i + 1}/{len(info.streams)}) → {root / s}")
         final[s] = train_one(lambda s=s: stream_frames(dataset, s, cfg.max_frames), s, root / s, cfg, vocab)
         series[s] = load_series(root / s)
-    progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
-    single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg, vocab)
-    return DatasetRuns(info.name or Path(dataset).name, root, float(single.cell_size), final, series, single,
-                       load_series(root / SINGLE))
+    single = None
+    if with_single:
+        progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
+        single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg, vocab)
+    cell_size = float(next(iter(final.values())).cell_size)
+    return DatasetRuns(info.name or Path(dataset).name, root, cell_size, final, series, single,
+                       load_series(root / SINGLE) if with_single else [])
 
 
 def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
@@ -115,9 +120,12 @@ def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
 
 
 def exchange_bytes(snaps: list[Snapshot], method: str) -> int:
-    """Mean bytes of one robot's uncompressed snapshot message (descriptor + local map) on the wire.
+    """Mean bytes of one robot's uncompressed snapshot message (train/messages.py) that `method` needs.
 
-    Every method receives the same message; ID-based matching alone could do without the descriptor.
-    """
+    Descriptor-based methods need the topic descriptor and the local map; ID matching needs only the map (its
+    message is measured with a one-word placeholder descriptor)."""
+    if parse_method(method)[0] == "id":
+        snaps = [replace(s, descriptor=TopicDescriptor(np.zeros((s.descriptor.num_topics, 1), np.float32),
+                                                       s.descriptor.topic_weights)) for s in snaps]
     sizes = [len(encode_snapshot(s, "eval", "eval", 0, CompressionConfig())) for s in snaps]
     return int(np.mean(sizes)) if sizes else 0

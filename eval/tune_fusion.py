@@ -23,7 +23,7 @@ from eval.runs import RunConfig, ground_truth_for, train_dataset
 
 def candidates() -> list[FusionConfig]:
     out = []
-    for tau, merge, weighting in itertools.product((None, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9), (False, True),
+    for tau, merge, weighting in itertools.product((None, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95), (False, True),
                                                   ("none", "lift")):
         out.append(FusionConfig(auto_merge_own=merge, auto_tau=tau, weighting=weighting))
     return out
@@ -40,11 +40,12 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--robots", nargs="+", type=int, default=[3, 6, 12])
     ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--single", action="store_true", help="also train the single robot, for reference")
     a = ap.parse_args(argv)
     cands = candidates()
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
-        runs = train_dataset(ds, RunConfig(run_root=a.runs), progress=log)
+        runs = train_dataset(ds, RunConfig(run_root=a.runs), progress=log, with_single=a.single)
         gt = ground_truth_for(ds, runs, RunConfig(run_root=a.runs), progress=log)
         streams = sorted(runs.final)
         for r, n in enumerate(a.robots):
@@ -56,7 +57,9 @@ def main(argv=None) -> int:
         for name, m in (("clear-cos-0.75", "clear-cos-0.75"), ("hungarian-l2", "hungarian-l2")):
             vals = [score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig())]
             log(f"{ds.name}: reference {name} at {len(streams)} robots: {vals[0]:.3f}")
-        log(f"{ds.name}: reference single robot: " + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt).items()))
+        if runs.single is not None:
+            log(f"{ds.name}: reference single robot: "
+                + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt).items()))
     mean = scores.mean(axis=(1, 2))
     print("| candidate | " + " | ".join(f"{ds.name} n={n}" for ds in a.dataset for n in a.robots) + " | mean |")
     print("|---|" + "---|" * (len(a.dataset) * len(a.robots) + 1))

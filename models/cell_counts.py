@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from data.geometry import backproject
+from data.geometry import backproject, pixel_index
 from data.types import Frame
 from models.cells import cell_centres, cell_keys, neighbour_ids, pack_cells
 from models.words import Words
@@ -31,8 +31,8 @@ class CellCounts:
 def words_to_world(words: Words, frame: Frame, cfg: CellConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points of each word's pixel and the mask of words with usable depth."""
     xyz, valid = backproject(frame.depth, frame.camera, frame.pose, words.pixels)
-    z = frame.depth[np.clip(np.round(words.pixels[:, 1]).astype(np.int64), 0, frame.depth.shape[0] - 1),
-                    np.clip(np.round(words.pixels[:, 0]).astype(np.int64), 0, frame.depth.shape[1] - 1)]
+    u, v = pixel_index(words.pixels, frame.camera)   # the pixel backproject read each word's depth from
+    z = frame.depth[v, u]
     valid &= (z >= cfg.min_depth) & (z <= cfg.max_depth)
     return xyz, valid
 
@@ -42,6 +42,9 @@ def count_frame_words(words: Words, frame: Frame, vocab_size: int, cfg: CellConf
     if frame.depth.shape != frame.rgb.shape[:2]:
         raise ValueError(f"frame {frame.stream}:{frame.index}: depth {frame.depth.shape} does not match rgb "
                          f"{frame.rgb.shape[:2]}")
+    if frame.depth.shape != (frame.camera.height, frame.camera.width):
+        raise ValueError(f"frame {frame.stream}:{frame.index}: depth {frame.depth.shape} does not match its camera "
+                         f"{frame.camera.width}x{frame.camera.height}")
     if not np.isfinite(frame.pose).all():
         raise ValueError(f"frame {frame.stream}:{frame.index}: pose has non-finite values")
     if len(words.ids) and (words.ids.min() < 0 or words.ids.max() >= vocab_size):
@@ -62,7 +65,6 @@ class CellMap:
         self.V, self.cell_size = vocab_size, cell_size
         self.ids = np.zeros(0, np.int64)
         self._counts = np.zeros((capacity, vocab_size), np.float32)
-        self.last_seen = np.zeros(0, np.int64)   # frame counter at the last update of each cell
         self._sorted: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
@@ -84,7 +86,7 @@ class CellMap:
         pos = np.clip(np.searchsorted(sids, ids), 0, len(sids) - 1)
         return np.where(sids[pos] == ids, order[pos], -1)
 
-    def add(self, cc: CellCounts, frame_counter: int) -> np.ndarray:
+    def add(self, cc: CellCounts) -> np.ndarray:
         """Accumulate a frame's counts; returns the map rows it touched."""
         rows = self.rows_of(cc.cell_ids)
         new = rows < 0
@@ -97,11 +99,9 @@ class CellMap:
                 self._counts = grown
             rows[new] = np.arange(start, start + n_new)
             self.ids = np.concatenate([self.ids, cc.cell_ids[new]])
-            self.last_seen = np.concatenate([self.last_seen, np.zeros(n_new, np.int64)])
             self._sorted = None
         coo = cc.counts.tocoo()
         np.add.at(self._counts, (rows[coo.row], coo.col), coo.data)
-        self.last_seen[rows] = frame_counter
         return rows
 
     def neighbour_counts(self, rows: np.ndarray, radius: int) -> np.ndarray:
@@ -118,18 +118,13 @@ class CellMap:
     def coords(self) -> np.ndarray:
         return cell_centres(self.ids, self.cell_size)
 
-    def as_cell_counts(self) -> CellCounts:
-        return CellCounts(self.ids.copy(), self.coords(), sp.csr_matrix(self.counts))
-
     # --- checkpoint state --------------------------------------------------------------------------------
     def state(self) -> dict:
-        return {"ids": self.ids.copy(), "counts": self.counts.copy(), "last_seen": self.last_seen.copy(),
-                "V": self.V, "cell_size": self.cell_size}
+        return {"ids": self.ids.copy(), "counts": self.counts.copy(), "V": self.V, "cell_size": self.cell_size}
 
     @classmethod
     def from_state(cls, st: dict) -> "CellMap":
         m = cls(int(st["V"]), float(st["cell_size"]), capacity=max(1024, len(st["ids"])))
         m.ids = np.asarray(st["ids"], np.int64)
         m._counts[: len(m.ids)] = st["counts"]
-        m.last_seen = np.asarray(st["last_seen"], np.int64)
         return m

@@ -13,13 +13,12 @@ import torch
 from torch import nn
 
 from models.backbone import BackboneConfig, load_backbone
+from models.cells import _BITS, _OFF
 from models.topic_model import TopicModel, encoder_input
 from models.vocabulary import Vocabulary
 from models.words import frame_words_tensor
 
-_OFF = 1 << 20          # models.cells packing: 21 bits per axis, offset so negatives fit
-_B1 = 1 << 21
-_B2 = 1 << 42
+_B1, _B2 = 1 << _BITS, 1 << (2 * _BITS)   # models.cells packing as multipliers (ids = k0·B2 + k1·B1 + k2)
 
 
 class OnboardTopicMap(nn.Module):
@@ -119,7 +118,7 @@ def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backb
     from models.words import WordExtractor, WordsConfig
     words = WordExtractor(vocab, WordsConfig(cache_dir=""), backbone)(frame)
     cm = CellMap(vocab.size, cells.cell_size)
-    rows = cm.add(count_frame_words(words, frame, vocab.size, cells), 1)
+    rows = cm.add(count_frame_words(words, frame, vocab.size, cells))
     was = model.training
     model.eval()
     x = torch.from_numpy(cm.counts[rows])

@@ -8,6 +8,7 @@ export computes exactly the same words.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from data.atomic_files import atomic_write_bytes, exclusive_lock
 from data.types import Frame
 
 
@@ -61,14 +63,11 @@ class Vocabulary:
                 torch.from_numpy(self.centres.astype(np.float32)))
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, mean=self.mean, components=self.components, centres=self.centres,
+        buf = io.BytesIO()
+        np.savez(buf, mean=self.mean, components=self.components, centres=self.centres,
                  cfg=np.frombuffer(json.dumps(asdict(self.cfg)).encode(), dtype=np.uint8),
                  hash=np.frombuffer(self.hash.encode(), dtype=np.uint8))
-        tmp.replace(path)
-        return path
+        return atomic_write_bytes(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path, expect_hash: str | None = None) -> "Vocabulary":
@@ -173,12 +172,16 @@ def cached_vocabulary(source_key: str, frames_fn, backbone, cfg: VocabConfig = V
                       cache_dir: str | Path = "cache/vocab") -> Vocabulary:
     """Load the vocabulary built from training source `source_key` with `cfg`, building (and caching) it once.
 
-    frames_fn() yields the training frames; it is only called on a cache miss.
+    frames_fn() yields the training frames; it is only called on a cache miss. Concurrent callers (a fleet of
+    robot processes) serialise on a lock file: the first builds, the others wait and load its result.
     """
     key = hashlib.sha256((source_key + json.dumps(asdict(cfg), sort_keys=True)).encode()).hexdigest()[:16]
     path = Path(cache_dir) / f"vocab-{key}.npz"
     if path.is_file():
         return Vocabulary.load(path)
-    voc = build_vocabulary(frames_fn(), backbone, cfg)
-    voc.save(path)
+    with exclusive_lock(path):
+        if path.is_file():   # built by another process while this one waited for the lock
+            return Vocabulary.load(path)
+        voc = build_vocabulary(frames_fn(), backbone, cfg)
+        voc.save(path)
     return voc

@@ -6,6 +6,7 @@ and the single robot that replays every stream reuse them.
 from __future__ import annotations
 
 import hashlib
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, List, Optional, Sequence
@@ -13,6 +14,8 @@ from typing import Iterable, List, Optional, Sequence
 import numpy as np
 import torch
 
+from data.atomic_files import atomic_write_bytes
+from data.geometry import pixel_grid
 from data.types import Frame
 from models.backbone import Backbone, BackboneConfig, load_backbone
 from models.vocabulary import Vocabulary, block_hsv, colour_word_ids, visual_word_ids
@@ -31,13 +34,6 @@ class Words:
     pixels: np.ndarray
     ids: np.ndarray
     nan_skipped: int = 0     # feature locations dropped because the backbone gave non-finite values
-
-
-def block_centres(h: int, w: int, stride: int) -> np.ndarray:
-    """Pixel centres (h*w, 2) of the blocks a stride-`stride` feature map covers (same as data.geometry.pixel_grid)."""
-    off = (stride - 1) / 2.0
-    uu, vv = np.meshgrid(np.arange(w) * stride + off, np.arange(h) * stride + off)
-    return np.stack([uu.ravel(), vv.ravel()], axis=1)
 
 
 def frame_words_tensor(feat: torch.Tensor, rgb: torch.Tensor, mean: torch.Tensor, comps: torch.Tensor,
@@ -116,16 +112,18 @@ class WordExtractor:
             chunk = todo[s: s + self.cfg.batch_frames]
             for i, ids in zip(chunk, self._compute([frames[i] for i in chunk])):
                 out[i] = ids
-                if paths[i] is not None:
-                    paths[i].parent.mkdir(parents=True, exist_ok=True)
-                    tmp = paths[i].with_name(paths[i].stem + ".tmp.npy")
-                    np.save(tmp, ids)
-                    tmp.replace(paths[i])
+                if paths[i] is not None:   # unique temp name: runs sharing cache/words may write the same key
+                    buf = io.BytesIO()
+                    np.save(buf, ids)
+                    atomic_write_bytes(paths[i], buf.getvalue())
         return out  # type: ignore[return-value]
 
     def words_from_grid(self, frame: Frame, ids: np.ndarray) -> Words:
-        h, w = frame.rgb.shape[0] // self.stride, frame.rgb.shape[1] // self.stride
-        pix = np.tile(block_centres(h, w, self.stride), (3, 1))
+        cam = frame.camera
+        if frame.rgb.shape[:2] != (cam.height, cam.width):
+            raise ValueError(f"frame {frame.stream}:{frame.index}: rgb {frame.rgb.shape[1]}x{frame.rgb.shape[0]} "
+                             f"does not match its camera {cam.width}x{cam.height}")
+        pix = np.tile(pixel_grid(cam, self.stride), (3, 1))   # row-major blocks, as the feature map
         flat = ids.reshape(-1).astype(np.int64)
         ok = flat >= 0
         return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((~ok).sum() // 3))

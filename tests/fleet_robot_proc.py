@@ -15,7 +15,7 @@ from models.vocabulary import Vocabulary  # noqa: E402
 from train.config import RobotConfig  # noqa: E402
 from train.fleet import fleet_hook  # noqa: E402
 from train.online import run_robot  # noqa: E402
-from train.synthetic import synthetic_frames  # noqa: E402
+from synthetic_frames import synthetic_frames  # noqa: E402
 
 
 def main():

@@ -112,3 +112,27 @@ def test_missing_topic_lists_available(tmp_path):
     cfg = BagImportConfig(**{**TOPICS, "depth": "/nope"})
     with pytest.raises(ValueError, match=r"depth=/nope(.|\n)*/cam/rgb  \[sensor_msgs/msg/Image\]"):
         import_bag(bag, tmp_path / "ds", cfg)
+
+
+@pytest.mark.parametrize("fail", ["missing topic", "write error"])
+def test_reader_is_closed_on_every_path(tmp_path, monkeypatch, fail):
+    import data.import_bag as ib
+    bag = tmp_path / "b2"
+    write_bag(bag, False, "16UC1", "odom")
+    closed = []
+    real_open = ib.open_reader
+
+    def spy_open(path):
+        reader = real_open(path)
+        real_close = reader.close
+        reader.close = lambda: (closed.append(True), real_close())
+        return reader
+    monkeypatch.setattr(ib, "open_reader", spy_open)
+    cfg = BagImportConfig(**{**TOPICS, "pose": "/nope"}) if fail == "missing topic" else BagImportConfig(**TOPICS)
+    def failing_writer(*args, **kwargs):   # fails before it ever starts the frame generator
+        raise ValueError("disk full")
+    if fail == "write error":
+        monkeypatch.setattr(ib, "write_dataset", failing_writer)
+    with pytest.raises(ValueError, match="/nope|disk full"):
+        import_bag(bag, tmp_path / "ds", cfg)
+    assert closed == [True]

@@ -92,7 +92,7 @@ def test_missing_pose_row_and_bad_row(ds):
     p.write_text("\n".join(lines) + "\n")
     d = StreamDataset(info.root, "r01")
     assert [f.index for f in d] == [0, 3]
-    assert d.skipped == {"bad pose row": 1, "missing pose row": 2}
+    assert d.skipped == {"bad pose row": 1, "missing pose row": 1}   # each skipped frame counted once
 
 
 def test_clear_errors(tmp_path, ds):

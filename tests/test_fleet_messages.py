@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from fleet_helpers import make_snapshot
-from train.messages import (CompressionConfig, Encoder, MessageError, decode_snapshot, pack_message,
+from train.messages import (MSG_SCHEMA, CompressionConfig, Encoder, MessageError, decode_snapshot, pack_message,
                             unpack_message)
 
 
@@ -105,3 +105,52 @@ def test_quantised_top_k_theta_keeps_every_cell_label():
     _, d = roundtrip(s, CompressionConfig(theta_top=3, theta_bits=8))
     np.testing.assert_array_equal(d.local_map.labels(), s.local_map.labels())
     np.testing.assert_allclose(d.local_map.theta.sum(1), 1.0, atol=1e-5)
+
+
+def test_zlib_bomb_is_rejected_as_oversized():
+    h = {"schema": MSG_SCHEMA, "snapshot_schema": "shoal-snapshot/1"}
+    data = pack_message(h, {"x": np.zeros(1 << 20, np.uint8)}, deflate=True)  # 1 MiB of zeros → ~1 kB
+    assert len(data) < 4096
+    with pytest.raises(MessageError) as e:
+        unpack_message(data, max_bytes=4096)  # body may inflate to 8 × 4096 bytes only
+    assert e.value.reason == "oversized"
+    _, a = unpack_message(data, max_bytes=4096, max_body=1 << 20)  # exactly at the bound is fine
+    assert a["x"].shape == (1 << 20,)
+
+
+def unused_topics_snapshot(**kw):
+    """Topic 4 has no weight, topic 5 is no cell's argmax: neither is used."""
+    s = make_snapshot(**kw)
+    s.descriptor.topic_weights[4] = 0.0
+    th = s.local_map.theta
+    th[:, 5] = np.minimum(th[:, 5], th[:, :5].max(1) * 0.5)
+    s.local_map.theta = th / th.sum(1, keepdims=True)
+    assert set(s.descriptor.used_topics(s.local_map)) == {0, 1, 2, 3}
+    return s
+
+
+def test_unused_topics_are_not_sent():
+    s = unused_topics_snapshot()
+    full = make_snapshot()
+    data, d = roundtrip(s, CompressionConfig())
+    h, a = unpack_message(data)
+    assert list(a["tw_rows"]) == [0, 1, 2, 3] and list(a["topic_rows"]) == [0, 1, 2, 3]
+    assert len(data) < len(Encoder("m").encode(full)) - 1.5 * 4 * s.descriptor.topic_word.shape[1]
+    assert d.descriptor.topic_word.shape == s.descriptor.topic_word.shape  # still K × V
+    np.testing.assert_allclose(d.descriptor.topic_word[:4], s.descriptor.topic_word[:4], rtol=1e-6)
+    np.testing.assert_allclose(d.descriptor.topic_weights[:4], s.descriptor.topic_weights[:4], rtol=1e-6)
+    assert not d.descriptor.topic_word[4:].any() and not d.descriptor.topic_weights[4:].any()
+    np.testing.assert_array_equal(d.local_map.labels(), s.local_map.labels())
+
+
+def test_delta_zeroes_a_topic_no_longer_used_and_sends_a_newly_used_one():
+    enc = Encoder("m", CompressionConfig(keyframe_every=3))
+    s0 = unused_topics_snapshot(frame_index=1)
+    base = decode_snapshot(*unpack_message(enc.encode(s0)))
+    s1 = make_snapshot(frame_index=2)  # topics 4 and 5 used now …
+    s1.descriptor.topic_weights[3] = 0.0  # … and 3 no longer
+    h, a = unpack_message(enc.encode(s1))
+    assert h["kind"] == "delta" and set(a["tw_rows"]) == {4, 5}
+    d = decode_snapshot(h, a, base)
+    np.testing.assert_allclose(d.descriptor.topic_word[4:], s1.descriptor.topic_word[4:], rtol=1e-6)
+    assert not d.descriptor.topic_word[3].any() and d.descriptor.topic_weights[3] == 0

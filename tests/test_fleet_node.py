@@ -128,3 +128,62 @@ def test_bytes_per_robot_per_exchange_is_reported(tmp_path):
         node.receive(key("r00"), m)
     rep = node.report()["bytes_per_robot"]["r00"]
     assert rep["messages"] == 2 and rep["bytes_per_exchange"] == pytest.approx(np.mean([len(m) for m in msgs]))
+
+
+def test_snapshots_that_cannot_be_fused_are_rejected_and_fleet_goes_on(tmp_path, caplog):
+    node = node_for(tmp_path, fuse_fn=fuse_map)  # the real fusion: one misfit would make it raise every time
+    assert node.receive(key("r00"), Encoder("m").encode(make_snapshot("r00"))).accepted  # fixes 0.8 m, V=200
+    other_cell = make_snapshot("r01", seed=1)
+    other_cell.cell_size = 0.5
+    no_topics = make_snapshot("r03", seed=3)
+    no_topics.descriptor.topic_weights[:] = 0.0
+    for robot, snap, reason in [("r01", other_cell, "wrong_cell_size"),
+                                ("r02", make_snapshot("r02", seed=2, V=150), "wrong_vocab_size"),
+                                ("r03", no_topics, "no_topics")]:
+        v = node.receive(key(robot), Encoder("m").encode(snap))
+        assert (v.accepted, v.reason) == (False, reason)
+        assert reason in caplog.text and node.counters[reason] == 1
+    assert node.receive(key("r04"), Encoder("m").encode(make_snapshot("r04", seed=4))).accepted
+    assert sorted(node.latest) == ["r00", "r04"]
+    assert node.fuse()["robots"] == 2 and node.counters["fusion_errors"] == 0
+    node2 = node_for(tmp_path)  # the mission's cell size and V survive a node restart
+    assert (node2.cell_size, node2.vocab_size) == (0.8, 200)
+    assert node2.receive(key("r05"), Encoder("m").encode(make_snapshot("r05", V=150))).reason == "wrong_vocab_size"
+
+
+def test_any_fusion_exception_is_counted_and_the_node_goes_on(tmp_path, caplog):
+    calls = []
+
+    def flaky_fuse(snaps, method):
+        calls.append(len(snaps))
+        if len(calls) == 1:
+            raise IndexError("boom inside fusion")
+        return simple_fuse(snaps, method)
+
+    node = node_for(tmp_path, fuse_fn=flaky_fuse)
+    enc = Encoder("m")
+    assert node.receive(key("r00"), enc.encode(make_snapshot("r00", frame_index=1))).accepted
+    assert node.maybe_fuse() is None and node.counters["fusion_errors"] == 1 and "boom inside fusion" in caplog.text
+    assert node.maybe_fuse() is None and calls == [1]  # same inputs are not retried until something new arrives
+    assert node.receive(key("r00"), enc.encode(make_snapshot("r00", frame_index=2))).accepted
+    assert node.maybe_fuse()["fusion"] == 1
+
+
+def test_header_field_of_wrong_type_is_malformed_not_a_crash(tmp_path):
+    node = node_for(tmp_path)
+    h, a = unpack_message(Encoder("m").encode(make_snapshot("r00")))
+    payload = pack_message(dict(h, kind="delta", base_seq="not a number"), a)
+    assert node.receive(key("r00"), payload).reason == "malformed"
+
+
+def test_deltas_after_a_node_restart_decode_against_the_cached_keyframe(tmp_path):
+    node = node_for(tmp_path)
+    enc = Encoder("m", CompressionConfig(keyframe_every=10))
+    msgs = [enc.encode(make_snapshot("r00", frame_index=f, grow=f)) for f in (1, 2, 3)]  # K d d
+    assert [unpack_message(m)[0]["kind"] for m in msgs] == ["key", "delta", "delta"]
+    for m in msgs[:2]:
+        assert node.receive(key("r00"), m).accepted
+    del node  # the node dies; the robot keeps sending deltas against its keyframe
+    node2 = node_for(tmp_path)
+    assert node2.receive(key("r00"), msgs[2]).accepted and node2.counters["missing_base"] == 0
+    assert len(node2.latest["r00"].local_map.cell_ids) == len(make_snapshot(grow=3).local_map.cell_ids)

@@ -114,3 +114,47 @@ def test_node_over_zenoh_then_restart_recovers_same_map(tmp_path):
     np.testing.assert_array_equal(second["cell_ids"], ids)
     np.testing.assert_array_equal(second["labels"], labels)
     assert {r: s.frame_index for r, s in res["node"].latest.items()} == {"r00": 3, "r01": 3}
+
+
+@pytest.mark.parametrize("budget", [0, -5])
+def test_non_positive_budget_is_rejected_at_config_load(tmp_path, budget):
+    path = tmp_path / "fleet.json"
+    path.write_text(json.dumps({"budget_bytes_per_s": budget}))
+    with pytest.raises(ValueError, match="budget_bytes_per_s must be > 0"):
+        FleetConfig.load(path)
+    path.write_text(json.dumps({"budget_bytes_per_s": None}))
+    assert FleetConfig.load(path).budget_bytes_per_s is None  # null = unlimited
+    assert BudgetedPublisher(lambda p: None, None, 1).bucket is None
+
+
+class FailingSession:
+    """A session whose declarations fail: whoever opened it must still close it."""
+
+    def __init__(self):
+        self.closed = False
+
+    def declare_publisher(self, key, *callback):
+        raise RuntimeError("declare failed")
+
+    declare_subscriber = declare_publisher
+
+    def close(self):
+        self.closed = True
+
+
+def test_failed_declare_still_closes_sessions_and_restores_signals(tmp_path, monkeypatch):
+    import signal
+    import eval.fuse
+    import train.fleet
+    sessions = []
+    fake_open = lambda cfg, role: sessions.append(FailingSession()) or sessions[-1]  # noqa: E731
+    monkeypatch.setattr(train.fleet, "open_session", fake_open)
+    monkeypatch.setattr(eval.fuse, "open_session", fake_open)
+    with pytest.raises(RuntimeError):
+        FleetPublisher(loopback_cfg(), "r00")
+    handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(RuntimeError):
+        run_node(loopback_cfg(), tmp_path / "node", duration_s=1, fuse_fn=simple_fuse)
+    assert [s.closed for s in sessions] == [True, True]
+    assert signal.getsignal(signal.SIGTERM) is handler
+    assert (tmp_path / "node" / "report.json").exists()

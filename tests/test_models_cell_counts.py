@@ -2,12 +2,13 @@ import numpy as np
 import pytest
 import torch
 
+from data.geometry import pixel_grid
 from data.types import Camera, Frame
 from models.cell_counts import CellConfig, CellMap, count_frame_words
 from models.cells import neighbour_ids, pack_cells
 from models.vocabulary import visual_word_ids
-from models.words import Words, block_centres
-from train.synthetic import down_pose
+from models.words import Words
+from synthetic_frames import down_pose
 
 CAM = Camera(16, 16, fx=16.0, fy=16.0, cx=8.0, cy=8.0)
 
@@ -18,7 +19,7 @@ def frame(depth=2.0, x=0.0):
 
 
 def words(V=5):
-    pix = np.tile(block_centres(2, 2, 8), (2, 1)).astype(np.float32)
+    pix = np.tile(pixel_grid(CAM, 8), (2, 1)).astype(np.float32)
     return Words(pix, np.arange(8) % V)
 
 
@@ -33,12 +34,12 @@ def test_counts_go_to_the_right_cells():
 def test_revisits_accumulate_without_new_cells():
     m = CellMap(5, 0.8, capacity=2)
     cc = count_frame_words(words(), frame(), 5)
-    r1 = m.add(cc, 1)
-    r2 = m.add(cc, 2)
+    r1 = m.add(cc)
+    r2 = m.add(cc)
     assert np.array_equal(r1, r2) and len(m) == 4
-    assert m.counts.sum() == 16 and np.all(m.last_seen == 2)
+    assert m.counts.sum() == 16
     cc2 = count_frame_words(words(), frame(x=0.8), 5)     # shifted one cell: 2 old + 2 new cells
-    m.add(cc2, 3)
+    m.add(cc2)
     assert len(m) == 6 and m.counts.sum() == 24
     assert np.array_equal(m.rows_of(np.array([pack_cells(np.array([[99, 99, 99]]))[0]])), [-1])
     st = CellMap.from_state(m.state())
@@ -47,7 +48,7 @@ def test_revisits_accumulate_without_new_cells():
 
 def test_neighbour_counts_sum_cross_neighbours():
     m = CellMap(5, 0.8)
-    m.add(count_frame_words(words(), frame(), 5), 1)
+    m.add(count_frame_words(words(), frame(), 5))
     nb = m.neighbour_counts(np.arange(len(m)), 1)
     # in a 2×2 square every cell has exactly 2 cross neighbours in the map, 2 words each
     assert np.all(nb.sum(axis=1) == 4)

@@ -10,7 +10,7 @@ from models.export import export_onboard, frame_topics_eager
 from models.topic_model import TopicModel, TopicModelConfig
 from models.vocabulary import VocabConfig, build_vocabulary
 from train.config import RobotConfig
-from train.synthetic import synthetic_frames
+from synthetic_frames import synthetic_frames
 
 # Runs with -I (isolated: no PYTHONPATH, no cwd on sys.path) and checks no project package got imported.
 LOADER = """

@@ -6,7 +6,7 @@ from models.backbone import load_backbone
 from models.vocabulary import (VocabConfig, Vocabulary, block_hsv, build_vocabulary, cached_vocabulary,
                                colour_word_ids)
 from models.words import WordExtractor, WordsConfig
-from train.synthetic import synthetic_frames
+from synthetic_frames import synthetic_frames
 
 CFG = VocabConfig(num_visual_words=8, max_samples=1500, max_frames=6)
 
@@ -50,6 +50,28 @@ def test_cached_vocabulary_builds_once(backbone, tmp_path):
     a = cached_vocabulary("train-src", frames, backbone, CFG, tmp_path)
     b = cached_vocabulary("train-src", frames, backbone, CFG, tmp_path)
     assert a.hash == b.hash and len(calls) == 1
+
+
+def test_concurrent_callers_build_the_vocabulary_once(backbone, tmp_path):
+    # A fleet of robots starting together: all miss the cache, one builds under the lock, the others load it.
+    import threading
+    import time
+    calls, hashes = [], []
+
+    def frames():
+        calls.append(1)
+        time.sleep(0.3)   # keep the builder busy while the other callers reach the lock
+        return synthetic_frames(6, x0=-40)
+
+    def robot():
+        hashes.append(cached_vocabulary("fleet-src", frames, backbone, CFG, tmp_path).hash)
+    threads = [threading.Thread(target=robot) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(hashes) == 4 and len(set(hashes)) == 1
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".lock", ".npz"]
 
 
 def test_empty_training_source_is_an_error(backbone):

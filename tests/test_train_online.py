@@ -16,7 +16,7 @@ from train.config import RobotConfig, TrainConfig
 from train.module import OnlineTopicModule
 from train.online import run_robot, train_on_payloads
 from train.snapshot import SCHEMA, Snapshot
-from train.synthetic import synthetic_frames
+from synthetic_frames import synthetic_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,11 @@ def cfg_for(tmp_path, **train):
 
 def test_short_run_writes_valid_snapshots_and_calls_hooks(vocab, tmp_path):
     got = []
-    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path), tmp_path / "run", vocab=vocab, hooks=[got.append])
+
+    def broken_publisher(snap):
+        raise ConnectionError("no route")
+    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path), tmp_path / "run", vocab=vocab,
+                     hooks=[got.append, broken_publisher])
     files = sorted((tmp_path / "run" / "snapshots").glob("*.npz"))
     assert [f.name for f in files] == ["000005.npz", "000010.npz"]
     for f in files + [tmp_path / "run" / "final_snapshot.npz"]:
@@ -48,16 +52,21 @@ def test_short_run_writes_valid_snapshots_and_calls_hooks(vocab, tmp_path):
     assert snap.extra["frames_seen"] == 12 and snap.extra["nan_steps"] == 0 and snap.extra["topics_used"] >= 1
     assert np.isclose(snap.descriptor.topic_word.sum(), snap.local_map.word_totals.sum(), rtol=1e-3)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["vocab_hash"] == vocab.hash
+    # failing hooks are counted in the output, each file including the failure of its own hooks
+    assert snap.extra["hook_errors"] == 3 and "reader_skipped" not in snap.extra   # a lambda keeps no skips
+    assert Snapshot.load(tmp_path / "run" / "final_snapshot.npz").extra["hook_errors"] == 3
+    assert Snapshot.load(files[0]).extra["hook_errors"] == 1
 
 
 KILL_SCRIPT = """
 import os, sys
+sys.path.insert(0, "tests")   # cwd is the repo root
 from dataclasses import replace
 from models.vocabulary import Vocabulary
 from models.words import WordsConfig
 from train.config import RobotConfig, TrainConfig
 from train.online import run_robot
-from train.synthetic import synthetic_frames
+from synthetic_frames import synthetic_frames
 voc = Vocabulary.load(sys.argv[1])
 t = TrainConfig(snapshot_every=5, checkpoint_every=5, progress=False, batch_cells=32, min_cells=4)
 cfg = RobotConfig(robot="r07", words=WordsConfig(cache_dir=sys.argv[3]), train=t)
@@ -121,3 +130,52 @@ def test_depthless_frames_and_non_finite_steps_are_counted(vocab, tmp_path):
     assert m.stats["no_depth_frames"] == 1
     assert m.stats["nan_steps"] >= 1
     assert all(torch.isfinite(p).all() for p in m.model.parameters())
+
+
+def test_reader_skips_and_hook_errors_reach_the_json_summary(vocab, tmp_path, monkeypatch, capsys):
+    from data.dataset import write_dataset
+    from train.online import main
+    info = write_dataset(tmp_path / "ds", {"r00": synthetic_frames(8, stream="r00")})
+    (info.root / "r00" / "rgb" / "000003.png").write_bytes(b"broken")
+    vocab.save(tmp_path / "v.npz")
+    monkeypatch.chdir(tmp_path)   # the default words cache is relative: keep it out of the repo
+    rc = main(["--dataset", str(info.root), "--stream", "r00", "--out", str(tmp_path / "run"),
+               "--vocab", str(tmp_path / "v.npz")])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["reader_skipped"] == {"bad rgb": 1} and out["hook_errors"] == 0 and out["frames_seen"] == 7
+    final = Snapshot.load(tmp_path / "run" / "final_snapshot.npz")
+    assert final.extra["reader_skipped"] == {"bad rgb": 1} and final.extra["hook_errors"] == 0
+
+
+def fresh_payloads(vocab, n=10):
+    from models.cell_counts import CellConfig
+    from models.words import WordExtractor
+    from train.stream import RobotStream
+    return list(RobotStream(list(synthetic_frames(n)), WordExtractor(vocab, WordsConfig(cache_dir="")), CellConfig()))
+
+
+def test_mapping_only_run_with_zero_steps_per_frame(vocab, tmp_path):
+    m = train_on_payloads(fresh_payloads(vocab, 6), cfg_for(tmp_path, steps_per_frame=0), vocab.size, vocab.hash)
+    assert m.frames_seen == 6 and len(m.cell_map) > 0 and m.stats["steps"] == 0 and m.stats["nan_steps"] == 0
+
+
+def test_non_finite_step_keeps_the_state_of_the_last_good_step(vocab, tmp_path, monkeypatch):
+    import train.online as online
+    after_good = []
+
+    class Recording(OnlineTopicModule):
+        def optimisation_step(self, rows):
+            loss = super().optimisation_step(rows)
+            if loss is not None:
+                after_good[:] = [t.detach().clone() for t in self.model.state_dict().values()]
+            return loss
+    monkeypatch.setattr(online, "OnlineTopicModule", Recording)
+    payloads = fresh_payloads(vocab)
+    cc = payloads[-1]["counts"]   # the last frame is poisoned: every one of its steps sees non-finite counts
+    cc.counts = cc.counts.astype(np.float32)
+    cc.counts.data[:] = np.inf
+    m = train_on_payloads(payloads, cfg_for(tmp_path), vocab.size, vocab.hash)
+    assert m.stats["steps"] > 0 and m.stats["nan_steps"] == cfg_for(tmp_path).train.steps_per_frame
+    final = list(m.model.state_dict().values())
+    assert len(final) == len(after_good) and all(torch.equal(a, b) for a, b in zip(final, after_good))

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence
 
 import lightning as L
 
+from data.atomic_files import atomic_write
 from train.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
@@ -17,27 +19,40 @@ class SnapshotCallback(L.Callback):
 
     hooks: callables on_snapshot(snapshot) run in-process after each write; a failing hook is logged and
     counted (self.hook_errors), it never stops the robot.
+    run_stats: returns run-level counts (e.g. the frame reader's skips) merged into every snapshot's `extra`,
+    next to `hook_errors`, so skips are visible in the run's output, not only in its log.
     """
 
-    def __init__(self, every: int, out_dir: str | Path, hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None):
+    def __init__(self, every: int, out_dir: str | Path, hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None,
+                 run_stats: Optional[Callable[[], dict]] = None):
         if every <= 0:
             raise ValueError(f"snapshot interval must be positive, got {every}")
         self.every, self.out_dir = every, Path(out_dir)
         self.hooks: List[Callable[[Snapshot], None]] = list(hooks or [])
+        self.run_stats = run_stats
         self.hook_errors = 0
         self.last: Optional[Snapshot] = None
         self._last_at = -1
 
+    def run_extra(self) -> dict:
+        return dict(self.run_stats() if self.run_stats else {}, hook_errors=self.hook_errors)
+
     def emit(self, module, name: str) -> Snapshot:
         snap = module.make_snapshot()
+        snap.extra.update(self.run_extra())
         snap.save(self.out_dir / name)
         self.last, self._last_at = snap, module.frames_seen
+        errors_before = self.hook_errors
         for hook in self.hooks:
             try:
                 hook(snap)
             except Exception as e:  # noqa: BLE001 - a publisher failure must not kill the robot
                 self.hook_errors += 1
                 log.warning("snapshot hook %r failed: %s: %s", hook, type(e).__name__, e)
+        if self.hook_errors != errors_before:   # the file also counts the failures of its own hooks
+            snap = replace(snap, extra=dict(snap.extra, hook_errors=self.hook_errors))
+            snap.save(self.out_dir / name)
+            self.last = snap
         return snap
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
@@ -61,11 +76,7 @@ class ResumeCheckpoint(L.Callback):
         self._last_at = -1
 
     def save(self, trainer) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        trainer.save_checkpoint(tmp)
-        tmp.replace(self.path)
-        return self.path
+        return atomic_write(self.path, trainer.save_checkpoint)
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
         n = module.frames_seen

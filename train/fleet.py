@@ -38,10 +38,19 @@ class FleetConfig:
         d = dict(d)
         d["transport"] = TransportConfig.from_dict(d.get("transport", {}))
         d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
-        cfg = cls(**d)
-        if cfg.budget_policy not in ("drop", "delay"):
-            raise ValueError(f"budget_policy must be drop or delay, got {cfg.budget_policy!r}")
-        return cfg
+        return cls(**d)
+
+    def __post_init__(self):
+        if self.budget_policy not in ("drop", "delay"):
+            raise ValueError(f"budget_policy must be drop or delay, got {self.budget_policy!r}")
+        if self.budget_bytes_per_s is not None and not self.budget_bytes_per_s > 0:
+            raise ValueError(f"budget_bytes_per_s must be > 0 (null = unlimited), got {self.budget_bytes_per_s}")
+        for name in ("burst_bytes", "max_message_bytes"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_delay_s", "fuse_every_s", "takeover_after_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     @classmethod
     def load(cls, path: str | Path) -> "FleetConfig":
@@ -70,9 +79,14 @@ class FleetPublisher:
 
     def __init__(self, cfg: FleetConfig, robot: str, session=None):
         self.cfg, self.robot = cfg, robot
+        key = snapshot_key(cfg.mission, robot)  # a bad robot id fails before any session is opened
         self.session = session if session is not None else open_session(cfg.transport, "robot")
         self._own_session = session is None
-        self.pub = self.session.declare_publisher(snapshot_key(cfg.mission, robot))
+        try:
+            self.pub = self.session.declare_publisher(key)
+        except BaseException:
+            self._close_session()
+            raise
         self.encoder = Encoder(cfg.mission, cfg.compression)
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
@@ -104,7 +118,12 @@ class FleetPublisher:
 
     def close(self) -> None:
         log.info("robot %s fleet traffic: %s", self.robot, self.report())
-        self.pub.undeclare()
+        try:
+            self.pub.undeclare()
+        finally:
+            self._close_session()
+
+    def _close_session(self) -> None:
         if self._own_session:
             self.session.close()
 

@@ -4,6 +4,8 @@ Layout (little endian):  MAGIC(4) | version u16 | flags u16 | header_len u32 | b
                          | header (UTF-8 JSON) | body (arrays back to back, zlib'd when flags & 1)
 The crc32 covers header + body, so any flipped or missing byte is caught before anything is parsed.
 The header lists each array as [name, dtype, shape]; arrays follow in that order.
+Only the topics a robot uses (`TopicDescriptor.used_topics`) travel: `topic_rows` lists them, `topic_weights` and
+the descriptor rows are theirs; the receiver rebuilds K × V with every other row and weight zero.
 
 Compression (CompressionConfig) trades bytes for fidelity: float16 values with a per-row scale (no overflow),
 sparse top words per topic (top-N and/or a mass fraction), cell ids as int16 offsets, θ as top-k topics quantised
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import json
 import struct
+import sys
 import uuid
 import zlib
 from dataclasses import dataclass, field
@@ -25,10 +28,11 @@ from train.snapshot import SCHEMA as SNAPSHOT_SCHEMA, LocalMap, Snapshot, TopicD
 
 MAGIC = b"SHOL"
 VERSION = 1
-MSG_SCHEMA = "shoal-msg/1"
+MSG_SCHEMA = "shoal-msg/2"  # 2: only used topics are sent (topic_rows)
 PREFIX = struct.Struct("<4sHHIII")
 FLAG_ZLIB = 1
 DEFAULT_MAX_BYTES = 4 << 20
+INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
 
 
 class MessageError(ValueError):
@@ -83,8 +87,21 @@ def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = Fa
     return PREFIX.pack(MAGIC, VERSION, FLAG_ZLIB if deflate else 0, len(hb), len(body), crc) + hb + body
 
 
-def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[dict, dict[str, np.ndarray]]:
-    """Check size, magic, version, lengths, checksum and schema; return (header, arrays)."""
+def inflate(body: bytes, limit: int) -> bytes:
+    """zlib-decompress at most `limit` bytes: a tiny message must not inflate into gigabytes (zlib bomb)."""
+    d = zlib.decompressobj()
+    out = d.decompress(body, min(limit, sys.maxsize - 1) + 1)  # one byte past the bound tells it is too large
+    if len(out) > limit or d.unconsumed_tail:
+        raise MessageError("oversized", f"body inflates past the {limit}-byte bound")
+    if not d.eof or d.unused_data:
+        raise ValueError("incomplete zlib stream or trailing bytes after it")
+    return out
+
+
+def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES,
+                   max_body: int | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """Check size, magic, version, lengths, checksum and schema; return (header, arrays).
+    A zlib body may inflate to `max_body` bytes (default INFLATE_RATIO × max_bytes)."""
     if len(data) > max_bytes:
         raise MessageError("oversized", f"{len(data)} bytes > limit {max_bytes}")
     if len(data) < PREFIX.size:
@@ -104,9 +121,7 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[dic
         header = json.loads(payload[:hlen].decode())
         body = payload[hlen:]
         if flags & FLAG_ZLIB:
-            body = zlib.decompress(body, bufsize=max_bytes)
-            if len(body) > 8 * max_bytes:
-                raise ValueError("inflated body too large")
+            body = inflate(body, INFLATE_RATIO * max_bytes if max_body is None else max_body)
         if header.get("schema") != MSG_SCHEMA or header.get("snapshot_schema") != SNAPSHOT_SCHEMA:
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
         arrays, off = {}, 0
@@ -247,7 +262,8 @@ class Encoder:
         data = encode_snapshot(snap, self.mission, self.instance, self.seq, self.cfg,
                                base=self.base if delta else None, base_seq=self.base_seq)
         if not delta:  # the receiver's view of a keyframe is its decode, lossy parts included
-            self.base, self.base_seq = decode_snapshot(*unpack_message(data, max(len(data), 1))), self.seq
+            own = unpack_message(data, max(len(data), 1), max_body=sys.maxsize)
+            self.base, self.base_seq = decode_snapshot(*own), self.seq
         self.seq += 1
         return data
 
@@ -283,11 +299,15 @@ def changed_cells(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
 def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: CompressionConfig,
                     base: Snapshot | None = None, base_seq: int = -1) -> bytes:
     K, V = snap.descriptor.topic_word.shape
+    used = snap.descriptor.used_topics(snap.local_map)  # topics a robot never used are not sent
     if base is None:
-        rows, cells = np.arange(K), np.arange(len(snap.local_map.cell_ids))
+        rows, cells = used, np.arange(len(snap.local_map.cell_ids))
     else:
-        rows, cells = changed_rows(base, snap, cfg.delta_tol), changed_cells(base, snap, cfg.delta_tol)
-    arrays = {"topic_weights": snap.descriptor.topic_weights.astype(np.float32)}
+        newly_used = np.flatnonzero(base.descriptor.topic_weights == 0)  # the keyframe holds a zero row there
+        rows = np.intersect1d(np.union1d(changed_rows(base, snap, cfg.delta_tol), newly_used), used)
+        cells = changed_cells(base, snap, cfg.delta_tol)
+    arrays = {"topic_rows": used.astype(np.uint16 if K <= 65536 else np.uint32),
+              "topic_weights": snap.descriptor.topic_weights[used].astype(np.float32)}
     arrays.update(encode_rows(snap.descriptor.topic_word, rows, cfg))
     meta, cell_arrays = encode_cells(snap.local_map, cells, cfg)
     arrays.update(cell_arrays)
@@ -311,12 +331,13 @@ def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot 
         else:
             tw = np.zeros((K, V), np.float64)
         decode_rows(arrays, tw)
+        weights = used_topic_weights(arrays, tw)
         cells = decode_cells(h, arrays, K, float(h["cell_size"]))
         if h["kind"] == "delta":
             cells = _overlay(base.local_map, cells)
         snap = Snapshot(robot=str(h["robot"]), frame_index=int(h["frame_index"]), t=float(h["t"]),
                         vocab_hash=str(h["vocab_hash"]), cell_size=float(h["cell_size"]),
-                        descriptor=TopicDescriptor(tw.astype(np.float32), arrays["topic_weights"].astype(np.float32)),
+                        descriptor=TopicDescriptor(tw.astype(np.float32), weights),
                         local_map=cells, schema=str(h["snapshot_schema"]), extra=dict(h.get("extra") or {}))
     except MessageError:
         raise
@@ -328,6 +349,24 @@ def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot 
         raise MessageError("non_finite" if "non-finite" in str(e) else "malformed", str(e)) from None
 
 
+def used_topic_weights(a: dict[str, np.ndarray], tw: np.ndarray) -> np.ndarray:
+    """(K,) weights from the used topics a message lists; every other topic gets weight 0 and a zero row
+    (also one a delta's keyframe still held, since the robot stopped using it)."""
+    used = a["topic_rows"].astype(np.int64)
+    if used.size and (used.max() >= tw.shape[0] or used.min() < 0):
+        raise ValueError(f"used topic {used.max()} out of range K={tw.shape[0]}")
+    if len(a["topic_weights"]) != len(used):
+        raise ValueError(f"{len(a['topic_weights'])} topic weights for {len(used)} used topics")
+    if not np.isin(a["tw_rows"].astype(np.int64), used).all():
+        raise ValueError("a topic row is sent for a topic not listed as used")
+    weights = np.zeros(tw.shape[0], np.float32)
+    weights[used] = a["topic_weights"].astype(np.float32)
+    unused = np.ones(tw.shape[0], bool)
+    unused[used] = False
+    tw[unused] = 0.0
+    return weights
+
+
 def _overlay(base: LocalMap, new: LocalMap) -> LocalMap:
     """Base cells, overwritten/extended by the cells a delta carries."""
     keep = ~np.isin(base.cell_ids, new.cell_ids)
@@ -335,7 +374,3 @@ def _overlay(base: LocalMap, new: LocalMap) -> LocalMap:
     return LocalMap(cat(lambda m: m.cell_ids), cat(lambda m: m.coords), cat(lambda m: m.word_totals),
                     cat(lambda m: m.theta))
 
-
-def message_size_report(sizes: list[int]) -> dict:
-    return {"messages": len(sizes), "bytes": int(sum(sizes)),
-            "bytes_per_exchange": float(np.mean(sizes)) if sizes else 0.0}

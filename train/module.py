@@ -47,9 +47,10 @@ class OnlineTopicModule(L.LightningModule):
         if batch["counts"] is None:
             self.stats["no_depth_frames" if batch["skip"] == "no_depth" else "bad_frames"] += 1
             return None
-        rows = self.cell_map.add(batch["counts"], self.frames_seen)
+        rows = self.cell_map.add(batch["counts"])
         if len(self.cell_map) < self.cfg.train.min_cells:
             return None
+        loss = None   # stays None with steps_per_frame=0 (mapping only) or when every step was rolled back
         for _ in range(self.cfg.train.steps_per_frame):
             loss = self.optimisation_step(self.sample_replay_batch(rows))
         if loss is not None:
@@ -70,31 +71,38 @@ class OnlineTopicModule(L.LightningModule):
         nb = torch.from_numpy(self.cell_map.neighbour_counts(rows, self.cfg.cells.neighbour_radius))
         return x, nb
 
+    def model_state(self) -> list:
+        """Copies of all weights and buffers (BatchNorm running stats change in a forward pass too)."""
+        return [t.detach().clone() for t in self.model.state_dict().values()]
+
     def optimisation_step(self, rows: np.ndarray):
-        """One Adam step; a non-finite loss or parameter rolls back to the last good state and is counted."""
+        """One Adam step; a non-finite loss or parameter rolls back to the state after the last good step."""
         opt = self.optimizers()
+        if self._good_state is None:   # first step (or first after a resume): the current state is the good one
+            self._good_state = self.model_state()
         self.model.train()
         x, nb = self.batch_tensors(rows)
         out = self.model.loss(x, nb)
         if not torch.isfinite(out["loss"]):
-            return self.rollback("loss")
-        self._good_state = [t.detach().clone() for t in self.model.state_dict().values()]
+            return self.rollback("loss", reset_optimiser=False)   # no update happened: Adam moments are intact
         opt.zero_grad()
         self.manual_backward(out["loss"])
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         opt.step()
         if not all(torch.isfinite(p).all() for p in self.model.parameters()):
-            return self.rollback("parameters")
+            return self.rollback("parameters", reset_optimiser=True)   # the bad gradient is in the moments
+        self._good_state = self.model_state()
         self.stats["steps"] += 1
         return out["loss"].detach()
 
-    def rollback(self, what: str):
+    def rollback(self, what: str, reset_optimiser: bool):
+        """Restore the weights and buffers of the last good step; count and log the skipped step."""
         self.stats["nan_steps"] += 1
         log.warning("robot %s: non-finite %s at frame %d; step skipped (%d so far)", self.cfg.robot, what,
                     self.frames_seen, self.stats["nan_steps"])
-        if self._good_state is not None:   # back to the weights before the bad step; Adam moments restart
-            for t, good in zip(self.model.state_dict().values(), self._good_state):
-                t.copy_(good)
+        for t, good in zip(self.model.state_dict().values(), self._good_state):
+            t.copy_(good)
+        if reset_optimiser:
             self.optimizers().optimizer.state.clear()
         return None
 
@@ -132,7 +140,7 @@ class OnlineTopicModule(L.LightningModule):
             "vocab_hash": self.vocab_hash, "frames_seen": self.frames_seen, "last_index": self.last_index,
             "last_t": self.last_t, "stats": dict(self.stats), "rng": self.rng.bit_generator.state,
             "map_ids": torch.from_numpy(st["ids"]), "map_counts": torch.from_numpy(st["counts"]),
-            "map_last_seen": torch.from_numpy(st["last_seen"]), "V": st["V"], "cell_size": st["cell_size"]}
+            "V": st["V"], "cell_size": st["cell_size"]}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         s = checkpoint.get("shoal")
@@ -141,8 +149,7 @@ class OnlineTopicModule(L.LightningModule):
         if s["vocab_hash"] != self.vocab_hash:
             raise ValueError(f"checkpoint vocabulary {s['vocab_hash']} does not match this run's {self.vocab_hash}")
         self.cell_map = CellMap.from_state({"ids": s["map_ids"].numpy(), "counts": s["map_counts"].numpy(),
-                                            "last_seen": s["map_last_seen"].numpy(), "V": s["V"],
-                                            "cell_size": s["cell_size"]})
+                                            "V": s["V"], "cell_size": s["cell_size"]})
         self.frames_seen, self.last_index, self.last_t = s["frames_seen"], s["last_index"], s["last_t"]
         self.stats.update(s["stats"])
         self.rng.bit_generator.state = s["rng"]

@@ -52,10 +52,19 @@ def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback) -> L.Tr
                      default_root_dir=str(out))
 
 
+def reader_stats(frames: FrameSource) -> dict:
+    """The frame reader's skip counts per reason (e.g. data.dataset.StreamDataset.skipped), when it keeps them."""
+    skipped = getattr(frames, "skipped", None)
+    return {} if skipped is None else {"reader_skipped": {str(k): int(v) for k, v in dict(skipped).items()}}
+
+
 def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab: Optional[Vocabulary] = None,
               hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None, export: str | Path | None = None,
               resume: bool = True) -> Snapshot:
-    """Run one robot over `frames` (an iterable, or a callable returning one); returns the final snapshot."""
+    """Run one robot over `frames` (an iterable, or a callable returning one); returns the final snapshot.
+
+    Every snapshot's `extra` holds the module's counters, `hook_errors` and, when the frame source keeps skip
+    counts (a `.skipped` mapping, as data.dataset.StreamDataset), `reader_skipped`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     voc = resolve_vocabulary(cfg, vocab)
@@ -64,7 +73,7 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     ckpt_path = checkpoint_path(out)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
     stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
-    snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks)
+    snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: reader_stats(frames))
     (out / "config.json").write_text(json.dumps(dict(cfg.to_dict(), vocab_hash=voc.hash), indent=1))
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from data.atomic_files import atomic_write_bytes
+
 SCHEMA = "shoal-snapshot/1"
 
 
@@ -101,12 +103,7 @@ class Snapshot:
         return snap.validate()
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_bytes(self.to_bytes())
-        tmp.replace(path)  # atomic: a reader never sees half a snapshot
-        return path
+        return atomic_write_bytes(path, self.to_bytes())  # a reader never sees half a snapshot
 
     @classmethod
     def load(cls, path: str | Path) -> "Snapshot":

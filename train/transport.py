@@ -115,7 +115,7 @@ class BudgetedPublisher:
         if policy not in ("drop", "delay"):
             raise ValueError(f"budget policy must be drop or delay, got {policy!r}")
         self.put, self.policy, self.max_delay_s, self.sleep = put, policy, max_delay_s, sleep
-        self.bucket = TokenBucket(rate, burst, clock) if rate else None
+        self.bucket = TokenBucket(rate, burst, clock) if rate is not None else None  # rate <= 0 raises there
         self.stats = PublishStats()
 
     def publish(self, payload: bytes) -> bool:
