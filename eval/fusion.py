@@ -26,7 +26,7 @@ class FusionConfig:
     similarity, so words every terrain shares (colour casts, blur) stop making unrelated topics look alike.
     """
     auto_merge_own: bool = True
-    auto_tau: float | None = 0.85
+    auto_tau: float | None = 0.80
     weighting: str = "lift"
     hungarian_max_distance: float | None = None
 
