@@ -28,7 +28,7 @@ clean:
 
 # 12 robot processes of a small world + the fusion node over Zenoh on loopback; prints the fused map's AMI as it
 # improves and stops itself after FLEET_DEMO_SECONDS. Output: runs/fleet-demo/node/{fused.png,report.json}.
-FLEET_DEMO_FRAMES  ?= 30
+FLEET_DEMO_FRAMES  ?= 70
 FLEET_DEMO_SECONDS ?= 900
 .PHONY: fleet-demo
 fleet-demo: venv

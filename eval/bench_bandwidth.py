@@ -31,6 +31,8 @@ SETTINGS: dict[str, CompressionConfig] = {
     "float16": C(dtype="float16"),
     "float16+deflate": C(dtype="float16", deflate=True),
     "f16, θ top3 q8, ids16": C(theta_top=3, theta_bits=8, **SMALL),
+    "f16, θ argmax, ids16": C(theta_top=1, **SMALL),
+    "f16, θ argmax, ids16, delta/5": C(theta_top=1, keyframe_every=5, **SMALL),
     "top128 words, θ top3 q8": C(top_words=128, theta_top=3, theta_bits=8, **SMALL),
     "top64 words, θ top3 q8": C(top_words=64, theta_top=3, theta_bits=8, **SMALL),
     "top32 words, θ top3 q8": C(top_words=32, theta_top=3, theta_bits=8, **SMALL),

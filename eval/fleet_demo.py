@@ -1,6 +1,6 @@
 """`make fleet-demo`: 12 robot processes of a `small` world + the fusion node, over Zenoh on loopback.
 
-    python eval/fleet_demo.py [--frames 30] [--max-seconds 900] [--out runs/fleet-demo]
+    python eval/fleet_demo.py [--frames 70] [--max-seconds 900] [--out runs/fleet-demo]
 
 Builds (once) the dataset, the mission vocabulary and the per-cell ground truth, writes a fleet config with a
 free loopback port, starts `eval/fuse.py` and 12 × `train/online.py --fleet`, and prints each fusion's robots,
@@ -64,7 +64,7 @@ def demo_config(port: int) -> FleetConfig:
     """The compressed setting the bandwidth study recommends, under a per-robot budget."""
     return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
                        budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
-                       compression=CompressionConfig(dtype="float16", top_words=16, theta_top=1, compact_ids=True,
+                       compression=CompressionConfig(dtype="float16", theta_top=1, compact_ids=True,
                                                      send_coords=False, deflate=True))
 
 
@@ -102,7 +102,7 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=30, help="frames per robot (small world default is 70)")
+    ap.add_argument("--frames", type=int, default=70, help="frames per robot (the small world has 70)")
     ap.add_argument("--robots", type=int, default=12, help="run the first N of the world's 12 streams")
     ap.add_argument("--snapshot-every", type=int, default=5)
     ap.add_argument("--max-seconds", type=float, default=900)

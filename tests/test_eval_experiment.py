@@ -48,3 +48,13 @@ def test_rerun_reuses_runs_and_trials(tiny_report, capsys):
 def test_unknown_method_is_refused_before_training(tmp_path):
     with pytest.raises(SystemExit):
         experiment.main(["--dataset", str(tmp_path), "--out", str(tmp_path / "r"), "--methods", "clear-xx-1"])
+
+
+def test_oracle_matching_sends_each_topic_to_its_majority_class():
+    import numpy as np
+    from eval.diagnose_fusion import oracle_labels
+    from eval.metrics import CellGroundTruth
+    gt = CellGroundTruth(np.array([1, 2, 3, 4]), np.array([0, 0, 1, 1]))
+    ids = np.array([1, 2, 3, 4, 9])            # cell 9 has no ground truth
+    topics = np.array([5, 5, 6, 5, 7])         # topic 5 is mostly class 0; topic 7 has no labelled cell
+    assert oracle_labels(ids, topics, gt).tolist() == [0, 0, 1, 0, 9]
