@@ -2,13 +2,14 @@
 
     DATASET/dataset.json   {"format": "shoal-rgbd/1", "name", "camera": {...}, "depth_scale", "classes", "streams"}
     DATASET/r00/poses.csv  frame,t,x,y,z,qw,qx,qy,qz  (camera-to-world, OpenCV camera convention)
-    DATASET/r00/rgb/000000.png     8-bit RGB
+    DATASET/r00/rgb/000000.png     8-bit RGB (an alpha channel is ignored)
     DATASET/r00/depth/000000.png   16-bit, metres = value × depth_scale, 0 = no depth
-    DATASET/r00/labels/000000.png  optional, 8- or 16-bit, the type's largest value = unlabelled
+    DATASET/r00/labels/000000.png  optional per stream, 8- or 16-bit, the type's largest value = unlabelled;
+                                   a stream with a labels/ folder needs one for every frame
 
-Bad frames (corrupt/missing PNG, depth NaN/zero/wrong size, missing or malformed pose row, ...) are skipped,
-logged and counted once, under one reason, in `StreamDataset.skipped`; a bad dataset.json or poses.csv header
-is a ValueError.
+Bad frames (corrupt/missing PNG, grey or 16-bit RGB, depth NaN/zero/wrong size, a missing label PNG in a
+labelled stream, missing or malformed pose row, ...) are skipped, logged and counted once, under one reason,
+in `StreamDataset.skipped`; a bad dataset.json or poses.csv header is a ValueError.
 """
 from __future__ import annotations
 
@@ -150,12 +151,22 @@ def write_frame(sdir: Path, frame: Frame, depth_scale: float, ldtype: Optional[t
         write_png(sdir / "labels" / name, encode_labels(frame.labels, ldtype or label_dtype(None, frame.labels)))
 
 
+def check_labelled(sdir: Path, frame: Frame, labelled: Optional[bool]) -> bool:
+    """Whether the stream is labelled (fixed by its first frame). A reader skips a labelled stream's frames
+    that lack a label PNG, so a stream mixing both is refused here rather than silently losing frames."""
+    has = frame.labels is not None
+    if labelled is not None and has != labelled:
+        raise ValueError(f"{sdir.name} frame {frame.index}: {'has' if has else 'lacks'} labels, unlike the "
+                         "stream's first frame; give every frame labels (UNLABELLED where unknown) or none")
+    return has
+
+
 def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classes: Optional[list],
                  progress: Optional[Callable[[int], None]] = None) -> Optional[Camera]:
     """Write one stream; returns the camera of its frames (all frames must share it)."""
     (sdir / "rgb").mkdir(parents=True, exist_ok=True)
     (sdir / "depth").mkdir(exist_ok=True)
-    camera, last_t = None, -np.inf
+    camera, last_t, labelled = None, -np.inf, None
     ldtype = np.uint8 if classes is not None and len(classes) < 255 else (np.uint16 if classes else None)
     with open(sdir / "poses.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -167,6 +178,7 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
             if not fr.t > last_t:
                 raise ValueError(f"{sdir.name} frame {fr.index}: time stamp {fr.t} not after {last_t}")
             last_t = fr.t
+            labelled = check_labelled(sdir, fr, labelled)
             write_frame(sdir, fr, depth_scale, ldtype)
             w.writerow(pose_row(fr.index, fr.t, fr.pose))
             if progress:
@@ -181,6 +193,16 @@ def write_info(root: Path, name: str, camera: Camera, depth_scale: float, stream
     if classes is not None:
         info["classes"] = list(classes)
     (root / "dataset.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def require_new_output(root) -> Path:
+    """ValueError unless root is absent or an empty folder: writing into an old dataset would keep its
+    stale files (label PNGs, extra frames) next to the new ones, a silently wrong dataset."""
+    root = Path(root)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise ValueError(f"{root}: already exists and is not empty (an old dataset's files would mix with the "
+                         "new ones); choose another output folder or delete it")
+    return root
 
 
 def write_dataset(root, streams: Mapping[str, Iterable[Frame]], name: str = "", camera: Optional[Camera] = None,
@@ -243,6 +265,18 @@ def check_depth(depth: Optional[np.ndarray], camera: Camera) -> Optional[str]:
     return None
 
 
+def check_rgb(raw: Optional[np.ndarray], camera: Camera) -> Optional[str]:
+    """Reason an RGB PNG read unchanged is unusable, or None. Grey or 16-bit images are refused, not
+    silently converted; a 4th (alpha) channel is allowed and dropped, as the bag importer does."""
+    if raw is None:
+        return "missing or unreadable"
+    if raw.dtype != np.uint8 or raw.ndim != 3 or raw.shape[2] not in (3, 4):
+        return f"not 8-bit colour ({raw.dtype}, shape {raw.shape})"
+    if raw.shape[:2] != (camera.height, camera.width):
+        return f"size {raw.shape[1]}x{raw.shape[0]} != camera {camera.width}x{camera.height}"
+    return None
+
+
 def decode_labels(raw: np.ndarray) -> Optional[np.ndarray]:
     if raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
         return None
@@ -281,11 +315,10 @@ class StreamDataset(IterableDataset):
                 return self.skip(n, "bad pose row", bad_rows[n], self.dir / "poses.csv")
             return self.skip(n, "missing pose row", file=self.dir / "poses.csv")
         rgb_path, depth_path = self.dir / "rgb" / name, self.dir / "depth" / name
-        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR) if rgb_path.is_file() else None
-        if bgr is None:
-            return self.skip(n, "bad rgb", "missing or unreadable", rgb_path)
-        if bgr.shape[:2] != (cam.height, cam.width):
-            return self.skip(n, "bad rgb", f"size {bgr.shape[1]}x{bgr.shape[0]}", rgb_path)
+        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_UNCHANGED) if rgb_path.is_file() else None
+        bad = check_rgb(bgr, cam)
+        if bad:
+            return self.skip(n, "bad rgb", bad, rgb_path)
         raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED) if depth_path.is_file() else None
         if raw is not None and (raw.ndim != 2 or raw.dtype != np.uint16):
             return self.skip(n, "bad depth", f"not 16-bit single-channel ({raw.dtype}, {raw.shape})", depth_path)
@@ -293,17 +326,18 @@ class StreamDataset(IterableDataset):
         bad = check_depth(depth, cam)
         if bad:
             return self.skip(n, "bad depth", bad, depth_path)
-        labels = None
-        lab_path = self.dir / "labels" / name
-        if self.load_labels and lab_path.is_file():
-            raw_l = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
-            labels = None if raw_l is None else decode_labels(raw_l)
+        labels, lab_path = None, self.dir / "labels" / name
+        if self.load_labels and lab_path.parent.is_dir():   # a labelled stream: every frame needs its labels
+            raw_l = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED) if lab_path.is_file() else None
+            if raw_l is None:
+                return self.skip(n, "bad labels", "missing or unreadable", lab_path)
+            labels = decode_labels(raw_l)
             if labels is None or labels.shape != (cam.height, cam.width):
-                return self.skip(n, "bad labels", "unreadable or wrong size/type", lab_path)
+                return self.skip(n, "bad labels", "wrong size or type", lab_path)
             if self.info.classes and labels.max() >= len(self.info.classes):
                 return self.skip(n, "bad labels", f"class id {labels.max()} out of range", lab_path)
         t, pose = poses[n]
-        return Frame(rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth=depth, pose=pose, camera=cam,
+        return Frame(rgb=np.ascontiguousarray(bgr[..., 2::-1]), depth=depth, pose=pose, camera=cam,
                      labels=labels, t=t, index=n, stream=self.stream)
 
     def __iter__(self) -> Iterator[Frame]:

@@ -7,8 +7,9 @@ Reads sensor_msgs/Image (rgb8/bgr8/rgba8/bgra8; depth 16UC1 in mm or 32FC1 in m)
 sensor_msgs/CameraInfo, and poses from nav_msgs/Odometry or geometry_msgs/PoseStamped. Each RGB image is
 paired with the depth image and the pose nearest in time (header stamps); the pose is taken as the
 camera's optical frame in the world (OpenCV convention), times an optional fixed body→camera transform.
-An RGB frame without depth or pose within `max_dt` is a counted, logged skip; a missing topic is an error
-listing the bag's topics.
+An RGB frame without depth or pose within `max_dt`, and a message of any of the four topics that does not
+deserialise ('bad message'), are counted, logged skips; a missing topic is an error listing the bag's topics,
+and an existing non-empty output folder is an error (its old files, e.g. labels, would mix with the bag's).
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from the repo root
 
-from data.dataset import DatasetInfo, check_depth, quaternion_to_rotation, write_dataset  # noqa: E402
+from data.dataset import (DatasetInfo, check_depth, quaternion_to_rotation, require_new_output,  # noqa: E402
+                          write_dataset)
 from data.types import Camera, Frame  # noqa: E402
 
 log = logging.getLogger("shoal.data")
@@ -49,6 +51,18 @@ def open_reader(bag: Path):
     if not bag.exists():
         raise ValueError(f"{bag}: no such bag")
     return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def deserialize(reader, conn, t_ns: int, raw, skipped: Counter, bag: Path):
+    """The message, or None after a counted, logged 'bad message' skip: one corrupt message must not end the
+    import. Its header is unreadable, so the log names the bag's record time."""
+    from rosbags.highlevel import AnyReaderError   # what rosbags raises for undecodable bytes
+    try:
+        return reader.deserialize(raw, conn.msgtype)
+    except AnyReaderError as e:
+        skipped["bad message"] += 1
+        log.warning("%s: %s message at bag time %.3f s skipped: bad message: %s", bag, conn.topic, t_ns * 1e-9, e)
+        return None
 
 
 def check_topics(reader, cfg: BagImportConfig, bag: Path) -> dict:
@@ -147,12 +161,15 @@ class DepthIndex:
         return self._cached[1]
 
 
-def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, DepthIndex, np.ndarray, np.ndarray]:
+def read_side_topics(reader, conns: dict, skipped: Counter,
+                     bag: Path) -> tuple[Camera, DepthIndex, np.ndarray, np.ndarray]:
     """Camera, the depth index (stamps sorted), pose stamps + matrices (sorted)."""
     camera, d_t, d_raw, p_t, p_m = None, [], [], [], []
     side = conns["camera_info"] + conns["depth"] + conns["pose"]
-    for conn, _, raw in reader.messages(connections=side):
-        msg = reader.deserialize(raw, conn.msgtype)
+    for conn, t_ns, raw in reader.messages(connections=side):
+        msg = deserialize(reader, conn, t_ns, raw, skipped, bag)
+        if msg is None:
+            continue
         try:
             if conn.topic == conns["camera_info"][0].topic:
                 camera = camera or camera_from_info(msg)
@@ -165,7 +182,7 @@ def read_side_topics(reader, conns: dict, bag: Path) -> tuple[Camera, DepthIndex
         except ValueError as e:
             log.warning("%s: %s message at %.3f skipped: %s", bag, conn.topic, stamp_of(msg), e)
     if camera is None:
-        raise ValueError(f"{bag}: no CameraInfo message on {conns['camera_info'][0].topic}")
+        raise ValueError(f"{bag}: no readable CameraInfo message on {conns['camera_info'][0].topic}")
     od, op = np.argsort(d_t, kind="stable"), np.argsort(p_t, kind="stable")
     return (camera, DepthIndex(np.asarray(d_t, np.float64)[od], [d_raw[i] for i in od]),
             np.asarray(p_t, np.float64)[op], np.asarray(p_m).reshape(-1, 4, 4)[op])
@@ -182,8 +199,10 @@ def paired_frames(reader, conns: dict, cfg: BagImportConfig, camera: Camera, dep
         log.warning("%s: %s image %d skipped: %s: %s", bag, cfg.rgb, n, key, detail)
 
     index, last_t = 0, -np.inf
-    for n, (conn, _, raw) in enumerate(reader.messages(connections=conns["rgb"])):
-        msg = reader.deserialize(raw, conn.msgtype)
+    for n, (conn, t_ns, raw) in enumerate(reader.messages(connections=conns["rgb"])):
+        msg = deserialize(reader, conn, t_ns, raw, skipped, bag)
+        if msg is None:
+            continue
         t = stamp_of(msg)
         try:
             rgb = decode_rgb(msg)
@@ -226,11 +245,12 @@ def import_bag(bag, out, cfg: BagImportConfig, name: str = "") -> tuple[DatasetI
     """
     from rosbags.highlevel import AnyReaderError
     bag = Path(bag)
+    require_new_output(out)   # before reading the bag: fail fast
     skipped: Counter = Counter()
     try:
         with open_reader(bag) as reader:
             conns = check_topics(reader, cfg, bag)
-            camera, depth, p_t, p_m = read_side_topics(reader, conns, bag)
+            camera, depth, p_t, p_m = read_side_topics(reader, conns, skipped, bag)
             frames = paired_frames(reader, conns, cfg, camera, depth, p_t, p_m, skipped, bag)
             info = write_dataset(out, {cfg.stream: frames}, name=name or bag.stem, camera=camera,
                                  depth_scale=cfg.depth_scale)

@@ -16,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from data.atomic_files import atomic_write
 from eval.fusion import METHODS, RECOMMENDED, fuse_snapshots, parse_method
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map
 from eval.protocol import ProtocolConfig, frames_seen, run_trial, single_scores, summarise_trials, timeline
 from eval.report import write_results
-from eval.runs import RunConfig, exchange_bytes, ground_truth_for, train_dataset
+from eval.runs import RunConfig, code_version, exchange_bytes, ground_truth_for, train_dataset
 from train.snapshot import Snapshot
 
 
@@ -42,15 +43,17 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
     gt = ground_truth_for(dataset, runs, cfg.runs, progress=log)
     name = runs.name
     out.mkdir(parents=True, exist_ok=True)
-    key = hashlib.sha256(repr((runs.root.name, cfg.protocol)).encode()).hexdigest()[:10]
-    partial = out / f".partial-{name}-{key}.json"  # finished trials, so an interrupted experiment resumes
-    done = json.loads(partial.read_text()) if partial.exists() else {}
+    # Finished trials, so an interrupted experiment resumes; keyed by the runs, the protocol and the matching and
+    # scoring code, so a change to any of them starts the trials afresh.
+    key = hashlib.sha256(repr((runs.root.name, cfg.protocol, code_version(("clear", "eval")))).encode()).hexdigest()[:10]
+    partial = out / f".partial-{name}-{key}.json"
+    done = load_partial(partial)
     for trial in range(cfg.protocol.trials):
         if str(trial) in done:
             continue
         t0 = time.time()
         done[str(trial)] = run_trial(runs.final, gt, trial, cfg.protocol)
-        partial.write_text(json.dumps(done))
+        atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
         log(f"{name}: trial {trial + 1}/{cfg.protocol.trials} fused in {time.time() - t0:.1f}s")
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
     single = single_scores(runs.single, gt, cfg.protocol.fusion)
@@ -66,11 +69,26 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
     return name, entry
 
 
+def load_partial(path: Path) -> dict:
+    """Trials finished by an earlier run; an unreadable file is set aside (logged), not trusted."""
+    if not path.exists():
+        return {}
+    try:
+        done = json.loads(path.read_text())
+        if not isinstance(done, dict):
+            raise ValueError("not a JSON object")
+        return done
+    except ValueError as e:
+        log(f"{path}: unreadable partial results ({e}); running those trials again")
+        path.replace(path.with_suffix(".corrupt"))
+        return {}
+
+
 def figures(name: str, runs, gt: CellGroundTruth, entry: dict, out: Path, cfg: ExperimentConfig) -> None:
     plot_ami_vs_robots(entry["ami"], {k: entry[k] for k in ("single", "single-merged")},
                        f"{name}: AMI vs robots fused", out / f"fig4_{name}.png")
     snaps = [runs.final[s] for s in sorted(runs.final)]
-    fused = {m: fuse_snapshots(snaps, m, cfg.protocol.fusion) for m in ("id", "hungarian-l2", "clear-cos-0.75", RECOMMENDED)}
+    fused = {m: fuse_snapshots(snaps, m, cfg.protocol.fusion) for m in cfg.protocol.methods}
     plot_maps(gt, fused, runs.cell_size, f"{name}: ground truth and fused maps ({len(snaps)} robots)", out / f"fig5_{name}.png")
     if runs.series and min(len(v) for v in runs.series.values()) > 0:
         tl = timeline(runs.series, gt, cfg.timeline_methods, cfg.protocol.fusion, progress=log)

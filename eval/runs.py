@@ -55,10 +55,11 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None) -> Ite
     return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames) for s in streams)
 
 
-def code_version() -> str:
-    """Hash of the model and training code, so a cached run never outlives the code that made it."""
+def code_version(packages: tuple[str, ...] = ("models", "train")) -> str:
+    """Hash of the code in `packages` (default: what trains a robot), so a cached result never outlives the code
+    that made it."""
     h = hashlib.sha256()
-    for pkg in ("models", "train"):
+    for pkg in packages:
         for f in sorted((Path(__file__).resolve().parents[1] / pkg).glob("*.py")):
             h.update(f.name.encode() + f.read_bytes())
     return h.hexdigest()[:12]
@@ -72,12 +73,13 @@ def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
     return cfg.run_root / f"{info.name or Path(dataset).name}-{hashlib.sha256(meta.encode()).hexdigest()[:10]}"
 
 
-def train_one(frames: Callable[[], Iterator[Frame]], robot: str, out: Path, cfg: RunConfig, vocab) -> Snapshot:
+def train_one(frames: Callable[[], Iterator[Frame]], robot: str, out: Path, cfg: RunConfig, vocab,
+              hooks=None) -> Snapshot:
     """A finished run is loaded, an unfinished one resumed, a missing one trained."""
     done = out / "DONE"
     if done.is_file():
         return Snapshot.load(out / "final_snapshot.npz")
-    snap = run_robot(frames, replace(cfg.robot, robot=robot), out, vocab=vocab)
+    snap = run_robot(frames, replace(cfg.robot, robot=robot), out, vocab=vocab, hooks=hooks)
     done.write_text(json.dumps({"frames": int(snap.extra.get("frames_seen", snap.frame_index + 1))}))
     return snap
 
@@ -99,7 +101,11 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
     single = None
     if with_single:
         progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
-        single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg, vocab)
+        def every_500(snap: Snapshot) -> None:  # the single robot is the longest silent stretch of a run
+            if snap.extra.get("frames_seen", 0) % 500 == 0:
+                progress(f"{info.name}: single robot at {snap.extra['frames_seen']} frames")
+        single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg,
+                           vocab, hooks=[every_500])
     cell_size = float(next(iter(final.values())).cell_size)
     return DatasetRuns(info.name or Path(dataset).name, root, cell_size, final, series, single,
                        load_series(root / SINGLE) if with_single else [])

@@ -4,7 +4,7 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from data.dataset import StreamDataset, quaternion_to_rotation
-from data.import_bag import BagImportConfig, import_bag
+from data.import_bag import BagImportConfig, import_bag, main
 
 W, H, N = 16, 12, 4
 TOPICS = dict(rgb="/cam/rgb", depth="/cam/depth", pose="/nav/odom", camera_info="/cam/info")
@@ -69,7 +69,8 @@ def make_msgs(ts, ros1: bool, depth_enc: str, pose_type: str):
     return truth, sorted(msgs, key=lambda m: m[2])
 
 
-def write_bag(path, ros1: bool, depth_enc: str, pose_type: str):
+def write_bag(path, ros1: bool, depth_enc: str, pose_type: str, corrupt=()):
+    """corrupt: (topic, k) pairs whose k-th message on that topic is written truncated (undecodable)."""
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     truth, msgs = make_msgs(ts, ros1, depth_enc, pose_type)
     if ros1:
@@ -79,11 +80,13 @@ def write_bag(path, ros1: bool, depth_enc: str, pose_type: str):
         from rosbags.rosbag2 import Writer
         writer, ser = Writer(path, version=9), ts.serialize_cdr
     with writer:
-        conns = {}
+        conns, seen = {}, {}
         for topic, mtype, t, msg in msgs:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, mtype, typestore=ts)
-            writer.write(conns[topic], int(t * 1e9), ser(msg, mtype))
+            raw = bytes(ser(msg, mtype))
+            k = seen[topic] = seen.get(topic, -1) + 1
+            writer.write(conns[topic], int(t * 1e9), raw[: len(raw) // 2] if (topic, k) in corrupt else raw)
     return truth
 
 
@@ -136,3 +139,43 @@ def test_reader_is_closed_on_every_path(tmp_path, monkeypatch, fail):
     with pytest.raises(ValueError, match="/nope|disk full"):
         import_bag(bag, tmp_path / "ds", cfg)
     assert closed == [True]
+
+
+@pytest.mark.parametrize("ros1", [False, True])
+def test_corrupt_messages_are_counted_skips(tmp_path, caplog, ros1):
+    bag = tmp_path / ("b.bag" if ros1 else "b2")
+    truth = write_bag(bag, ros1, "32FC1", "odom", corrupt={(TOPICS["rgb"], 1), (TOPICS["pose"], 3)})
+    info, skipped = import_bag(bag, tmp_path / "ds", BagImportConfig(**TOPICS))
+    # RGB 1 is unreadable; RGB 3 loses its pose (the next one is 0.33 s away); the last RGB has no depth.
+    assert skipped == {"bad message": 2, "no pose": 1, "no depth": 1}
+    frames = list(StreamDataset(info.root, "r00"))
+    assert [round(f.t, 6) for f in frames] == [round(truth[i][0], 6) for i in (0, 2)]
+    assert np.array_equal(frames[1].rgb, truth[2][1])
+    assert f"{TOPICS['rgb']} message at bag time 100.333 s skipped: bad message" in caplog.text
+    assert f"{TOPICS['pose']} message at bag time 100.980 s skipped: bad message" in caplog.text
+
+
+def test_refuses_existing_dataset(tmp_path):
+    """Importing into an old labelled dataset would keep its stale label PNGs: refused, nothing touched."""
+    bag, out = tmp_path / "b2", tmp_path / "ds"
+    write_bag(bag, False, "16UC1", "odom")
+    (out / "r00" / "labels").mkdir(parents=True)
+    (out / "r00" / "labels" / "000000.png").write_bytes(b"old")
+    with pytest.raises(ValueError, match="ds: already exists and is not empty"):
+        import_bag(bag, out, BagImportConfig(**TOPICS))
+    assert sorted(p.name for p in out.rglob("*")) == ["000000.png", "labels", "r00"]
+    (tmp_path / "empty").mkdir()   # an empty folder is fine
+    import_bag(bag, tmp_path / "empty", BagImportConfig(**TOPICS))
+
+
+def test_main(tmp_path, capsys):
+    bag, out = tmp_path / "b2", tmp_path / "ds"
+    write_bag(bag, False, "16UC1", "pose")
+    args = [str(bag), "--rgb", TOPICS["rgb"], "--depth", TOPICS["depth"], "--pose", TOPICS["pose"],
+            "--camera-info", TOPICS["camera_info"], "--out", str(out), "--stream", "cam0"]
+    main(args)
+    assert "stream cam0, 4 frames; skipped {'no depth': 1}" in capsys.readouterr().out
+    d = StreamDataset(out, "cam0")
+    assert len(list(d)) == N and not d.skipped
+    with pytest.raises(SystemExit, match="error: .*already exists"):   # a second run refuses
+        main(args)

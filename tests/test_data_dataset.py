@@ -83,6 +83,39 @@ def test_bad_frames_are_counted_skips(ds, caplog):
     assert "000001.png" in caplog.text and "r00 frame 000002 skipped: bad depth" in caplog.text
 
 
+def test_rgb_must_be_8bit_colour(ds, caplog):
+    """Grey or 16-bit RGB PNGs are counted skips, not silently converted; an alpha channel is dropped."""
+    info, frames = ds
+    d = info.root / "r00" / "rgb"
+    rgb = frames["r00"]
+    cv2.imwrite(str(d / "000001.png"), cv2.cvtColor(rgb[1].rgb, cv2.COLOR_RGB2GRAY))
+    cv2.imwrite(str(d / "000002.png"), rgb[2].rgb[..., ::-1].astype(np.uint16) * 257)
+    cv2.imwrite(str(d / "000003.png"), cv2.cvtColor(rgb[3].rgb, cv2.COLOR_RGB2BGRA))
+    ds_ = StreamDataset(info.root, "r00")
+    got = list(ds_)
+    assert [f.index for f in got] == [0, 3] and np.array_equal(got[1].rgb, rgb[3].rgb)
+    assert ds_.skipped == {"bad rgb": 2}
+    assert "frame 000002 skipped: bad rgb: not 8-bit colour (uint16" in caplog.text
+
+
+def test_missing_label_png_in_labelled_stream(ds, caplog):
+    info, _ = ds
+    (info.root / "r01" / "labels" / "000002.png").unlink()
+    d = StreamDataset(info.root, "r01")
+    assert [f.index for f in d] == [0, 1, 3]
+    assert d.skipped == {"bad labels": 1}
+    assert "r01 frame 000002 skipped: bad labels: missing" in caplog.text and "labels/000002.png" in caplog.text
+    d = StreamDataset(info.root, "r01", load_labels=False)   # labels not wanted: the frame is fine
+    assert [f.index for f in d] == [0, 1, 2, 3] and not d.skipped
+
+
+def test_writer_refuses_mixed_labelled_stream(tmp_path, sim_frames):
+    a, b = sim_frames["r00"][:2]
+    b = Frame(b.rgb, b.depth, b.pose, b.camera, None, b.t, b.index, b.stream)
+    with pytest.raises(ValueError, match="r00 frame 1: lacks labels"):
+        write_dataset(tmp_path / "d", {"r00": [a, b]})
+
+
 def test_missing_pose_row_and_bad_row(ds):
     info, _ = ds
     p = info.root / "r01" / "poses.csv"

@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+from data.dataset import StreamDataset, read_info
+from data.make_world import main as make_world_main
 from data.paths import PathConfig, single_robot_plan, team_plan
 from data.render import Renderer
 from data.simulate import simulate_streams
@@ -73,6 +75,31 @@ def test_render_shapes_and_ground_truth(small1):
         assert labels[v, u] == small1.class_at(np.array([hit[0]]), np.array([hit[1]]))[0]
         assert 3.0 < np.median(depth) < 5.0   # 4 m altitude above the smoothed floor
         assert rgb.std() > 5                  # textured, not flat colour
+
+
+@pytest.mark.parametrize("env", [1, 2])
+def test_render_paper_preset(env):
+    w = make_world(WorldConfig(env=env, preset="paper", seed=0))
+    pose = team_plan(w, 12)["r07"].poses[125]   # the paper's plan: 12 robots × 250 frames; mid-mission
+    rgb, depth, labels = Renderer(w).render(pose, seed=0)
+    assert rgb.shape == (240, 320, 3) and rgb.dtype == np.uint8 and rgb.std() > 5
+    assert depth.shape == (240, 320) and np.isfinite(depth).all() and (depth > 0).all()
+    assert 3.0 < np.median(depth) < 5.0
+    assert ((labels >= 0) & (labels < len(w.class_names))).all()   # in the world: no UNLABELLED pixel
+
+
+def test_make_world_main(tmp_path, capsys):
+    out = tmp_path / "ds"
+    make_world_main(["--env", "2", "--preset", "small", "--robots", "4", "--frames", "3", "--out", str(out)])
+    info = read_info(out)
+    assert info.streams == ["r00", "r01", "r02", "r03"] and info.name == "env2-small-seed0"
+    d = StreamDataset(out, "r03")
+    frames = list(d)
+    assert [f.index for f in frames] == [0, 1, 2] and not d.skipped
+    assert all(f.labels is not None and f.labels.max() < len(info.classes) for f in frames)
+    with pytest.raises(SystemExit):   # refuses to write over it
+        make_world_main(["--out", str(out)])
+    assert "already holds a dataset" in capsys.readouterr().err
 
 
 def test_render_off_world_is_unlabelled(small1):

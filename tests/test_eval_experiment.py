@@ -34,7 +34,7 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
     assert {"single", "single-merged"} <= set(d)
     table = (out / "table1.md").read_text()
     assert "CLEAR, τ = 0.75 (paper)" in table and "Single robot" in table
-    for fig in ("fig4", "fig5"):
+    for fig in ("fig4", "fig5"):  # fig6 needs periodic snapshots (every 50 frames): none in 12 frames
         assert (out / f"{fig}_env2-small-seed7.png").stat().st_size > 1000
 
 
@@ -43,6 +43,12 @@ def test_rerun_reuses_runs_and_trials(tiny_report, capsys):
     argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs")]
     assert experiment.main(argv) == 0
     assert "fused in" not in capsys.readouterr().out  # every trial came from the partial results
+
+
+def test_a_corrupt_partial_file_is_set_aside_not_trusted(tmp_path):
+    p = tmp_path / ".partial-x.json"
+    p.write_text('{"0": {"id": {"1": 0.5}')  # cut short, as by a kill mid-write before writes were atomic
+    assert experiment.load_partial(p) == {} and not p.exists() and p.with_suffix(".corrupt").exists()
 
 
 def test_unknown_method_is_refused_before_training(tmp_path):

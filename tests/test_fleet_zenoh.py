@@ -2,6 +2,7 @@
 import json
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -158,3 +159,120 @@ def test_failed_declare_still_closes_sessions_and_restores_signals(tmp_path, mon
     assert [s.closed for s in sessions] == [True, True]
     assert signal.getsignal(signal.SIGTERM) is handler
     assert (tmp_path / "node" / "report.json").exists()
+
+
+# A second robot process claiming a live robot id: torch-free (zenoh + train.transport only), it puts the bytes it
+# is handed once the node's subscriber matches, then holds its session open until the test closes its stdin.
+DUPLICATE_PROC = """
+import sys, time
+from pathlib import Path
+from train.transport import TransportConfig, open_session
+listen, key, payload = sys.argv[1:4]
+session = open_session(TransportConfig(listen=[listen]), "robot")
+pub = session.declare_publisher(key)
+t_end = time.monotonic() + 10
+while not pub.matching_status.matching:
+    if time.monotonic() > t_end:
+        sys.exit(3)
+    time.sleep(0.02)
+pub.put(Path(payload).read_bytes())
+sys.stdin.read()
+pub.undeclare()
+session.close()
+"""
+
+
+def test_every_fault_over_loopback_is_counted_and_the_fleet_goes_on(tmp_path, monkeypatch, caplog):
+    """Drop, duplicate, reorder, then every bad message (truncated, oversized, wrong schema, unknown vocabulary,
+    NaN descriptor, the same robot id from a second process) over real Zenoh into run_node."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import eval.fuse
+    from eval.fuse import REJECT_REASONS, FusionNode
+    from train.messages import Encoder, encode_snapshot, pack_message, unpack_message
+    from train.transport import snapshot_key
+
+    nodes = []
+
+    class RecordedNode(FusionNode):  # the real node; the test only keeps a handle to poll its counters
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            nodes.append(self)
+
+    monkeypatch.setattr(eval.fuse, "FusionNode", RecordedNode)
+    cfg = loopback_cfg(fuse_every_s=0.1, max_message_bytes=40_000, takeover_after_s=60)
+    out, key = tmp_path / "node", snapshot_key("t", "r00")
+    stop = threading.Event()
+    th = threading.Thread(target=run_node, kwargs=dict(cfg=cfg, out=out, duration_s=60, fuse_fn=simple_fuse,
+                                                       stop=stop, ready_file=tmp_path / "ready"))
+    th.start()
+    session = open_session(cfg.transport, "robot")
+    pub = session.declare_publisher(key)
+    proc = None
+    expected = Counter()
+
+    def send(put, payload, reason):
+        """Put one message, wait until the node has filed it under `reason`."""
+        expected[reason] += 1
+        put(payload)
+        assert wait_until(lambda: node.counters[reason] == expected[reason]), \
+            f"expected another {reason!r}, node counted {dict(node.counters)}"
+
+    try:
+        assert wait_until(lambda: (tmp_path / "ready").exists() and nodes)
+        node = nodes[0]
+        assert wait_until(lambda: pub.matching_status.matching)  # the route exists: nothing is lost to link-up
+        enc = Encoder("t")
+        msgs = {f: enc.encode(make_snapshot("r00", frame_index=f)) for f in (10, 20, 30, 40)}
+        held = []
+        for f, reason in [(20, "accepted"), (20, "stale"), (40, "accepted"), (10, "stale"), (40, "stale")]:
+            send(pub.put, msgs[f], reason)  # frame 30 is dropped, 20 and 40 duplicated, 10 arrives late
+            held.append(node.latest["r00"].frame_index)
+        assert held == [20, 20, 40, 40, 40]
+
+        good = msgs[40]
+        h, arrays = unpack_message(good)
+        nan_snap = make_snapshot("r00", frame_index=70)
+        nan_snap.descriptor.topic_word[0, 0] = np.nan
+        bad = {"truncated": good[: len(good) // 2],
+               "oversized": good + b"\0" * cfg.max_message_bytes,
+               "wrong_schema": pack_message(dict(h, snapshot_schema="shoal-snapshot/0"), arrays),
+               "unknown_vocab": Encoder("t", instance=enc.instance).encode(
+                   make_snapshot("r00", frame_index=60, vocab="vocab-B")),
+               "non_finite": encode_snapshot(nan_snap, "t", enc.instance, 99, cfg.compression)}  # skips validate
+        for reason, payload in bad.items():
+            send((lambda p: session.put(key, p)) if reason == "truncated" else pub.put,  # bare session.put too
+                 payload, reason)
+        # the same robot id from a second process (another Zenoh session, another instance, a newer frame)
+        dup = tmp_path / "dup.bin"
+        dup.write_bytes(Encoder("t").encode(make_snapshot("r00", frame_index=80, seed=5)))
+        proc = subprocess.Popen([sys.executable, "-c", DUPLICATE_PROC, cfg.transport.listen[0], key, str(dup)],
+                                cwd=Path(__file__).resolve().parents[1], stdin=subprocess.PIPE)
+        send(lambda payload: None, None, "duplicate_robot")
+        for reason in (*bad, "duplicate_robot"):
+            assert f"rejected message on {key}: {reason}" in caplog.text
+        # the fleet goes on: the live r00 instance still speaks, and another robot is accepted and fused
+        send(pub.put, enc.encode(make_snapshot("r00", frame_index=50)), "accepted")
+        r01 = FleetPublisher(cfg, "r01")
+        try:
+            assert wait_until(lambda: r01.pub.matching_status.matching)
+            send(lambda p: r01.on_snapshot(make_snapshot("r01", frame_index=5, seed=1)), None, "accepted")
+        finally:
+            r01.close()
+        assert {r: s.frame_index for r, s in node.latest.items()} == {"r00": 50, "r01": 5}
+        assert wait_until(lambda: (out / "report.json").exists() and (json.loads(
+            (out / "report.json").read_text()).get("last_fusion") or {}).get("frames") == {"r00": 50, "r01": 5})
+    finally:
+        if proc is not None:
+            proc.communicate(timeout=10)
+        stop.set()
+        th.join(timeout=15)
+        pub.undeclare()
+        session.close()
+    assert proc.returncode == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["counters"] == dict(expected)
+    assert set(expected) - {"accepted", "stale"} <= set(REJECT_REASONS)
+    assert list(np.load(out / "fused.npz")["robots"]) == ["r00", "r01"]

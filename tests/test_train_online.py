@@ -179,3 +179,18 @@ def test_non_finite_step_keeps_the_state_of_the_last_good_step(vocab, tmp_path, 
     assert m.stats["steps"] > 0 and m.stats["nan_steps"] == cfg_for(tmp_path).train.steps_per_frame
     final = list(m.model.state_dict().values())
     assert len(final) == len(after_good) and all(torch.equal(a, b) for a, b in zip(final, after_good))
+
+
+def test_export_from_a_trained_run_maps_a_seen_frame(vocab, tmp_path):
+    """run_robot(export=...) scripts the trained model: one frame in, that frame's cells (all in the map) and a
+    distribution over K topics per cell out."""
+    frames = list(synthetic_frames(8))
+    snap = run_robot(frames, cfg_for(tmp_path), tmp_path / "run", vocab=vocab, export=tmp_path / "onboard.pt")
+    onboard = torch.jit.load(str(tmp_path / "onboard.pt"))
+    f = frames[-1]
+    cam = torch.tensor([f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy], dtype=torch.float64)
+    ids, theta = onboard(torch.from_numpy(f.rgb), torch.from_numpy(f.depth.astype(np.float32)),
+                         torch.from_numpy(f.pose.astype(np.float64)), cam)
+    assert len(ids) > 0 and theta.shape == (len(ids), snap.descriptor.num_topics)
+    assert torch.allclose(theta.sum(dim=1), torch.ones(len(ids), dtype=theta.dtype), atol=1e-5)
+    assert np.isin(ids.numpy(), snap.local_map.cell_ids).all()

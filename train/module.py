@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 
 import lightning as L
 import numpy as np
@@ -11,6 +12,9 @@ from models.cell_counts import CellMap
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
 from train.config import RobotConfig
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+
+# Lightning 2.6 builds torch pytree LeafSpecs, which torch 2.14 flags once per Trainer run: noise, not a fault of ours.
+warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
 
 log = logging.getLogger(__name__)
 

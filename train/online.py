@@ -85,6 +85,9 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
                     ckpt_path=str(ckpt_path) if start > 0 else None)
     if module.frames_seen == 0:
         raise ValueError(f"robot {cfg.robot}: the stream yielded no frames")
+    if start > 0 and module.frames_seen == start:
+        log.warning("robot %s: %s marks this run finished at %d frames; later frames are not read "
+                    "(use --no-resume / resume=False to train on a changed stream)", cfg.robot, ckpt_path, start)
     if len(module.cell_map) == 0:
         raise ValueError(f"robot {cfg.robot}: {module.frames_seen} frames but none had valid depth "
                          f"({module.stats})")
@@ -124,26 +127,28 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="shoal-rgbd dataset folder")
     ap.add_argument("--stream", required=True, help="stream (robot) id, e.g. r00")
-    ap.add_argument("--out", required=True, help="output folder for snapshots and checkpoints")
+    ap.add_argument("--out", default="", help="output folder for snapshots and checkpoints "
+                    "(default: runs/online/<dataset folder>/<stream>)")
     ap.add_argument("--vocab", default="", help="vocabulary .npz (default: built from a training world)")
     ap.add_argument("--export", default="", help="write a TorchScript onboard module here")
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--snapshot-every", type=int, default=None)
     ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet.py)")
     a = ap.parse_args(argv)
+    out = a.out or str(Path("runs") / "online" / Path(a.dataset).resolve().name / a.stream)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = RobotConfig(robot=a.stream)
-    if a.snapshot_every:
+    if a.snapshot_every is not None:
         cfg = replace(cfg, train=replace(cfg.train, snapshot_every=a.snapshot_every))
     from train.vocab import vocabulary_for_dataset
-    voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
     try:
+        voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
         fleet = None
         if a.fleet:
             from train.fleet import fleet_hook
             fleet = fleet_hook(a.fleet, a.stream)
         try:
-            snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, a.out, vocab=voc,
+            snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
                              export=a.export or None, resume=not a.no_resume,
                              hooks=[fleet.on_snapshot] if fleet else None)
         finally:
