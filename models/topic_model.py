@@ -18,7 +18,7 @@ from torch import nn
 
 @dataclass(frozen=True)
 class TopicModelConfig:
-    num_topics: int = 8          # K, chosen by measurement on a training world (README notes)
+    num_topics: int = 16         # K, chosen by the fused map on training worlds (README: 8 < 12 < 16 ≈ 24)
     hidden: int = 100
     dropout: float = 0.2
     alpha: float = 1.0           # symmetric Dirichlet prior concentration

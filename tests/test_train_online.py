@@ -47,7 +47,7 @@ def test_short_run_writes_valid_snapshots_and_calls_hooks(vocab, tmp_path):
         s = Snapshot.load(f)
         assert s.schema == SCHEMA and s.robot == "r07" and s.vocab_hash == vocab.hash
     assert len(got) == 3 and got[-1].frame_index == 11
-    assert snap.descriptor.topic_word.shape == (8, vocab.size)
+    assert snap.descriptor.topic_word.shape == (RobotConfig().model.num_topics, vocab.size)
     assert np.allclose(snap.local_map.theta.sum(axis=1), 1.0, atol=1e-5)
     assert snap.extra["frames_seen"] == 12 and snap.extra["nan_steps"] == 0 and snap.extra["topics_used"] >= 1
     assert np.isclose(snap.descriptor.topic_word.sum(), snap.local_map.word_totals.sum(), rtol=1e-3)
