@@ -101,9 +101,13 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
     single = None
     if with_single:
         progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
+        said = set()
+
         def every_500(snap: Snapshot) -> None:  # the single robot is the longest silent stretch of a run
-            if snap.extra.get("frames_seen", 0) % 500 == 0:
-                progress(f"{info.name}: single robot at {snap.extra['frames_seen']} frames")
+            n = snap.extra.get("frames_seen", 0)
+            if n % 500 == 0 and n not in said:   # the final snapshot may repeat the last periodic one
+                said.add(n)
+                progress(f"{info.name}: single robot at {n} frames")
         single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg,
                            vocab, hooks=[every_500])
     cell_size = float(next(iter(final.values())).cell_size)
