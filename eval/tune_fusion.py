@@ -1,6 +1,8 @@
 """Choose shoal's fusion settings on a TRAINING world (never the evaluation worlds) and print the table.
 
     python eval/tune_fusion.py --dataset datasets/train-env1 datasets/train-env2 [--trials 3]
+    python eval/tune_fusion.py --dataset datasets/train-env1-paper datasets/train-env2-paper --K 8 12 16 24 \
+        --taus 0.75 0.8 0.85 --only-default-kind          # the K table: topics per robot, judged by the fused map
 
 Each candidate is a FusionConfig for clear-cos-auto; it is scored like the experiment (random subsets of
 robots, AMI against that world's ground truth). The winner becomes FusionConfig's defaults, by hand, with this
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +24,15 @@ from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, train_dataset
 
 
-def candidates() -> list[FusionConfig]:
-    out = []
-    for tau, merge, weighting in itertools.product((None, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95), (False, True),
-                                                  ("none", "lift")):
-        out.append(FusionConfig(auto_merge_own=merge, auto_tau=tau, weighting=weighting))
-    return out
+TAUS = (None, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)  # None = the label-free histogram valley
+
+
+def candidates(taus=TAUS, only_default_kind: bool = False) -> list[FusionConfig]:
+    """Every τ × own-topic merge × weighting; `only_default_kind` keeps the default's merge and weighting."""
+    d = FusionConfig()
+    merges, weightings = ((d.auto_merge_own,), (d.weighting,)) if only_default_kind else ((False, True), ("none", "lift"))
+    return [FusionConfig(auto_merge_own=m, auto_tau=t, weighting=w)
+            for t, m, w in itertools.product(taus, merges, weightings)]
 
 
 def describe(c: FusionConfig) -> str:
@@ -41,34 +47,48 @@ def main(argv=None) -> int:
     ap.add_argument("--robots", nargs="+", type=int, default=[3, 6, 12])
     ap.add_argument("--runs", type=Path, default=Path("runs"))
     ap.add_argument("--single", action="store_true", help="also train the single robot, for reference")
+    ap.add_argument("--K", type=int, nargs="+", default=[RunConfig().robot.model.num_topics],
+                    help="topics per robot: each K trains its own robots, and its candidates are scored apart")
+    ap.add_argument("--taus", type=float, nargs="+", default=None, help="fixed τ values (default: all, and the valley)")
+    ap.add_argument("--only-default-kind", action="store_true", help="keep the default merge and weighting")
     a = ap.parse_args(argv)
-    cands = candidates()
+    per_k = candidates(tuple(a.taus) if a.taus else TAUS, a.only_default_kind)
+    cands = [(K, c) for K in a.K for c in per_k]
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
-        runs = train_dataset(ds, RunConfig(run_root=a.runs), progress=log, with_single=a.single)
-        gt = ground_truth_for(ds, runs, RunConfig(run_root=a.runs), progress=log)
-        streams = sorted(runs.final)
-        for r, n in enumerate(a.robots):
-            n = min(n, len(streams))
-            for t in range(a.trials):
-                snaps = [runs.final[s] for s in robot_subset(streams, n, t, seed=12345)]
-                for c, cfg in enumerate(cands):
-                    scores[c, d, r] += score_fusion(snaps, RECOMMENDED, gt, cfg) / a.trials
-        for name, m in (("clear-cos-0.75", "clear-cos-0.75"), ("hungarian-l2", "hungarian-l2")):
-            vals = [score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig())]
-            log(f"{ds.name}: reference {name} at {len(streams)} robots: {vals[0]:.3f}")
-        if runs.single is not None:
-            log(f"{ds.name}: reference single robot: "
-                + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt).items()))
+        for K in a.K:
+            score_dataset(ds, K, a, [(i, c) for i, (k, c) in enumerate(cands) if k == K], scores[:, d])
     mean = scores.mean(axis=(1, 2))
     print("| candidate | " + " | ".join(f"{ds.name} n={n}" for ds in a.dataset for n in a.robots) + " | mean |")
     print("|---|" + "---|" * (len(a.dataset) * len(a.robots) + 1))
     for c in np.argsort(-mean):
         cells = " | ".join(f"{v:.3f}" for v in scores[c].ravel())
-        print(f"| {describe(cands[c])} | {cells} | {mean[c]:.3f} |")
-    best = cands[int(np.argmax(mean))]
-    print(f"best: {describe(best)}  (default now: {describe(FusionConfig())})")
+        print(f"| K={cands[c][0]:<3d} {describe(cands[c][1])} | {cells} | {mean[c]:.3f} |")
+    K, best = cands[int(np.argmax(mean))]
+    print(f"best: K={K} {describe(best)}  (default now: K={RunConfig().robot.model.num_topics} {describe(FusionConfig())})")
     return 0
+
+
+def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, FusionConfig]], scores: np.ndarray) -> None:
+    """Adds each (index, candidate)'s mean AMI per robot count into scores[index, robot count], for robots with
+    K topics; logs the paper's references at all robots (and the single robot with --single)."""
+    base = RunConfig(run_root=a.runs)
+    cfg = replace(base, robot=replace(base.robot, model=replace(base.robot.model, num_topics=K)))
+    runs = train_dataset(ds, cfg, progress=log, with_single=a.single)
+    gt = ground_truth_for(ds, runs, cfg, progress=log)
+    streams = sorted(runs.final)
+    for r, n in enumerate(a.robots):
+        n = min(n, len(streams))
+        for t in range(a.trials):
+            snaps = [runs.final[s] for s in robot_subset(streams, n, t, seed=12345)]
+            for i, c in cands:
+                scores[i, r] += score_fusion(snaps, RECOMMENDED, gt, c) / a.trials
+    for m in ("clear-cos-0.75", "hungarian-l2"):
+        log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "
+            f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")
+    if runs.single is not None:
+        log(f"{ds.name} K={K}: single robot: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt).items()))
 
 
 if __name__ == "__main__":

@@ -64,3 +64,15 @@ def test_oracle_matching_sends_each_topic_to_its_majority_class():
     ids = np.array([1, 2, 3, 4, 9])            # cell 9 has no ground truth
     topics = np.array([5, 5, 6, 5, 7])         # topic 5 is mostly class 0; topic 7 has no labelled cell
     assert oracle_labels(ids, topics, gt).tolist() == [0, 0, 1, 0, 9]
+
+
+def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
+    from eval import tune_fusion
+    root, ds = tiny_report
+    argv = ["--dataset", str(ds), "--runs", str(root / "runs"), "--taus", "0.75", "0.8", "--only-default-kind",
+            "--robots", "2", "4", "--trials", "1"]
+    assert tune_fusion.main(argv) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| K=")]
+    assert len(rows) == 2 and "best: K=" in out
+    assert len(list((root / "runs").glob("env2-small-seed7-*"))) == 1  # the experiment's runs were reused
