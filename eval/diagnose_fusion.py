@@ -1,6 +1,6 @@
 """What limits the fused map? Label-reading diagnostics for the README — they explain, they never choose settings.
 
-    python eval/diagnose_fusion.py --dataset datasets/env1-paper [--robots 12]
+    python eval/diagnose_fusion.py --dataset datasets/env1-paper [--robots 12] [--K 16]
 
 For the first N robots of a trained dataset (runs reused from eval/experiment.py) it prints the AMI of:
   * no matching        every robot's topics kept apart (the floor);
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,11 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--robots", type=int, default=12)
     ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--K", type=int, default=None, help="topics per robot (default: the model's default)")
     a = ap.parse_args(argv)
     cfg = RunConfig(run_root=a.runs)
+    if a.K is not None:
+        cfg = replace(cfg, robot=replace(cfg.robot, model=replace(cfg.robot.model, num_topics=a.K)))
     runs = train_dataset(a.dataset, cfg, progress=lambda s: None)
     gt = ground_truth_for(a.dataset, runs, cfg, progress=lambda s: None)
     snaps = [runs.final[s] for s in sorted(runs.final)[:a.robots]]
