@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -52,9 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=Path, default=Path("runs"))
     ap.add_argument("--K", type=int, default=None, help="topics per robot (default: the model's default)")
     a = ap.parse_args(argv)
-    cfg = RunConfig(run_root=a.runs)
-    if a.K is not None:
-        cfg = replace(cfg, robot=replace(cfg.robot, model=replace(cfg.robot.model, num_topics=a.K)))
+    cfg = RunConfig(run_root=a.runs).with_topics(a.K)
     runs = train_dataset(a.dataset, cfg, progress=lambda s: None)
     gt = ground_truth_for(a.dataset, runs, cfg, progress=lambda s: None)
     snaps = [runs.final[s] for s in sorted(runs.final)[:a.robots]]

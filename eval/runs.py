@@ -34,6 +34,12 @@ class RunConfig:
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
     gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
 
+    def with_topics(self, k: int | None) -> "RunConfig":
+        """The same runs with k topics per robot (None: unchanged); used by the K sweeps."""
+        if k is None:
+            return self
+        return replace(self, robot=replace(self.robot, model=replace(self.robot.model, num_topics=k)))
+
 
 @dataclass
 class DatasetRuns:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,8 +71,7 @@ def main(argv=None) -> int:
 def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, FusionConfig]], scores: np.ndarray) -> None:
     """Adds each (index, candidate)'s mean AMI per robot count into scores[index, robot count], for robots with
     K topics; logs the paper's references at all robots (and the single robot with --single)."""
-    base = RunConfig(run_root=a.runs)
-    cfg = replace(base, robot=replace(base.robot, model=replace(base.robot.model, num_topics=K)))
+    cfg = RunConfig(run_root=a.runs).with_topics(K)
     runs = train_dataset(ds, cfg, progress=log, with_single=a.single)
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     streams = sorted(runs.final)

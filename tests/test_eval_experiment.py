@@ -16,11 +16,11 @@ def tiny_report(tmp_path_factory):
     make_dataset(WorldConfig(env=2, preset="small", seed=7), ds, n_robots=4, frames=12, quiet=True)
     argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs")]
     assert experiment.main(argv) == 0
-    return root, ds
+    return root, ds, argv
 
 
 def test_experiment_writes_results_table_and_figures(tiny_report):
-    root, _ = tiny_report
+    root, _, _ = tiny_report
     out = root / "report"
     res = json.loads((out / "results.json").read_text())
     assert res["recommended"] in METHODS
@@ -39,8 +39,7 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
 
 
 def test_rerun_reuses_runs_and_trials(tiny_report, capsys):
-    root, ds = tiny_report
-    argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs")]
+    _, _, argv = tiny_report
     assert experiment.main(argv) == 0
     assert "fused in" not in capsys.readouterr().out  # every trial came from the partial results
 
@@ -68,7 +67,7 @@ def test_oracle_matching_sends_each_topic_to_its_majority_class():
 
 def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
     from eval import tune_fusion
-    root, ds = tiny_report
+    root, ds, _ = tiny_report
     argv = ["--dataset", str(ds), "--runs", str(root / "runs"), "--taus", "0.75", "0.8", "--only-default-kind",
             "--robots", "2", "4", "--trials", "1"]
     assert tune_fusion.main(argv) == 0
