@@ -6,6 +6,7 @@ similarities, association graphs and baselines. Depends only on torch, numpy and
     graph = clear.association_graph(sim, tau=0.75)             # noisy binary associations
     result = clear.match(graph, view_sizes)                    # Matching(labels, num_objects, lifting)
 """
+from .auto import ThresholdChoice, stable_threshold
 from .baselines import match_hungarian, match_id, match_spectral
 from .graph import DEFAULT_TAU, association_graph, auto_threshold
 from .matching import Matching, matching_from_labels
@@ -16,6 +17,7 @@ from .synthetic import pairwise_scores, permutation_problem, sparse_permutation_
 __all__ = [
     "Matching", "matching_from_labels", "match", "SPARSE_MIN_ITEMS",
     "similarity", "distance", "METRICS", "association_graph", "auto_threshold", "DEFAULT_TAU",
+    "stable_threshold", "ThresholdChoice",
     "match_id", "match_hungarian", "match_spectral",
     "pairwise_scores", "permutation_problem", "sparse_permutation_problem",
 ]

@@ -5,7 +5,7 @@ Rows are topic–word count or probability vectors. Every metric except cosine f
 Hellinger similarity to anything is 0.
 
 Convention: `distance(X, Y, metric)` returns a distance (0 = identical, larger = less alike);
-`similarity(X, Y, metric)` returns a similarity in [0, 1] for non-negative rows (1 = identical):
+`similarity(X, Y, metric)` returns a similarity in [0, 1] for non-negative rows (1 = identical; corr: [−1, 1]):
 
 | metric      | distance                         | similarity                               |
 |-------------|----------------------------------|------------------------------------------|
@@ -15,6 +15,10 @@ Convention: `distance(X, Y, metric)` returns a distance (0 = identical, larger =
 | "l1"        | ‖p − q‖₁                         | 1 − ½‖p − q‖₁ (= TO)                      |
 | "l2"        | ‖p − q‖₂                         | 1 − ‖p − q‖₂ / √2                         |
 | "hellinger" | H = ‖√p − √q‖₂ / √2              | 1 − H                                    |
+| "corr"      | 1 − r                            | Pearson r of the rows (raw rows; in [−1, 1]) |
+
+"corr" is the cosine of the rows after each is centred on its own mean: unlike cos, words that are common in
+every row do not make every pair look alike.
 """
 from __future__ import annotations
 
@@ -23,7 +27,7 @@ import math
 import numpy as np
 import torch
 
-METRICS = ("cos", "to", "l1", "l2", "cosdist", "hellinger")
+METRICS = ("cos", "to", "l1", "l2", "cosdist", "hellinger", "corr")
 
 
 def as_descriptors(x, name: str = "X") -> torch.Tensor:
@@ -55,6 +59,11 @@ def cosine(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return (x / nx.clamp_min(1e-300)) @ (y / ny.clamp_min(1e-300)).T
 
 
+def correlation(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Pearson correlation of every row of x with every row of y (a constant row correlates 0 with anything)."""
+    return cosine(x - x.mean(dim=1, keepdim=True), y - y.mean(dim=1, keepdim=True))
+
+
 def _pair(x, y):
     x = as_descriptors(x, "X")
     y = x if y is None else as_descriptors(y, "Y").to(device=x.device, dtype=x.dtype)
@@ -74,6 +83,8 @@ def distance(x, y=None, metric: str = "l2") -> torch.Tensor:
     x, y = _pair(x, y)
     if metric in ("cos", "cosdist"):
         return (1 - cosine(x, y)).clamp_min(0)
+    if metric == "corr":
+        return 1 - correlation(x, y)
     p, q = normalise_rows(x), normalise_rows(y)
     if metric == "to":  # Σ min(p, q) = (Σp + Σq − ‖p − q‖₁)/2 holds for any non-negative rows, empty ones too
         overlap = (p.sum(1)[:, None] + q.sum(1)[None, :] - torch.cdist(p, q, p=1)) / 2
@@ -92,6 +103,8 @@ def similarity(x, y=None, metric: str = "cos") -> torch.Tensor:
     if metric in ("cos", "cosdist"):
         x, y = _pair(x, y)
         return cosine(x, y)
+    if metric == "corr":
+        return correlation(*_pair(x, y))
     if metric in ("to", "l1"):
         return 1 - distance(x, y, "to")
     if metric == "l2":

@@ -33,7 +33,8 @@ def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | 
             print(f"  {stream}: {n}/{len(streams[stream])} frames  (total {done['n']}/{total}, {rate:.1f} frames/s)",
                   flush=True)
 
-    name = f"env{cfg.env}-{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
+    imagery = "" if cfg.imagery == "sim" else f"{cfg.imagery}-"
+    name = f"env{cfg.env}-{imagery}{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
     info = write_dataset(out, streams, name=name, classes=list(world.class_names), progress=progress)
     if not quiet:
         print(f"wrote {out}: {len(info.streams)} streams × {frames} frames in {time.perf_counter() - start:.1f} s")
@@ -45,6 +46,8 @@ def main(argv=None) -> None:
     ap.add_argument("--env", type=int, choices=(1, 2), default=1)
     ap.add_argument("--preset", choices=("paper", "small"), default="small")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--imagery", choices=("sim", "photo"), default="sim",
+                    help="sim: procedural seafloor classes; photo: classes textured with real photographs")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--robots", type=int, default=12, help="multiple of 4 (4 quadrants × parts)")
     ap.add_argument("--frames", type=int, default=None, help="frames per robot (default: paper 250, small 70)")
@@ -52,8 +55,9 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     if (a.out / "dataset.json").exists():
         ap.error(f"{a.out} already holds a dataset; choose another --out or delete it")
-    print(f"building env {a.env}, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
-    make_dataset(WorldConfig(env=a.env, preset=a.preset, seed=a.seed), a.out, a.robots, a.frames, a.single_robot)
+    print(f"building env {a.env}, {a.imagery} imagery, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
+    make_dataset(WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.out, a.robots,
+                 a.frames, a.single_robot)
 
 
 if __name__ == "__main__":

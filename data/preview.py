@@ -27,13 +27,13 @@ def label_image(labels: np.ndarray) -> np.ndarray:
     return img
 
 
-def draw_preview(env: int, preset: str, seed: int, out: Path, frames_shown: int = 3) -> None:
+def draw_preview(env: int, preset: str, seed: int, out: Path, frames_shown: int = 3, imagery: str = "sim") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    world = make_world(WorldConfig(env=env, preset=preset, seed=seed))
+    world = make_world(WorldConfig(env=env, preset=preset, seed=seed, imagery=imagery))
     plans = team_plan(world, 12)
     renderer = Renderer(world)
     fig = plt.figure(figsize=(12, 6.2), dpi=72)
@@ -50,7 +50,8 @@ def draw_preview(env: int, preset: str, seed: int, out: Path, frames_shown: int 
         i = int(frac * (len(plans[name].poses) - 1))
         x, y = plans[name].poses[i, :2, 3]
         ax.plot([x], [y], "o", ms=6, mfc="none", mec="red", mew=1.5)
-    ax.set_title(f"Env {env} ({preset}, {world.size:.0f} m, seed {seed}): classes and 12 robot paths", fontsize=9)
+    ax.set_title(f"Env {env} ({imagery} imagery, {preset}, {world.size:.0f} m, seed {seed}): classes and 12 robot paths",
+                 fontsize=9)
     ax.tick_params(labelsize=7)
     handles = [Patch(color=PALETTE[k], label=n) for k, n in enumerate(world.class_names)]
     fig.legend(handles=handles, loc="lower left", ncol=5, fontsize=7, frameon=False, bbox_to_anchor=(0.01, 0.0))
@@ -76,9 +77,10 @@ def main(argv=None) -> None:
     ap.add_argument("--env", type=int, choices=(1, 2), default=1)
     ap.add_argument("--preset", choices=("paper", "small"), default="paper")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--imagery", choices=("sim", "photo"), default="sim")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
-    draw_preview(a.env, a.preset, a.seed, a.out)
+    draw_preview(a.env, a.preset, a.seed, a.out, imagery=a.imagery)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ lighting / vignetting, a per-frame exposure jitter, and sensor noise.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -78,7 +78,9 @@ class Renderer:
                  textures: Optional[TextureBank] = None):
         self.world, self.cfg = world, cfg
         self.camera = camera or default_camera(cfg)
-        self.textures = textures or build_textures(cfg.texture, world.class_names)
+        # Photo worlds draw their tints and photo scales from the world's seed; sim textures are fixed.
+        tex_cfg = cfg.texture if world.cfg.imagery == "sim" else replace(cfg.texture, seed=world.cfg.seed)
+        self.textures = textures or build_textures(tex_cfg, world.class_names)
         self.rays = camera_rays(self.camera)
         self.ray_len = np.linalg.norm(self.rays, axis=1).astype(np.float32)
         self.light = light_map(self.camera, cfg)

@@ -1,8 +1,9 @@
 """Per-class appearance at the scale a camera 4 m up sees it: seamless texture tiles and micro-relief tiles.
 
-Each class combines a procedural pattern with, for some classes, one of scikit-image's bundled CC0 photos
+Each `sim` class combines a procedural pattern with, for some classes, one of scikit-image's bundled CC0 photos
 (brick, grass, gravel), tinted and scaled. Looks are meant to be distinct but not trivially separable:
 the two sand shades differ subtly, and the corals differ more in texture than in colour.
+Classes named after a photo of data/photos.py (the `photo` imagery) are that photo, tiled.
 """
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ import numpy as np
 from scipy import ndimage
 from skimage import data as skdata
 
+from data.photos import PHOTOS
+from data.photos import photo_tile as real_photo_tile
 from data.world import CLASS_NAMES, smooth_noise_periodic
 
 # name: (base RGB, contrast, micro-relief amplitude in metres)
@@ -147,6 +150,13 @@ def build_textures(cfg: TextureConfig = TextureConfig(), class_names: tuple = CL
     rgb = np.empty((len(class_names), t, t, 3), np.uint8)
     relief = np.empty((len(class_names), t, t), np.float32)
     for k, name in enumerate(class_names):
+        if name in PHOTOS:
+            tile, pat = real_photo_tile(name, t, cfg.texel_m, rng)
+            rgb[k] = np.clip(tile * 255.0, 0, 255).astype(np.uint8)
+            relief[k] = 0.03 * np.tanh(pat / 2.0)
+            continue
+        if name not in LOOKS:
+            raise ValueError(f"no texture recipe for class {name!r}")
         base, contrast, amp = LOOKS[name]
         pat = class_pattern(name, t, rng)
         rgb[k] = colourise(pat, base, contrast, rng)

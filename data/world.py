@@ -1,8 +1,10 @@
 """Procedural 2.5-D seafloor: a semantic class map and a height map, deterministic by seed.
 
 World frame: x east, y north, z up (metres); the origin is the south-west corner of the area.
-Env 1: sand dominates and every class recurs in every quadrant.
+Env 1: every class recurs in every quadrant (with `sim` imagery, sand dominates).
 Env 2: each quadrant holds mostly its own classes, so robots in different quadrants see little in common.
+Imagery `sim` gives ten procedural seafloor classes; `photo` gives eight classes textured with real photographs
+(data/photos.py), drawn per seed.
 """
 from __future__ import annotations
 
@@ -26,6 +28,34 @@ RELIEF_BUMPS = np.array([0.00, 0.00, 0.35, 0.08, 0.05, 0.15, 0.55, 0.45, 0.40, 0
 RELIEF_ROUGH = np.array([0.01, 0.02, 0.12, 0.05, 0.03, 0.04, 0.05, 0.10, 0.04, 0.06], np.float32)
 
 PRESETS = {"paper": 250.0, "small": 60.0}
+IMAGERY = ("sim", "photo")
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """The classes of a world and how each shapes the floor; `dominant` get Env 1's bias, `quadrants` Env 2's."""
+    class_names: tuple
+    relief_bumps: np.ndarray     # (C,) metres of smooth bumps (coral heads, boulders)
+    relief_rough: np.ndarray     # (C,) metres of rough small-scale noise
+    dominant: tuple
+    quadrants: tuple             # (SW, SE, NW, NE) tuples of class ids
+
+
+SIM_TERRAIN = Terrain(CLASS_NAMES, RELIEF_BUMPS, RELIEF_ROUGH, SAND, ENV2_QUADRANT_CLASSES)
+
+
+def photo_terrain(seed: int, n_classes: int = 8) -> Terrain:
+    """Real-photo classes drawn by seed, no dominant class, two classes per quadrant in Env 2, random relief."""
+    from data.photos import photo_classes
+    names = photo_classes(seed, n_classes)
+    rng = np.random.default_rng([seed, 37])
+    quads = tuple(tuple(range(q, n_classes, 4)) for q in range(4))
+    return Terrain(names, rng.uniform(0.0, 0.5, n_classes).astype(np.float32),
+                   rng.uniform(0.01, 0.1, n_classes).astype(np.float32), (), quads)
+
+
+def terrain_for(cfg: "WorldConfig") -> Terrain:
+    return SIM_TERRAIN if cfg.imagery == "sim" else photo_terrain(cfg.seed)
 
 
 @dataclass
@@ -41,12 +71,15 @@ class WorldConfig:
     env2_own_bias: float = 2.4          # Env 2: preference for a quadrant's own classes
     terrain_amp_m: float = 1.0          # gentle large-scale hills under everything
     boundary_warp_m: float = 0.3        # sub-cell wiggle of class boundaries (labels follow it exactly)
+    imagery: str = "sim"                # "sim" (procedural classes) or "photo" (real photographs, drawn by seed)
 
     def __post_init__(self):
         if self.env not in (1, 2):
             raise ValueError(f"WorldConfig.env must be 1 or 2, got {self.env!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"WorldConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.imagery not in IMAGERY:
+            raise ValueError(f"WorldConfig.imagery must be one of {IMAGERY}, got {self.imagery!r}")
         if self.size_m is None:
             self.size_m = PRESETS[self.preset]
         if self.size_m <= 0 or self.resolution_m <= 0:
@@ -128,42 +161,42 @@ def smooth_noise(shape: tuple[int, int], sigma_cells: float, rng: np.random.Gene
     return (f - f.mean()) / (f.std() + 1e-8)
 
 
-def class_priors(cfg: WorldConfig, g: int) -> np.ndarray:
+def class_priors(cfg: WorldConfig, terrain: Terrain, g: int) -> np.ndarray:
     """(C, G, G) additive class preference per location: sand bias (Env 1) or quadrant ownership (Env 2)."""
-    c = len(CLASS_NAMES)
+    c = len(terrain.class_names)
     prior = np.zeros((c, g, g), np.float32)
     if cfg.env == 1:
-        prior[list(SAND)] += cfg.sand_bias
+        prior[list(terrain.dominant)] += cfg.sand_bias
         return prior
     # Env 2: a soft quadrant membership so the borders between quadrants are not ruler-straight.
     ramp = 1.0 / (1.0 + np.exp(-(np.arange(g) - g / 2) / (g / 40)))
     east, north = ramp[None, :], ramp[:, None]
     member = [(1 - east) * (1 - north), east * (1 - north), (1 - east) * north, east * north]
-    for q, own in enumerate(ENV2_QUADRANT_CLASSES):
+    for q, own in enumerate(terrain.quadrants):
         for k in own:
             prior[k] += cfg.env2_own_bias * member[q]
     return prior - cfg.env2_own_bias * 0.5
 
 
-def generate_class_map(cfg: WorldConfig, g: int, rng: np.random.Generator) -> np.ndarray:
+def generate_class_map(cfg: WorldConfig, terrain: Terrain, g: int, rng: np.random.Generator) -> np.ndarray:
     """Argmax over per-class random fields (two scales) plus the environment's priors."""
     s1 = cfg.patch_scale_m / cfg.resolution_m
     s2 = cfg.large_scale_m / cfg.resolution_m
-    prior = class_priors(cfg, g)
+    prior = class_priors(cfg, terrain, g)
     scores = np.empty_like(prior)
-    for k in range(len(CLASS_NAMES)):
+    for k in range(len(terrain.class_names)):
         scores[k] = 0.7 * smooth_noise((g, g), s1, rng) + 0.6 * smooth_noise((g, g), s2, rng) + prior[k]
     return np.argmax(scores, axis=0).astype(np.uint8)
 
 
-def generate_height(cfg: WorldConfig, class_map: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def generate_height(cfg: WorldConfig, terrain: Terrain, class_map: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Gentle hills plus class relief: coral heads rise, rock is rough, sand is flat."""
     g = class_map.shape[0]
     r = cfg.resolution_m
     hills = cfg.terrain_amp_m * smooth_noise((g, g), 40.0 / r, rng)
     bumps = np.maximum(smooth_noise((g, g), 0.6 / r, rng), 0.0)
     rough = smooth_noise((g, g), 0.25 / r, rng)
-    relief = RELIEF_BUMPS[class_map] * bumps + RELIEF_ROUGH[class_map] * rough
+    relief = terrain.relief_bumps[class_map] * bumps + terrain.relief_rough[class_map] * rough
     relief = ndimage.gaussian_filter(relief, 1.0)   # no cliffs at class boundaries
     return (hills + relief).astype(np.float32)
 
@@ -185,11 +218,13 @@ def smooth_noise_periodic(n: int, sigma: float, rng: np.random.Generator) -> np.
 def make_world(cfg: WorldConfig) -> World:
     rng = np.random.default_rng([cfg.seed, cfg.env, 7])
     g = int(round(cfg.size_m / cfg.resolution_m))
-    class_map = generate_class_map(cfg, g, rng)
-    height = generate_height(cfg, class_map, rng)
+    terrain = terrain_for(cfg)
+    class_map = generate_class_map(cfg, terrain, g, rng)
+    height = generate_height(cfg, terrain, class_map, rng)
     shade = (1.0 + 0.08 * smooth_noise((g, g), 3.0 / cfg.resolution_m, rng)).astype(np.float32)
     warp = generate_warp(cfg, rng)
-    return World(cfg=cfg, class_map=class_map, height=height, shade=shade, warp=warp, warp_res_m=0.05)
+    return World(cfg=cfg, class_map=class_map, height=height, shade=shade, warp=warp, warp_res_m=0.05,
+                 class_names=terrain.class_names)
 
 
 def class_fractions(world: World, quadrant: Optional[int] = None) -> np.ndarray:

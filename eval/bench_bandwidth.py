@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", required=True, type=Path, help="run folder with one sub-folder per robot")
     ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes)")
     ap.add_argument("--dataset", default=None, help="dataset folder: ground truth from its labelled frames")
-    ap.add_argument("--method", default="clear-cos-auto")
+    ap.add_argument("--method", default="clear-corr-auto")
     ap.add_argument("--robots", default="r[0-9]*", help="glob of the robot folders inside --run")
     ap.add_argument("--out", type=Path, default=Path("reports/bandwidth"))
     a = ap.parse_args(argv)

@@ -4,7 +4,7 @@
 
 For the first N robots of a trained dataset (runs reused from eval/experiment.py) it prints the AMI of:
   * no matching        every robot's topics kept apart (the floor);
-  * the recommended    clear-cos-auto, with its number of global labels;
+  * the recommended    clear-corr-auto, with its number of global labels;
   * oracle matching    each robot topic sent to the ground-truth class most of its cells hold: the best any
                        topic-level matching can do with these local maps (topics that mix classes stay mixed);
   * the single robot   one model over every stream.

@@ -17,13 +17,16 @@ from pathlib import Path
 import numpy as np
 
 from data.atomic_files import atomic_write
-from eval.fusion import METHODS, RECOMMENDED, fuse_snapshots, parse_method
+from eval.fusion import FLOWBACK, RECOMMENDED, FusedMap, parse_method, team_topics
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
-from eval.metrics import CellGroundTruth, score_map
-from eval.protocol import ProtocolConfig, frames_seen, run_trial, single_scores, summarise_trials, timeline
+from eval.metrics import CellGroundTruth, score_map, viewing_leak
+from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
+                           single_scores, summarise_trials, timeline)
 from eval.report import write_results
-from eval.runs import RunConfig, code_version, exchange_bytes, ground_truth_for, train_dataset
+from eval.runs import (RunConfig, code_version, exchange_bytes, ground_truth_for, lda_snapshot, robot_documents,
+                       train_dataset)
 from train.snapshot import Snapshot
+from train.teamtopics import encode_team
 
 
 @dataclass
@@ -48,11 +51,12 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
     key = hashlib.sha256(repr((runs.root.name, cfg.protocol, code_version(("clear", "eval")))).encode()).hexdigest()[:10]
     partial = out / f".partial-{name}-{key}.json"
     done = load_partial(partial)
+    team = team_inputs(runs, cfg)
     for trial in range(cfg.protocol.trials):
         if str(trial) in done:
             continue
         t0 = time.time()
-        done[str(trial)] = run_trial(runs.final, gt, trial, cfg.protocol)
+        done[str(trial)] = run_trial(team, gt, trial, cfg.protocol)
         atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
         log(f"{name}: trial {trial + 1}/{cfg.protocol.trials} fused in {time.time() - t0:.1f}s")
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
@@ -61,12 +65,45 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         "ami": summarise_trials(trials),
         "single": {"mean": single["single"], "std": 0.0},
         "single-merged": {"mean": single["single-merged"], "std": 0.0},
-        "bytes_per_exchange": {m: exchange_bytes(list(runs.final.values()), m) for m in cfg.protocol.methods},
+        "bytes_per_exchange": {m: method_bytes(team, m) for m in cfg.protocol.methods},
         "robots": sorted(runs.final),
         "cells_per_robot": float(np.mean([len(s.local_map.cell_ids) for s in runs.final.values()])),
+        "viewing_leak": leak_summary(runs.final.values(), gt),
     }
-    figures(name, runs, gt, entry, out, cfg)
+    if LDA in cfg.protocol.methods:
+        lda_single = lda_snapshot(runs.run_dir("single"), runs.single, cfg.runs)
+        entry["lda-single"] = {"mean": score_map(lda_single.local_map.cell_ids, lda_single.local_map.labels(), gt).ami,
+                               "std": 0.0}
+        entry["viewing_leak_lda"] = leak_summary(team.lda.values(), gt)
+    if FLOWBACK in cfg.protocol.methods:   # downlink: the team topics of a fusion of every robot, per robot
+        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(team_topics(list(runs.final.values())), name))}
+    figures(name, runs, team, gt, entry, out, cfg)
     return name, entry
+
+
+def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
+    """The final snapshots, plus what the flow-back and LDA rows need when they are among the methods."""
+    methods = cfg.protocol.methods
+    docs = {s: robot_documents(runs.run_dir(s), snap, cfg.runs)[0] for s, snap in runs.final.items()} \
+        if FLOWBACK in methods else None
+    lda = None
+    if LDA in methods:
+        log(f"{runs.name}: scikit-learn LDA peer on every robot's cells")
+        lda = {s: lda_snapshot(runs.run_dir(s), snap, cfg.runs) for s, snap in runs.final.items()}
+    return TeamInputs(runs.final, docs, lda)
+
+
+def method_bytes(team: TeamInputs, method: str) -> int:
+    """Uplink bytes per robot per exchange that a method's fusion needs (flow-back: the recommended matching's)."""
+    if method == LDA:
+        return exchange_bytes(list(team.lda.values()), RECOMMENDED)
+    return exchange_bytes(list(team.final.values()), RECOMMENDED if method == FLOWBACK else method)
+
+
+def leak_summary(snaps, gt: CellGroundTruth) -> dict:
+    """Mean over robots of AMI(topic, word-total octile) and AMI(class, word-total octile)."""
+    pairs = [viewing_leak(s.local_map.cell_ids, s.local_map.labels(), s.local_map.word_totals, gt) for s in snaps]
+    return {"topic": float(np.mean([p[0] for p in pairs])), "class": float(np.mean([p[1] for p in pairs]))}
 
 
 def load_partial(path: Path) -> dict:
@@ -84,11 +121,14 @@ def load_partial(path: Path) -> dict:
         return {}
 
 
-def figures(name: str, runs, gt: CellGroundTruth, entry: dict, out: Path, cfg: ExperimentConfig) -> None:
+def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict, out: Path, cfg: ExperimentConfig) -> None:
     plot_ami_vs_robots(entry["ami"], {k: entry[k] for k in ("single", "single-merged")},
                        f"{name}: AMI vs robots fused", out / f"fig4_{name}.png")
     snaps = [runs.final[s] for s in sorted(runs.final)]
-    fused = {m: fuse_snapshots(snaps, m, cfg.protocol.fusion) for m in cfg.protocol.methods}
+    fused = {m: fused_map(team, sorted(runs.final), m, cfg.protocol.fusion) for m in cfg.protocol.methods}
+    s = runs.single
+    fused["single"] = FusedMap(s.local_map.cell_ids, s.local_map.coords, s.local_map.labels(),
+                               np.zeros(len(s.local_map.cell_ids), np.int64), s.local_map.word_totals, [s.robot], "single")
     plot_maps(gt, fused, runs.cell_size, f"{name}: ground truth and fused maps ({len(snaps)} robots)", out / f"fig5_{name}.png")
     if runs.series and min(len(v) for v in runs.series.values()) > 0:
         tl = timeline(runs.series, gt, cfg.timeline_methods, cfg.protocol.fusion, progress=log)
@@ -103,19 +143,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", nargs="+", required=True, type=Path)
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--methods", nargs="+", default=list(METHODS))
+    ap.add_argument("--methods", nargs="+", default=list(PROTOCOL_METHODS))
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
     a = ap.parse_args(argv)
     for m in a.methods:  # refuse a typo before hours of training, not after
         try:
-            parse_method(m)
+            if m != LDA:
+                parse_method(m)
         except ValueError as e:
             ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
                            RunConfig(run_root=a.runs, max_frames=a.max_frames))
-    results = {"recommended": RECOMMENDED, "datasets": {}}
+    results = {"recommended": FLOWBACK, "datasets": {}}
     t0 = time.time()
     for d in a.dataset:
         if not (d / "dataset.json").is_file():

@@ -40,11 +40,12 @@ def ensure_dataset(path: Path, frames: int, robots: int) -> Path:
     return path
 
 
-def ensure_vocabulary(path: Path) -> Path:
-    """One vocabulary for the mission, built before the robots start (12 processes must not each build it)."""
+def ensure_vocabulary(dataset: Path, path: Path) -> Path:
+    """The mission vocabulary (the first frames of every stream), built once before the robots start (12
+    processes must not each build it); what `python train/vocab.py --dataset DIR --out V.npz` writes."""
     if not path.exists():
-        from train.vocab import training_vocabulary
-        training_vocabulary().save(path)
+        from train.vocab import mission_vocabulary
+        mission_vocabulary([dataset]).save(path)
     return path
 
 
@@ -114,7 +115,7 @@ def main(argv=None) -> int:
     print("preparing dataset, vocabulary and ground truth (cached after the first run)...", flush=True)
     dataset = ensure_dataset(Path("datasets") / f"fleet-demo-env1-small-f{a.frames}", a.frames, 12)
     streams = [f"r{i:02d}" for i in range(a.robots)]
-    vocab = ensure_vocabulary(out / "vocab.npz")
+    vocab = ensure_vocabulary(dataset, out / f"vocab-{dataset.name}.npz")
     gt = ensure_ground_truth(dataset, [f"r{i:02d}" for i in range(12)], out / "ground_truth.npz")
     cfg_path = demo_config(free_port()).save(out / "fleet.json")
     node_out = out / "node"
@@ -168,6 +169,10 @@ def main(argv=None) -> int:
     if per:
         mean = sum(v["bytes_per_exchange"] for v in per.values()) / len(per)
         print(f"bytes per robot per exchange: mean {mean:.0f} over {len(per)} robots; counters {rep.get('counters')}")
+    team = rep.get("team_topics", {})
+    if team.get("rounds_sent"):
+        print(f"team topics sent back: {team['rounds_sent']} rounds, {team['bytes_per_round']:.0f} bytes each "
+              f"(downlink, per robot); robots labelling with team topics at the end: {team['robots_on_team_labels']}")
     print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
           f"took {time.monotonic() - t0:.0f} s")
     return 0 if rep.get("last_fusion") else 1

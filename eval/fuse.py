@@ -23,10 +23,12 @@ from typing import Callable
 
 import numpy as np
 
+from eval.fusion import fuse_snapshots, fuse_with_reported_team_labels
 from train.fleet import FleetConfig
 from train.messages import MessageError, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
-from train.transport import fleet_key, open_session, robot_from_key
+from train.teamtopics import TeamTopics, encode_team
+from train.transport import fleet_key, open_session, robot_from_key, team_key
 
 log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
@@ -51,8 +53,7 @@ class RobotState:
 
 
 def fuse_map(snaps: list[Snapshot], method: str):
-    """The one place the node calls fusion (the lead's eval.fusion)."""
-    from eval.fusion import fuse_snapshots
+    """Plain fusion of the robots' own topics (eval.fusion); the node's default adds the team topics."""
     return fuse_snapshots(snaps, method=method)
 
 
@@ -69,10 +70,16 @@ def load_ground_truth(path: str | Path):
 
 class FusionNode:
     KEEP_KEYFRAMES = 2  # per robot: a delta that arrives after the next keyframe can still be decoded
+    KEEP_TEAM_ROUNDS = 8  # team topics of this many past fusions: robots' team labels refer to one of them
 
     def __init__(self, cfg: FleetConfig, out_dir: str | Path, clock: Callable[[], float] = time.monotonic,
-                 fuse_fn: Callable = fuse_map, ground_truth=None):
+                 fuse_fn: Callable | None = None, ground_truth=None, publish_team: Callable[[bytes], None] | None = None):
+        """fuse_fn(snaps, method) → FusedMap replaces the default fusion (tests); the default, with
+        cfg.team_topics, also makes each round's team topics and hands their message to publish_team."""
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
+        self.publish_team = publish_team
+        self.teams: dict[int, TeamTopics] = {}
+        self.bytes_out: list[int] = []
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.gt = ground_truth if ground_truth is not None else (
@@ -225,6 +232,13 @@ class FusionNode:
                 self.latest[robot] = snap
                 self._fix_mission(snap)  # caches written before cell size / V were kept in state.json
         self.dirty = bool(self.latest)
+        for f in sorted(self.cache.glob("team-*.npz")):   # the rounds robots' team labels may refer to
+            try:
+                z = np.load(f)
+                self.teams[int(f.stem.split("-", 1)[1])] = TeamTopics(int(f.stem.split("-", 1)[1]),
+                                                                       str(z["vocab_hash"]), z["topic_word"])
+            except (OSError, ValueError, KeyError) as e:
+                log.warning("cache: skipping team topics %s (%s)", f, e)
         log.info("recovered %d robots from %s", len(self.latest), self.cache)
 
     def _recover_keyframe(self, robot: str, st: RobotState, key_seq: int) -> None:
@@ -256,8 +270,24 @@ class FusionNode:
             self.last_fuse, self.dirty = self.clock(), False  # same inputs would fail again: wait for news
             return None
 
+    def _default_fuse(self, snaps: list[Snapshot]):
+        if not self.cfg.team_topics:
+            return fuse_map(snaps, self.cfg.fusion_method)
+        round_ = max([int(time.time() * 1000), *(r + 1 for r in self.teams)])  # increasing, also over restarts
+        fused, team = fuse_with_reported_team_labels(snaps, self.teams, round_, self.cfg.fusion_method)
+        self.teams[round_] = team
+        for r in sorted(self.teams)[:-self.KEEP_TEAM_ROUNDS]:
+            del self.teams[r]
+            (self.cache / f"team-{r}.npz").unlink(missing_ok=True)
+        np.savez(self.cache / f"team-{round_}.npz", topic_word=team.topic_word, vocab_hash=np.array(team.vocab_hash))
+        if self.publish_team is not None:
+            data = encode_team(team, self.cfg.mission)
+            self.publish_team(data)
+            self.bytes_out.append(len(data))
+        return fused
+
     def _fuse(self, snaps: list[Snapshot]) -> dict:
-        fused = self.fuse_fn(snaps, self.cfg.fusion_method)
+        fused = self.fuse_fn(snaps, self.cfg.fusion_method) if self.fuse_fn is not None else self._default_fuse(snaps)
         self.last_fuse, self.dirty, self.fusions = self.clock(), False, self.fusions + 1
         result = {"fusion": self.fusions, "robots": len(snaps), "cells": int(len(fused.cell_ids)),
                   "labels": int(len(np.unique(fused.labels))) if len(fused.labels) else 0,
@@ -276,6 +306,10 @@ class FusionNode:
                 "bytes_per_robot": {r: {"messages": len(b), "bytes": int(sum(b)),
                                         "bytes_per_exchange": float(np.mean(b))}
                                     for r, b in sorted(self.bytes_in.items())},
+                "team_topics": {"rounds_sent": len(self.bytes_out), "bytes_per_round": float(np.mean(self.bytes_out))
+                                if self.bytes_out else 0.0,
+                                "robots_on_team_labels": sum(s.local_map.team_labels is not None
+                                                             for s in self.latest.values())},
                 "last_fusion": self.last_result}
 
     def write_outputs(self, fused, result: dict) -> None:
@@ -326,11 +360,12 @@ def close_transport(session, sub) -> None:
 
 
 def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None, ground_truth=None,
-             ready_file: str | Path | None = None, fuse_fn: Callable = fuse_map,
+             ready_file: str | Path | None = None, fuse_fn: Callable | None = None,
              stop: threading.Event | None = None) -> FusionNode:
     """Serve until duration_s elapses, `stop` is set, or SIGINT/SIGTERM (main thread); a final fusion and the
     report always get written."""
     node = FusionNode(cfg, out, ground_truth=ground_truth, fuse_fn=fuse_fn)
+    team_pub = None
     inbox: queue.Queue = queue.Queue(maxsize=10000)
     stop = stop or threading.Event()
 
@@ -351,6 +386,9 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
             old[s] = signal.signal(s, on_signal)
         session = open_session(cfg.transport, "node")
         sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
+        if cfg.team_topics:
+            team_pub = session.declare_publisher(team_key(cfg.mission))
+            node.publish_team = team_pub.put
         if ready_file:
             Path(ready_file).write_text("ready\n")
         t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -363,7 +401,12 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
             node.maybe_fuse()
     finally:
         try:
-            close_transport(session, sub)
+            node.publish_team = None   # the final fusion after the transport closes sends nothing
+            try:
+                if team_pub is not None:
+                    team_pub.undeclare()
+            finally:
+                close_transport(session, sub)
             while not inbox.empty():
                 node.receive(*inbox.get_nowait())
             if node.dirty:

@@ -9,25 +9,33 @@ import numpy as np
 
 import clear
 from train.snapshot import Snapshot, TopicDescriptor
+from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team
 
-# Methods of the paper's protocol plus shoal's own default; `single`/`single-merged` are runs, not matchings.
-METHODS = ("clear-cos-auto", "clear-cos-0.75", "clear-to-0.75", "hungarian-l1", "hungarian-l2",
+# Methods of the paper's protocol plus shoal's own; `single`/`single-merged` are runs, not matchings.
+# clear-corr-*: shoal's variant (lifted descriptors, correlation, own-topic merge); -auto picks τ per mission.
+FLOWBACK = "flowback"   # the recommended matching, then team topics flow back and every robot re-infers its cells
+METHODS = ("clear-corr-0.5", "clear-corr-auto", "clear-cos-0.75", "clear-to-0.75", "hungarian-l1", "hungarian-l2",
            "hungarian-cos", "spectral", "id")
-RECOMMENDED = "clear-cos-auto"
+# The recommended matching (flowback builds on it): τ = 0.5, the best fixed τ on the training worlds of both kinds;
+# the label-free stable τ (clear-corr-auto) is up to 0.05 below it there (README), so it is not the default yet.
+RECOMMENDED = "clear-corr-0.5"
+CLEAR_METRICS = ("cos", "to", "corr")
 log = logging.getLogger("shoal.fusion")
 
 
-@dataclass
+@dataclass(frozen=True)
 class FusionConfig:
-    """Settings of shoal's own variant (clear-<metric>-auto); defaults chosen on a training world (README).
+    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults chosen on training worlds (README).
 
-    auto_tau: None = the label-free valley of the similarity histogram, a number = that fixed τ.
-    weighting: "none", or "lift" = descriptors divided by the team's mean word distribution before the
-    similarity, so words every terrain shares (colour casts, blur) stop making unrelated topics look alike.
+    merge_own: a robot's own duplicate topics may merge (CLEAR without per-view distinctness).
+    weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so
+    words every terrain shares (colour casts, blur) stop making unrelated topics look alike; or "none".
+    tau_step, tau_upper: the grid of the stable-τ search (clear.stable_threshold) for -auto.
     """
-    auto_merge_own: bool = True
-    auto_tau: float | None = 0.80
+    merge_own: bool = True
     weighting: str = "lift"
+    tau_step: float = 0.02
+    tau_upper: float = 0.85
     hungarian_max_distance: float | None = None
 
 
@@ -80,18 +88,19 @@ def parse_method(method: str) -> tuple[str, str | None, float | str | None]:
     """'clear-cos-0.75' → ('clear', 'cos', 0.75); 'hungarian-l2' → ('hungarian', 'l2', None); 'id' → ('id', None, None)."""
     parts = method.split("-")
     kind = parts[0]
-    if kind in ("id", "spectral") and len(parts) == 1:
+    if kind in ("id", "spectral", FLOWBACK) and len(parts) == 1:
         return kind, None, None
     if kind == "hungarian" and len(parts) == 2 and parts[1] in ("l1", "l2", "cos"):
         return kind, parts[1], None
-    if kind == "clear" and len(parts) == 3 and parts[1] in ("cos", "to"):
+    if kind == "clear" and len(parts) == 3 and parts[1] in CLEAR_METRICS:
         if parts[2] == "auto":
             return kind, parts[1], "auto"
         try:
             return kind, parts[1], float(parts[2])
         except ValueError:
             pass
-    raise ValueError(f"unknown matching method {method!r}; known: {', '.join(METHODS)} (clear-<cos|to>-<tau|auto>)")
+    raise ValueError(f"unknown matching method {method!r}; known: {', '.join(METHODS + (FLOWBACK,))} "
+                     f"(clear-<cos|to|corr>-<tau|auto>)")
 
 
 def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
@@ -101,6 +110,8 @@ def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConf
     X = np.concatenate(descriptors, axis=0).astype(np.float64)
     if kind == "id":
         raise ValueError("'id' matching uses topic indices, not descriptors; see fuse_snapshots")
+    if kind == FLOWBACK:
+        raise ValueError("'flowback' needs every robot's cell documents; see fuse_with_team_topics")
     if kind == "hungarian":
         dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[metric]
         m = clear.match_hungarian(_distributions(X), sizes, metric=dist, max_distance=cfg.hungarian_max_distance)
@@ -108,13 +119,11 @@ def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConf
     P = _distributions(X)
     if kind == "spectral":
         return clear.match_spectral(_similarity(P, "cos"), sizes).labels.cpu().numpy()
-    if tau == "auto":
-        sim = _similarity(reweight(P, cfg.weighting), metric)
-        t = pick_threshold(sim, sizes) if cfg.auto_tau is None else cfg.auto_tau
-        m = clear.match(clear.association_graph(sim, t), sizes, distinct=not cfg.auto_merge_own)
-    else:
-        m = clear.match(clear.association_graph(_similarity(P, metric), float(tau)), sizes)
-    return m.labels.cpu().numpy()
+    ours = metric == "corr"   # shoal's variant; cos/to are the paper's (raw descriptors, one topic per robot)
+    sim = _similarity(reweight(P, cfg.weighting) if ours else P, metric)
+    distinct = not (ours and cfg.merge_own)
+    t = choose_tau(sim, sizes, X.sum(axis=1), distinct, cfg) if tau == "auto" else float(tau)
+    return clear.match(clear.association_graph(sim, t), sizes, distinct=distinct).labels.cpu().numpy()
 
 
 def reweight(P: np.ndarray, weighting: str) -> np.ndarray:
@@ -130,13 +139,13 @@ def _similarity(P: np.ndarray, metric: str) -> np.ndarray:
     return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
 
 
-def pick_threshold(sim: np.ndarray, sizes: Sequence[int]) -> float:
-    """Label-free τ from the similarity distribution; one robot alone uses its own topics' pairs."""
-    try:
-        return clear.auto_threshold(sim, sizes if len(sizes) > 1 else None)
-    except ValueError as e:  # too few or identical similarities: no valley to find
-        log.warning("automatic τ unavailable (%s); using τ = %.2f", e, clear.DEFAULT_TAU)
-        return clear.DEFAULT_TAU
+def choose_tau(sim: np.ndarray, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
+    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold), each topic
+    weighted by its word mass. Too few topics to judge (< 3) → every topic apart (τ above any similarity)."""
+    if len(sim) < 3:
+        return float(np.max(sim)) + 1.0
+    return clear.stable_threshold(sim, sizes, weights=weights, step=cfg.tau_step, upper=cfg.tau_upper,
+                                  distinct=distinct).tau
 
 
 def _distributions(X: np.ndarray) -> np.ndarray:
@@ -169,28 +178,90 @@ def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: Fu
         if not snaps:
             raise ValueError("no robot has a non-empty map to fuse")
     tables = topic_tables(snaps, method, cfg)
-    labels = np.concatenate([t[s.local_map.labels()] for t, s in zip(tables, snaps)]).astype(np.int64)
-    keep = labels >= 0  # a cell whose topic has no weight (inconsistent input) has no global label
-    if not keep.all():
-        log.warning("fusion: %d cells whose topic carries no weight are left out", int((~keep).sum()))
+    labels = [t[s.local_map.labels()] for t, s in zip(tables, snaps)]
+    unlabelled = int(sum((lab < 0).sum() for lab in labels))
+    if unlabelled:  # a cell whose topic has no weight (inconsistent input) has no global label
+        log.warning("fusion: %d cells whose topic carries no weight are left out", unlabelled)
+    return _fused_from_labels(snaps, labels, method)
+
+
+def team_topics(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig(),
+                round_: int = 0) -> TeamTopics:
+    """The fusion's global topics as word distributions: what flows back to every robot."""
+    check_compatible(snaps)
+    tables = topic_tables(snaps, method, cfg)
+    return pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
+
+
+def nearest_topics(old: np.ndarray, new: np.ndarray, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
+    """For each row of `old` (word distributions), the index of the most similar row of `new` (correlation of
+    descriptors lifted by the mean of `new`, as the matching compares topics)."""
+    mean = new.mean(axis=0, keepdims=True) + 1e-6
+    lift = (lambda p: p / mean) if cfg.weighting == "lift" else (lambda p: p)  # noqa: E731
+    return _similarity_between(lift(_distributions(old.astype(np.float64))),
+                               lift(_distributions(new.astype(np.float64)))).argmax(axis=1)
+
+
+def _similarity_between(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    sim = clear.similarity(x, y, metric="corr")
+    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+
+
+def fuse_with_reported_team_labels(snaps: Sequence[Snapshot], teams: dict[int, TeamTopics], round_: int,
+                                   method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig()
+                                   ) -> tuple[FusedMap, TeamTopics]:
+    """The fleet's flow-back fusion. CLEAR on every robot's own topics gives the global labels and this round's
+    team topics; a robot that labelled its cells with the team topics of an earlier round (`teams` holds the
+    rounds this node sent) keeps those labels, each translated to the current global label whose team topic is
+    nearest. Robots without team labels (or of a round the node no longer knows) are labelled as in fusion."""
+    check_compatible(snaps)
+    tables = topic_tables(snaps, method, cfg)
+    team = pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
+    labels = []
+    for s, t in zip(snaps, tables):
+        lab = t[s.local_map.labels()] if len(s.local_map.cell_ids) else np.zeros(0, np.int64)
+        old = teams.get(s.local_map.team_round) if s.local_map.team_labels is not None else None
+        if old is not None:
+            tl = s.local_map.team_labels
+            ok = (tl >= 0) & (tl < old.num_topics)
+            lab = np.where(ok, nearest_topics(old.topic_word, team.topic_word, cfg)[np.where(ok, tl, 0)], lab)
+        labels.append(lab)
+    return _fused_from_labels(snaps, labels, method), team
+
+
+def _fused_from_labels(snaps: Sequence[Snapshot], labels: Sequence[np.ndarray], method: str) -> FusedMap:
+    """FusedMap of every robot's cells with the given global labels (cells labelled -1 are left out)."""
+    lab = np.concatenate(labels).astype(np.int64) if labels else np.zeros(0, np.int64)
+    keep = lab >= 0
     cat = lambda f, dt: np.concatenate([f(s).astype(dt) for s in snaps])[keep]  # noqa: E731
     return FusedMap(
         cell_ids=cat(lambda s: s.local_map.cell_ids, np.int64), coords=cat(lambda s: s.local_map.coords, np.float64),
-        labels=labels[keep],
+        labels=lab[keep],
         robot=np.concatenate([np.full(len(s.local_map.cell_ids), i, np.int64) for i, s in enumerate(snaps)])[keep],
         weights=cat(lambda s: s.local_map.word_totals, np.float64), robots=[s.robot for s in snaps], method=method)
 
 
-def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig()) -> Snapshot:
-    """'single-merged': one robot's duplicate topics merged by the same CLEAR step as clear-cos-auto
-    (same weighting and τ, distinct=False, one view) — the fair single-robot comparison."""
+def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray], method: str = RECOMMENDED,
+                          cfg: FusionConfig = FusionConfig()) -> tuple[FusedMap, TeamTopics]:
+    """The flow-back row: fuse, send the team topics back, and let every robot label its cells by re-inferring them
+    with the team topics (docs[r]: robot r's cell documents, in its local map's cell order). The robots then name
+    every terrain by one global topic id, so the fused map needs no further matching."""
+    for s, d in zip(snaps, docs):
+        if d.shape[0] != len(s.local_map.cell_ids):
+            raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
+    team = team_topics(snaps, method, cfg)
+    return _fused_from_labels(snaps, [reinfer_with_team(d, team).argmax(axis=1) for d in docs], FLOWBACK), team
+
+
+def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig(), method: str = RECOMMENDED) -> Snapshot:
+    """'single-merged': one robot's duplicate topics merged by the same CLEAR step as `method` (a clear-corr
+    method: same weighting and τ rule, distinct=False, one view) — the fair single-robot comparison."""
+    if parse_method(method)[:2] != ("clear", "corr"):
+        raise ValueError(f"merging a robot's own topics needs a clear-corr method, got {method!r}")
     used = snap.descriptor.used_topics(snap.local_map)
     if len(used) == 0:
         raise ValueError(f"robot {snap.robot}: an empty map has no topics to merge")
-    P = _distributions(snap.descriptor.topic_word[used].astype(np.float64))
-    sim = _similarity(reweight(P, cfg.weighting), "cos")
-    t = pick_threshold(sim, [len(used)]) if cfg.auto_tau is None else cfg.auto_tau
-    labels = clear.match(clear.association_graph(sim, t), [len(used)], distinct=False).labels.cpu().numpy()
+    labels = match_topics([snap.descriptor.topic_word[used]], method, cfg)
     table = np.zeros(snap.descriptor.num_topics, dtype=np.int64)
     table[used] = labels
     K = int(labels.max()) + 1

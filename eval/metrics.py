@@ -75,6 +75,26 @@ def _compact(votes: np.ndarray) -> np.ndarray:
     return np.concatenate([pairs, np.bincount(inv.ravel(), weights=votes[:, 2]).astype(np.int64)[:, None]], axis=1)
 
 
+def word_total_octiles(word_totals: np.ndarray) -> np.ndarray:
+    """Each cell's octile (0..7) of the map's word totals: how often and how fully it was seen."""
+    edges = np.quantile(word_totals, np.linspace(0, 1, 9)[1:-1])
+    return np.searchsorted(edges, word_totals, side="right")
+
+
+def viewing_leak(cell_ids: np.ndarray, labels: np.ndarray, word_totals: np.ndarray, gt: CellGroundTruth
+                 ) -> tuple[float, float]:
+    """(AMI(topic, word-total octile), AMI(class, word-total octile)) over the labelled cells of one map.
+
+    Topics of terrain, not of viewing: the first should not exceed the second (labels explain, never choose)."""
+    truth = gt.lookup(cell_ids)
+    keep = truth >= 0
+    if keep.sum() < 2:
+        return 0.0, 0.0
+    octile = word_total_octiles(np.asarray(word_totals, np.float64)[keep])
+    return (float(adjusted_mutual_info_score(octile, np.asarray(labels)[keep], average_method="max")),
+            float(adjusted_mutual_info_score(octile, truth[keep], average_method="max")))
+
+
 @dataclass
 class MapScore:
     ami: float

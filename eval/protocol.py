@@ -6,15 +6,28 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from eval.fusion import METHODS, FusionConfig, fuse_snapshots, merge_own_topics
+from eval.fusion import (FLOWBACK, METHODS, RECOMMENDED, FusedMap, FusionConfig, fuse_snapshots, fuse_with_team_topics,
+                         merge_own_topics)
 from eval.metrics import CellGroundTruth, score_map
 from train.snapshot import Snapshot
+
+LDA = "lda"   # the scikit-learn LDA peer per robot, fused by the recommended matching
+PROTOCOL_METHODS = METHODS + (FLOWBACK, LDA)
+
+
+@dataclass
+class TeamInputs:
+    """What a trial fuses, per stream: final snapshots, and for the flow-back and LDA rows the robots' cell
+    documents and the LDA peer's snapshots (None when those rows are not run)."""
+    final: dict[str, Snapshot]
+    docs: dict[str, np.ndarray] | None = None
+    lda: dict[str, Snapshot] | None = None
 
 
 @dataclass
 class ProtocolConfig:
     trials: int = 10
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = PROTOCOL_METHODS
     max_robots: int | None = None  # None = every stream of the dataset
     seed: int = 0
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -35,15 +48,34 @@ def score_fusion(snaps: Sequence[Snapshot], method: str, gt: CellGroundTruth, cf
     return score_map(fused.cell_ids, fused.labels, gt).ami
 
 
-def run_trial(snaps: dict[str, Snapshot], gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
+def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionConfig) -> FusedMap:
+    """One method's fused map of the chosen robots."""
+    if method == FLOWBACK:
+        if team.docs is None:
+            raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
+        return fuse_with_team_topics([team.final[s] for s in chosen], [team.docs[s] for s in chosen],
+                                     RECOMMENDED, cfg)[0]
+    if method == LDA:
+        if team.lda is None:
+            raise ValueError("the lda row needs the LDA peer's snapshots (TeamInputs.lda)")
+        return fuse_snapshots([team.lda[s] for s in chosen], RECOMMENDED, cfg)
+    return fuse_snapshots([team.final[s] for s in chosen], method, cfg)
+
+
+def score_method(team: TeamInputs, chosen: Sequence[str], method: str, gt: CellGroundTruth, cfg: FusionConfig) -> float:
+    fused = fused_map(team, chosen, method, cfg)
+    return score_map(fused.cell_ids, fused.labels, gt).ami
+
+
+def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
     """{method: {n: ami}} for one trial over robot counts 1..N."""
-    streams = sorted(snaps)
+    streams = sorted(team.final)
     n_max = min(cfg.max_robots or len(streams), len(streams))
     out: dict[str, dict[str, float]] = {m: {} for m in cfg.methods}
     for n in range(1, n_max + 1):
-        chosen = [snaps[s] for s in robot_subset(streams, n, trial, cfg.seed)]
+        chosen = robot_subset(streams, n, trial, cfg.seed)
         for m in cfg.methods:
-            out[m][str(n)] = score_fusion(chosen, m, gt, cfg.fusion)
+            out[m][str(n)] = score_method(team, chosen, m, gt, cfg.fusion)
     return out
 
 

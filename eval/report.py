@@ -14,10 +14,16 @@ ROWS = [  # (method key, row name, similarity/distance) in the paper's order, sh
     ("spectral", "Spectral (Pachauri 2013)", "cosine similarity"),
     ("clear-to-0.75", "CLEAR, τ = 0.75", "topic overlap"),
     ("clear-cos-0.75", "CLEAR, τ = 0.75 (paper)", "cosine similarity"),
-    ("clear-cos-auto", "CLEAR, shoal's default ({auto})", "cosine similarity"),
+    ("clear-corr-auto", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})",
+     "correlation of lifted descriptors"),
+    ("clear-corr-0.5", "CLEAR, shoal's matching: τ = 0.5 ({variant})", "correlation of lifted descriptors"),
+    ("flowback", "shoal's matching + team topics flow back, robots re-infer their cells", "correlation of lifted descriptors"),
+    ("lda", "scikit-learn LDA per robot, fused by shoal's matching", "correlation of lifted descriptors"),
     ("single", "Single robot", "—"),
-    ("single-merged", "Single robot, own topics merged", "cosine similarity"),
+    ("single-merged", "Single robot, own topics merged", "correlation of lifted descriptors"),
+    ("lda-single", "scikit-learn LDA, single robot", "—"),
 ]
+SINGLE_ROWS = ("single", "single-merged", "lda-single")
 
 
 def table1(results: dict) -> str:
@@ -29,7 +35,7 @@ def table1(results: dict) -> str:
         cells = []
         for n in names:
             d = results["datasets"][n]
-            if key in ("single", "single-merged"):
+            if key in SINGLE_ROWS:
                 v = d.get(key)
             else:
                 per_n = d["ami"].get(key, {})
@@ -37,16 +43,14 @@ def table1(results: dict) -> str:
             cells.append("—" if v is None else f"{v['mean']:.3f} ({v.get('std', 0.0):.3f})")
         if any(c != "—" for c in cells):
             mark = " **(recommended)**" if key == results.get("recommended") else ""
-            row = row.format(auto=describe_auto(FusionConfig()))
+            row = row.format(variant=describe_variant(FusionConfig()))
             lines.append(f"| {row}{mark} | {metric} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
-def describe_auto(c: FusionConfig) -> str:
-    tau = "histogram-valley τ" if c.auto_tau is None else f"τ = {c.auto_tau:g}"
-    parts = [tau] + ([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + \
-        (["own-topic merge"] if c.auto_merge_own else [])
-    return ", ".join(parts)
+def describe_variant(c: FusionConfig) -> str:
+    parts = ([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + (["own-topic merge"] if c.merge_own else [])
+    return ", ".join(parts) or "plain descriptors"
 
 
 def _n_max(results: dict, name: str) -> int:

@@ -13,15 +13,18 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+import torch
 
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from eval.fusion import parse_method
 from eval.metrics import CellGroundTruth, cell_ground_truth
+from models.cell_counts import CellMap
+from models.lda import LdaConfig, fit_lda
 from train.config import RobotConfig, TrainConfig
 from train.messages import CompressionConfig, encode_snapshot
-from train.online import run_robot
-from train.snapshot import Snapshot, TopicDescriptor
+from train.online import checkpoint_path, run_robot
+from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.vocab import vocabulary_for_dataset
 
 SINGLE = "single"
@@ -33,6 +36,7 @@ class RunConfig:
     max_frames: int | None = None     # first N frames of each stream (quick runs); None = all
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
     gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
+    lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
 
     def with_topics(self, k: int | None) -> "RunConfig":
         """The same runs with k topics per robot (None: unchanged); used by the K sweeps."""
@@ -50,6 +54,42 @@ class DatasetRuns:
     series: dict[str, list[Snapshot]]            # stream → periodic snapshots, in time order
     single: Snapshot | None                      # one robot over every stream in sequence (None: not run)
     single_series: list[Snapshot]
+
+    def run_dir(self, stream: str) -> Path:
+        return self.root / stream
+
+
+def robot_cell_map(run_dir: Path) -> CellMap:
+    """A finished robot's cell map (counts per cell), from its last checkpoint."""
+    ck = torch.load(checkpoint_path(run_dir), map_location="cpu", weights_only=False)["shoal"]
+    return CellMap.from_state({"ids": ck["map_ids"].numpy(), "counts": ck["map_counts"].numpy(), "V": ck["V"],
+                               "cell_size": ck["cell_size"]})
+
+
+def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(documents, counts) of a finished robot's cells in its final snapshot's cell order (what the robot itself
+    holds: the flow-back re-inference and the LDA peer run on them)."""
+    cmap = robot_cell_map(run_dir)
+    if not np.array_equal(cmap.ids, snap.local_map.cell_ids):
+        raise ValueError(f"{run_dir}: checkpoint cells differ from the final snapshot's")
+    m = cfg.robot.model
+    w = m.doc_neighbour_weight if m.neighbour_input else 0.0
+    return cmap.documents(cfg.robot.cells.neighbour_radius, w), cmap.counts.copy()
+
+
+def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:
+    """The scikit-learn LDA peer on this robot's cells (cached beside the run)."""
+    key = hashlib.sha256(repr(cfg.lda).encode()).hexdigest()[:8]
+    path = run_dir / f"lda-{key}.npz"
+    if path.is_file():
+        return Snapshot.load(path)
+    docs, counts = robot_documents(run_dir, snap, cfg)
+    theta, tw = fit_lda(docs, counts, cfg.lda)
+    out = replace(snap, descriptor=TopicDescriptor(tw, tw.sum(axis=1)),
+                  local_map=LocalMap(snap.local_map.cell_ids, snap.local_map.coords, snap.local_map.word_totals, theta),
+                  extra=dict(snap.extra, model="sklearn-lda"))
+    out.save(path)
+    return out
 
 
 def stream_frames(dataset: Path, stream: str, max_frames: int | None) -> Iterator[Frame]:

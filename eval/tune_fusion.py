@@ -4,9 +4,10 @@
     python eval/tune_fusion.py --dataset datasets/train-env1-paper datasets/train-env2-paper --K 8 12 16 24 \
         --taus 0.75 0.8 0.85 --only-default-kind          # the K table: topics per robot, judged by the fused map
 
-Each candidate is a FusionConfig for clear-cos-auto; it is scored like the experiment (random subsets of
-robots, AMI against that world's ground truth). The winner becomes FusionConfig's defaults, by hand, with this
-table in the README, so the evaluation data's labels never choose anything.
+Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
+weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
+The winner becomes the defaults, by hand, with this table in the README, so the evaluation data's labels never
+choose anything.
 """
 from __future__ import annotations
 
@@ -18,25 +19,25 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import log
-from eval.fusion import RECOMMENDED, FusionConfig
+from eval.fusion import FusionConfig
 from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, train_dataset
 
 
-TAUS = (None, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)  # None = the label-free histogram valley
+TAUS = (None, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 
 
-def candidates(taus=TAUS, only_default_kind: bool = False) -> list[FusionConfig]:
+def candidates(taus=TAUS, only_default_kind: bool = False) -> list[tuple[str, FusionConfig]]:
     """Every τ × own-topic merge × weighting; `only_default_kind` keeps the default's merge and weighting."""
     d = FusionConfig()
-    merges, weightings = ((d.auto_merge_own,), (d.weighting,)) if only_default_kind else ((False, True), ("none", "lift"))
-    return [FusionConfig(auto_merge_own=m, auto_tau=t, weighting=w)
+    merges, weightings = ((d.merge_own,), (d.weighting,)) if only_default_kind else ((False, True), ("none", "lift"))
+    return [("clear-corr-auto" if t is None else f"clear-corr-{t:g}", FusionConfig(merge_own=m, weighting=w))
             for t, m, w in itertools.product(taus, merges, weightings)]
 
 
-def describe(c: FusionConfig) -> str:
-    tau = "valley" if c.auto_tau is None else f"{c.auto_tau:.2f}"
-    return f"τ={tau:6s} merge_own={str(c.auto_merge_own):5s} weighting={c.weighting}"
+def describe(c: tuple[str, FusionConfig]) -> str:
+    method, cfg = c
+    return f"{method:16s} merge_own={str(cfg.merge_own):5s} weighting={cfg.weighting}"
 
 
 def main(argv=None) -> int:
@@ -48,10 +49,11 @@ def main(argv=None) -> int:
     ap.add_argument("--single", action="store_true", help="also train the single robot, for reference")
     ap.add_argument("--K", type=int, nargs="+", default=[RunConfig().robot.model.num_topics],
                     help="topics per robot: each K trains its own robots, and its candidates are scored apart")
-    ap.add_argument("--taus", type=float, nargs="+", default=None, help="fixed τ values (default: all, and the valley)")
+    ap.add_argument("--taus", type=float, nargs="+", default=None,
+                    help="fixed τ values (default: 0.3 … 0.8); the stable τ (auto) is always a candidate")
     ap.add_argument("--only-default-kind", action="store_true", help="keep the default merge and weighting")
     a = ap.parse_args(argv)
-    per_k = candidates(tuple(a.taus) if a.taus else TAUS, a.only_default_kind)
+    per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind)
     cands = [(K, c) for K in a.K for c in per_k]
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
@@ -64,11 +66,12 @@ def main(argv=None) -> int:
         cells = " | ".join(f"{v:.3f}" for v in scores[c].ravel())
         print(f"| K={cands[c][0]:<3d} {describe(cands[c][1])} | {cells} | {mean[c]:.3f} |")
     K, best = cands[int(np.argmax(mean))]
-    print(f"best: K={K} {describe(best)}  (default now: K={RunConfig().robot.model.num_topics} {describe(FusionConfig())})")
+    print(f"best: K={K} {describe(best)}  (default now: K={RunConfig().robot.model.num_topics} "
+          f"{describe(('clear-corr-auto', FusionConfig()))})")
     return 0
 
 
-def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, FusionConfig]], scores: np.ndarray) -> None:
+def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionConfig]]], scores: np.ndarray) -> None:
     """Adds each (index, candidate)'s mean AMI per robot count into scores[index, robot count], for robots with
     K topics; logs the paper's references at all robots (and the single robot with --single)."""
     cfg = RunConfig(run_root=a.runs).with_topics(K)
@@ -79,8 +82,8 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, FusionConfig]], sc
         n = min(n, len(streams))
         for t in range(a.trials):
             snaps = [runs.final[s] for s in robot_subset(streams, n, t, seed=12345)]
-            for i, c in cands:
-                scores[i, r] += score_fusion(snaps, RECOMMENDED, gt, c) / a.trials
+            for i, (method, c) in cands:
+                scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
     for m in ("clear-cos-0.75", "hungarian-l2"):
         log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "
             f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")

@@ -115,6 +115,15 @@ class CellMap:
             out[hit] += self._counts[nb[hit, j]]
         return out
 
+    def documents(self, radius: int, neighbour_weight: float, chunk: int = 4096) -> np.ndarray:
+        """(M, V) every cell's words plus `neighbour_weight` × its cross neighbours' (the topic model's document)."""
+        out = self.counts.copy()
+        if neighbour_weight and radius > 0:
+            for s in range(0, len(self), chunk):
+                rows = np.arange(s, min(s + chunk, len(self)))
+                out[rows] += neighbour_weight * self.neighbour_counts(rows, radius)
+        return out
+
     def coords(self) -> np.ndarray:
         return cell_centres(self.ids, self.cell_size)
 

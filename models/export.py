@@ -14,16 +14,16 @@ from torch import nn
 
 from models.backbone import BackboneConfig, load_backbone
 from models.cells import _BITS, _OFF
-from models.topic_model import TopicModel, encoder_input
+from models.topic_model import TopicModel, encoder_input, refine_theta
 from models.vocabulary import Vocabulary
-from models.words import frame_words_tensor
+from models.words import WordExtractor, WordsConfig, frame_words_tensor
 
 _B1, _B2 = 1 << _BITS, 1 << (2 * _BITS)   # models.cells packing as multipliers (ids = k0·B2 + k1·B1 + k2)
 
 
 class OnboardTopicMap(nn.Module):
     def __init__(self, model: TopicModel, vocab: Vocabulary, cell_size: float, neighbour_radius: int,
-                 min_depth: float, max_depth: float):
+                 min_depth: float, max_depth: float, border_px: int):
         super().__init__()
         self.backbone = load_backbone(BackboneConfig(cut=vocab.cfg.backbone_cut))
         mean, comps, centres = vocab.tensors()
@@ -31,6 +31,10 @@ class OnboardTopicMap(nn.Module):
         self.register_buffer("comps", comps)
         self.register_buffer("centres", centres)
         self.enc, self.mu, self.bn_mu = model.enc, model.mu, model.bn_mu
+        self.register_buffer("phi", model.topic_word().detach().clone())
+        self.input_norm = model.cfg.input_norm
+        self.doc_weight = float(model.cfg.doc_neighbour_weight) if model.cfg.neighbour_input else 0.0
+        self.refine_iters, self.border = model.cfg.refine_iters, border_px
         self.stride = self.backbone.stride
         self.hue_bins, self.intensity_bins = vocab.cfg.hue_bins, vocab.cfg.intensity_bins
         self.sat_threshold = vocab.cfg.sat_threshold
@@ -52,6 +56,8 @@ class OnboardTopicMap(nn.Module):
         vi = torch.clamp(torch.round(v).long(), 0, depth.shape[0] - 1)
         z = depth[vi, ui].double()
         valid = torch.isfinite(z) & (z > 0) & (z >= self.min_depth) & (z <= self.max_depth)
+        valid &= (u >= self.border) & (u < depth.shape[1] - self.border) & (v >= self.border) & \
+            (v < depth.shape[0] - self.border)   # as models.words.inside_border
         z = torch.where(valid, z, torch.zeros_like(z))
         x = (u - camera[2]) / camera[0] * z
         y = (v - camera[3]) / camera[1] * z
@@ -93,15 +99,18 @@ class OnboardTopicMap(nn.Module):
         nb = self.neighbour_counts(uniq, counts) if self.radius > 0 else torch.zeros_like(counts)
         if uniq.shape[0] == 0:
             return uniq, torch.zeros(0, self.mu.out_features)
-        hid = self.enc(encoder_input(counts, nb, self.neighbour_input))
-        return uniq, torch.softmax(self.bn_mu(self.mu(hid)), dim=1)
+        hid = self.enc(encoder_input(counts, nb, self.neighbour_input, self.input_norm))
+        theta = torch.softmax(self.bn_mu(self.mu(hid)), dim=1)
+        docs = counts + self.doc_weight * nb if self.doc_weight != 0.0 else counts
+        return uniq, refine_theta(self.phi, docs, theta, self.refine_iters)
 
 
 def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) -> Path:
     """Script and save the onboard module; cfg is a train.config.RobotConfig (cells settings)."""
     c = cfg.cells
     model = copy.deepcopy(model).eval()   # the onboard module shares layers with it: never flip the caller's mode
-    onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth)
+    onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth,
+                              cfg.words.border_px)
     for p in onboard.parameters():
         p.requires_grad_(False)   # inference only: outputs are plain tensors
     mod = torch.jit.script(onboard)
@@ -112,17 +121,17 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) 
 
 
 @torch.no_grad()
-def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backbone=None) -> Tuple:
+def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backbone=None,
+                       border_px: int = WordsConfig.border_px) -> Tuple:
     """The eager pipeline on one frame (what the onboard module must reproduce): (cell ids, θ) numpy."""
     from models.cell_counts import CellMap, count_frame_words
-    from models.words import WordExtractor, WordsConfig
-    words = WordExtractor(vocab, WordsConfig(cache_dir=""), backbone)(frame)
+    words = WordExtractor(vocab, WordsConfig(cache_dir="", border_px=border_px), backbone)(frame)
     cm = CellMap(vocab.size, cells.cell_size)
     rows = cm.add(count_frame_words(words, frame, vocab.size, cells))
     was = model.training
     model.eval()
     x = torch.from_numpy(cm.counts[rows])
     nb = torch.from_numpy(cm.neighbour_counts(rows, cells.neighbour_radius))
-    theta = model.theta(x, nb)
+    theta = model.map_theta(x, nb)
     model.train(was)
     return cm.ids[rows], theta.numpy()

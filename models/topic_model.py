@@ -1,9 +1,12 @@
 """Neural variational topic model (AVITM family, LDA-style decoder) over depth-cell word counts.
 
-Encoder: a cell's counts and its cross-neighbours' summed counts → logistic-normal posterior N(mu, diag σ²)
-over the softmax basis. Prior: Laplace approximation of Dirichlet(α). Decoder: p(w | θ) = θ · softmax(B),
-so topic k's word distribution is φ_k = softmax(B_k). Collapse guards (AVITM): batch-norm without scale on mu
-and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
+Encoder: a cell's word proportions and its cross-neighbours' (square roots, so the input does not depend on how
+many words a cell holds) → logistic-normal posterior N(mu, diag σ²) over the softmax basis. Prior: Laplace
+approximation of Dirichlet(α). Decoder: p(w | θ) = θ · softmax(B), so topic k's word distribution is
+φ_k = softmax(B_k), started at the observed word frequency. Collapse guards (AVITM): batch-norm without scale on
+mu and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
+Map inference is semi-amortised: the encoder's θ starts a few EM steps of θ under the decoder's topics, on the
+cell's words plus half its neighbours' (ROST's spatial prior), so a cell's label rests on its evidence.
 """
 from __future__ import annotations
 
@@ -22,9 +25,13 @@ class TopicModelConfig:
     hidden: int = 100
     dropout: float = 0.2
     alpha: float = 1.0           # symmetric Dirichlet prior concentration
-    neighbour_input: bool = True  # feed the cross-neighbour counts to the encoder (ROST's spatial prior)
+    neighbour_input: bool = True  # use the cross-neighbour counts (encoder input and document: ROST's spatial prior)
     max_doc_words: float = 3000.0  # reconstruction counts scaled down to at most this many words per cell (measured: 300 < 1000 < 3000 ≈ no cap)
     kl_weight: float = 1.0
+    input_norm: str = "hellinger"  # encoder input: sqrt of word proportions (length-invariant), or "log1p" counts
+    doc_neighbour_weight: float = 0.5  # a cell's document: its words + this × its neighbours' (also in map inference)
+    background_init: bool = True  # start every topic at the log word frequency of the first cells (+ noise)
+    refine_iters: int = 20        # EM steps of θ under the decoder at map time (0 = the encoder's θ)
 
 
 def laplace_prior(alpha: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -43,12 +50,20 @@ def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor, prior_mu: torch.Tensor, 
                   + torch.log(prior_var) - logvar).sum(dim=1)
 
 
-def encoder_input(counts: torch.Tensor, neighbour_counts: torch.Tensor, use_neighbours: bool) -> torch.Tensor:
-    """log1p of the counts (cells accumulate thousands of words; log keeps the input scale bounded)."""
-    x = torch.log1p(counts)
+def encoder_input(counts: torch.Tensor, neighbour_counts: torch.Tensor, use_neighbours: bool,
+                  norm: str = "log1p") -> torch.Tensor:
+    """Square roots of the word proportions (a unit vector whatever the word total), or log1p of the counts."""
+    x = counts
     if use_neighbours:
-        x = torch.cat([x, torch.log1p(neighbour_counts)], dim=1)
-    return x
+        x = torch.cat([counts, neighbour_counts], dim=1)
+    if norm != "hellinger":
+        return torch.log1p(x)
+    V = counts.shape[1]
+    own = torch.sqrt(x[:, :V] / x[:, :V].sum(dim=1, keepdim=True).clamp_min(1e-6))
+    if not use_neighbours:
+        return own
+    nb = torch.sqrt(x[:, V:] / x[:, V:].sum(dim=1, keepdim=True).clamp_min(1e-6))
+    return torch.cat([own, nb], dim=1)
 
 
 class TopicModel(nn.Module):
@@ -67,9 +82,19 @@ class TopicModel(nn.Module):
         pm, pv = laplace_prior(torch.full((self.K,), float(cfg.alpha)))
         self.register_buffer("prior_mu", pm)
         self.register_buffer("prior_var", pv)
+        self.register_buffer("decoder_ready", torch.tensor(not cfg.background_init))
+
+    @torch.no_grad()
+    def init_decoder(self, counts: torch.Tensor) -> None:
+        """Topics start at the observed word frequency plus noise: a uniform start leaves the decoder far from the
+        data (e.g. 92 % of its mass on visual words where cells hold one third), and Adam needs thousands of
+        steps to move it."""
+        freq = counts.sum(dim=0) + 0.5
+        self.B.copy_(torch.log(freq / freq.sum())[None, :] + 0.5 * torch.randn_like(self.B))
+        self.decoder_ready.fill_(True)
 
     def encode(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        h = self.enc(encoder_input(counts, neighbour_counts, self.cfg.neighbour_input))
+        h = self.enc(encoder_input(counts, neighbour_counts, self.cfg.neighbour_input, self.cfg.input_norm))
         return self.bn_mu(self.mu(h)), self.bn_lv(self.logvar(h))
 
     def topic_word(self) -> torch.Tensor:
@@ -77,9 +102,18 @@ class TopicModel(nn.Module):
         return torch.softmax(self.B, dim=1)
 
     def theta(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
-        """Posterior-mean-logit topic distribution (M, K) (deterministic; used for maps and export)."""
+        """Posterior-mean-logit topic distribution (M, K) of the encoder (deterministic)."""
         mu, _ = self.encode(counts, neighbour_counts)
         return torch.softmax(mu, dim=1)
+
+    def document(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
+        w = self.cfg.doc_neighbour_weight
+        return counts + w * neighbour_counts if (w and self.cfg.neighbour_input) else counts
+
+    def map_theta(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
+        """θ (M, K) of mapped cells: the encoder's θ refined by EM under the decoder's topics."""
+        return refine_theta(self.topic_word(), self.document(counts, neighbour_counts),
+                            self.theta(counts, neighbour_counts), self.cfg.refine_iters)
 
     def loss(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Negative ELBO per cell (averaged): reconstruction of the cell's own words + KL to the prior."""
@@ -90,12 +124,23 @@ class TopicModel(nn.Module):
             theta = self.theta_drop(theta)
             theta = theta / theta.sum(dim=1, keepdim=True).clamp_min(1e-8)
         p_w = theta @ self.topic_word()
-        n = counts.sum(dim=1, keepdim=True)
-        x = counts * torch.clamp(self.cfg.max_doc_words / n.clamp_min(1.0), max=1.0)
+        x = self.document(counts, neighbour_counts)
+        n = x.sum(dim=1, keepdim=True)
+        x = x * torch.clamp(self.cfg.max_doc_words / n.clamp_min(1.0), max=1.0)
         rec = -(x * torch.log(p_w + 1e-10)).sum(dim=1)
         kl = gaussian_kl(mu, logvar, self.prior_mu, self.prior_var)
         loss = (rec + self.cfg.kl_weight * kl).mean()
         return {"loss": loss, "rec": rec.mean(), "kl": kl.mean()}
+
+
+def refine_theta(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, iters: int) -> torch.Tensor:
+    """EM for each document's topic proportions with the topics φ fixed (maximum likelihood, LDA's E-step with
+    a flat prior): θ_k ← θ_k Σ_w x_w φ_kw / p(w | θ), renormalised. Cells with no words keep their θ."""
+    for _ in range(iters):
+        p_w = (theta @ phi).clamp_min(1e-12)
+        new = theta * ((docs / p_w) @ phi.t())
+        theta = torch.where(docs.sum(dim=1, keepdim=True) > 0, new / new.sum(dim=1, keepdim=True).clamp_min(1e-12), theta)
+    return theta
 
 
 def expected_topic_word_counts(model: TopicModel, counts: torch.Tensor, theta: torch.Tensor,

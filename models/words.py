@@ -26,6 +26,8 @@ class WordsConfig:
     batch_frames: int = 4            # frames per backbone call (batching is ~2x cheaper per frame on CPU)
     cache_dir: str = "cache/words"   # "" disables the cache
     threads: int = 1                 # 2 threads only pay on a quiet machine: under load torch spin-waits (measured 20x slower)
+    border_px: int = 24              # blocks whose centre is this close to the image edge give no words: there the CNN
+                                     # sees zero padding and the view is most oblique (a per-robot viewing leak, README)
 
 
 @dataclass
@@ -51,6 +53,12 @@ def frame_words_tensor(feat: torch.Tensor, rgb: torch.Tensor, mean: torch.Tensor
     hue = torch.where(bad, torch.full_like(hue, -1), hue)
     inten = torch.where(bad, torch.full_like(inten, -1), inten)
     return torch.stack([vis, hue, inten], dim=1).reshape(B, h * w, 3).permute(0, 2, 1)
+
+
+def inside_border(pixels: np.ndarray, width: int, height: int, border: int) -> np.ndarray:
+    """Mask of pixel centres (N, 2) at least `border` pixels from every image edge."""
+    u, v = pixels[:, 0], pixels[:, 1]
+    return (u >= border) & (u < width - border) & (v >= border) & (v < height - border)
 
 
 class WordExtractor:
@@ -125,8 +133,8 @@ class WordExtractor:
                              f"does not match its camera {cam.width}x{cam.height}")
         pix = np.tile(pixel_grid(cam, self.stride), (3, 1))   # row-major blocks, as the feature map
         flat = ids.reshape(-1).astype(np.int64)
-        ok = flat >= 0
-        return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((~ok).sum() // 3))
+        ok = (flat >= 0) & inside_border(pix, cam.width, cam.height, self.cfg.border_px)
+        return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((flat < 0).sum() // 3))
 
     def extract_many(self, frames: Sequence[Frame]) -> List[Words]:
         return [self.words_from_grid(fr, g) for fr, g in zip(frames, self.grid_ids(frames))]

@@ -133,3 +133,33 @@ def test_simulated_streams_are_frames():
     frames = list(streams["r02"])
     assert [f.index for f in frames] == [0, 1, 2] and all(f.stream == "r02" for f in frames)
     assert frames[1].t > frames[0].t and frames[0].pose.shape == (4, 4)
+
+
+@pytest.mark.parametrize("env", [1, 2])
+def test_photo_worlds_use_real_photographs_drawn_by_seed(env):
+    from data.photos import PHOTOS
+    w = make_world(WorldConfig(env=env, preset="small", seed=11, imagery="photo"))
+    assert len(w.class_names) == 8 and set(w.class_names) <= set(PHOTOS)
+    frac = class_fractions(w)
+    assert (frac > 0.01).sum() == 8                  # every photo class really occurs
+    q = np.stack([class_fractions(w, k) for k in range(4)])
+    if env == 1:   # no class dominates, each recurs in most quadrants
+        assert frac.max() < 0.4 and ((q > 0.005).sum(axis=0) >= 2).all()
+    else:          # two classes own each quadrant
+        for k in range(4):
+            assert q[k, [k, k + 4]].sum() > 0.6
+    other = make_world(WorldConfig(env=env, preset="small", seed=12, imagery="photo"))
+    assert other.class_names != w.class_names        # another seed, other imagery
+    fr = simulate_streams(WorldConfig(env=env, preset="small", seed=11, imagery="photo"), 4, 2)["r00"].frame(1)
+    assert fr.rgb.shape == (240, 320, 3) and fr.rgb.std() > 5 and (fr.labels >= 0).mean() > 0.9
+
+
+def test_photo_tiles_are_seamless_and_textured():
+    from data.photos import photo_tile
+    tile, pattern = photo_tile("gravel", 256, 0.02, np.random.default_rng(0))
+    assert tile.shape == (256, 256, 3) and 0 <= tile.min() and tile.max() <= 1 and pattern.std() > 0.5
+    wrap = np.abs(tile[0] - tile[-1]).mean()          # across the seam where the tile repeats
+    inside = np.abs(np.diff(tile, axis=0)).mean()     # between neighbouring rows inside the tile
+    assert wrap < 2 * inside
+    with pytest.raises(ValueError, match="imagery"):
+        WorldConfig(imagery="cartoon")

@@ -6,7 +6,7 @@ import pytest
 from data.make_world import make_dataset
 from data.world import WorldConfig
 from eval import experiment
-from eval.fusion import METHODS
+from eval.protocol import PROTOCOL_METHODS
 
 
 @pytest.fixture(scope="module")
@@ -23,17 +23,22 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
     root, _, _ = tiny_report
     out = root / "report"
     res = json.loads((out / "results.json").read_text())
-    assert res["recommended"] in METHODS
+    assert res["recommended"] == "flowback"
     d = res["datasets"]["env2-small-seed7"]
-    for m in METHODS:
+    for m in PROTOCOL_METHODS:
         per_n = d["ami"][m]
         assert sorted(per_n, key=int) == ["1", "2", "3", "4"]
-        assert len(per_n["4"]["trials"]) == 2 and -1.0 <= per_n["4"]["mean"] <= 1.0
+        assert len(per_n["4"]["trials"]) == 2 and 0.05 < per_n["4"]["mean"] <= 1.0, m   # every map tells classes apart
         assert d["bytes_per_exchange"][m] > 0
     assert d["bytes_per_exchange"]["id"] < d["bytes_per_exchange"]["clear-cos-0.75"]  # no descriptor needed
-    assert {"single", "single-merged"} <= set(d)
+    assert d["downlink_bytes_per_robot"]["flowback"] > 0
+    assert {"single", "single-merged", "lda-single"} <= set(d)
+    for leak in (d["viewing_leak"], d["viewing_leak_lda"]):
+        assert set(leak) == {"topic", "class"} and all(-1 <= v <= 1 for v in leak.values())
     table = (out / "table1.md").read_text()
-    assert "CLEAR, τ = 0.75 (paper)" in table and "Single robot" in table
+    for row in ("CLEAR, τ = 0.75 (paper)", "Single robot", "team topics flow back", "scikit-learn LDA per robot",
+                "scikit-learn LDA, single robot"):
+        assert row in table
     for fig in ("fig4", "fig5"):  # fig6 needs periodic snapshots (every 50 frames): none in 12 frames
         assert (out / f"{fig}_env2-small-seed7.png").stat().st_size > 1000
 
@@ -73,5 +78,21 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
     assert tune_fusion.main(argv) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| K=")]
-    assert len(rows) == 2 and "best: K=" in out
+    assert len(rows) == 3 and "best: K=" in out   # τ 0.75, 0.8 and the stable τ
     assert len(list((root / "runs").glob("env2-small-seed7-*"))) == 1  # the experiment's runs were reused
+
+
+def test_ablation_script_overrides_robot_settings_and_scores_them(tiny_report, capsys):
+    from eval import ablate_model
+    from train.config import RobotConfig
+    root, ds, _ = tiny_report
+    cfg = ablate_model.override(RobotConfig(), "model.input_norm", "log1p")
+    cfg = ablate_model.override(cfg, "words.border_px", "0")
+    assert (cfg.model.input_norm, cfg.words.border_px, cfg.model.num_topics) == ("log1p", 0, RobotConfig().model.num_topics)
+    with pytest.raises(ValueError, match="no field"):
+        ablate_model.override(cfg, "model.nope", "1")
+    assert ablate_model.main(["--dataset", str(ds), "--runs", str(root / "runs"), "--variant", "default",
+                              "--variant", "few-topics", "model.num_topics=4"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| default |")
+            or line.startswith("| few-topics |")]
+    assert len(rows) == 4 and all(len(r.split("|")) == 9 for r in rows)

@@ -35,7 +35,7 @@ def _world(n=200):
 def test_clear_recovers_permuted_topics_where_id_fails():
     cells, gt = _world()
     snaps = [_robot(f"r{i}", cells, gt.classes, RNG.permutation(CLASSES), extra_unused=2) for i in range(4)]
-    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-cos-auto", "hungarian-l2", "hungarian-cos", "spectral"):
+    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-corr-auto", "clear-corr-0.5", "hungarian-l2", "hungarian-cos", "spectral"):
         f = fuse_snapshots(snaps, m)
         assert len(f.cell_ids) == 4 * len(cells)  # every robot's cells are kept
         assert score_map(f.cell_ids, f.labels, gt).ami == pytest.approx(1.0), m
@@ -50,7 +50,7 @@ def test_auto_merges_a_robots_duplicate_topics():
     cells, gt = _world()
     snaps = [_robot("r0", cells, gt.classes, np.arange(CLASSES), dup=1),
              _robot("r1", cells, gt.classes, np.array([2, 3, 0, 1]))]
-    assert score_map(*_cells_labels(fuse_snapshots(snaps, "clear-cos-auto")), gt).ami == pytest.approx(1.0)
+    assert score_map(*_cells_labels(fuse_snapshots(snaps, "clear-corr-auto")), gt).ami == pytest.approx(1.0)
     merged = merge_own_topics(snaps[0])
     assert merged.descriptor.num_topics == CLASSES
     assert score_map(merged.local_map.cell_ids, merged.local_map.labels(), gt).ami == pytest.approx(1.0)

@@ -154,3 +154,18 @@ def test_delta_zeroes_a_topic_no_longer_used_and_sends_a_newly_used_one():
     d = decode_snapshot(h, a, base)
     np.testing.assert_allclose(d.descriptor.topic_word[4:], s1.descriptor.topic_word[4:], rtol=1e-6)
     assert not d.descriptor.topic_word[3].any() and d.descriptor.topic_weights[3] == 0
+
+
+def test_team_labels_travel_and_deltas_never_cross_a_team_round():
+    from dataclasses import replace
+    s = make_snapshot(M=80)
+    team = np.arange(80) % 5
+    s1 = replace(s, local_map=replace(s.local_map, team_labels=team, team_round=9))
+    _, d = roundtrip(s1, CompressionConfig(dtype="float16", theta_top=1, compact_ids=True, deflate=True))
+    assert d.local_map.team_round == 9 and np.array_equal(d.local_map.team_labels, team)
+    enc = Encoder("m", CompressionConfig(keyframe_every=5))
+    enc.encode(s1)
+    s2 = replace(s1, frame_index=s1.frame_index + 1, local_map=replace(s1.local_map, team_round=10))
+    data = enc.encode(s2)
+    h, _ = unpack_message(data)
+    assert h["kind"] == "key"    # another round: the receiver must not overlay old team labels

@@ -57,3 +57,63 @@ def test_neighbour_input_can_be_switched_off():
     assert m.enc[0].in_features == 8
     x = torch.ones(4, 8)
     assert torch.isfinite(m.loss(x, torch.full_like(x, float("nan")))["loss"])
+
+
+def test_encoder_input_does_not_depend_on_how_many_words_a_cell_holds():
+    from models.topic_model import encoder_input
+    x = torch.poisson(torch.rand(5, 12) * 3) + 1
+    a = encoder_input(x, 2 * x, True, "hellinger")
+    b = encoder_input(10 * x, 7 * x, True, "hellinger")
+    assert torch.allclose(a, b, atol=1e-6)
+    assert torch.allclose((a[:, :12] ** 2).sum(1), torch.ones(5), atol=1e-5)   # unit vectors
+
+
+def test_em_refinement_recovers_planted_topic_mixtures():
+    from models.topic_model import refine_theta
+    g = torch.Generator().manual_seed(0)
+    phi = torch.distributions.Dirichlet(torch.full((30,), 0.1)).sample((3,))
+    truth = torch.tensor([[1.0, 0, 0], [0, 0.5, 0.5], [0.2, 0, 0.8]])
+    docs = torch.stack([torch.multinomial(t @ phi, 4000, replacement=True, generator=g).bincount(minlength=30)
+                        for t in truth]).double()
+    start = torch.full((3, 3), 1 / 3, dtype=torch.float64)
+    est = refine_theta(phi.double(), docs, start, 200)
+    assert torch.allclose(est, truth.double(), atol=0.05)
+    empty = refine_theta(phi.double(), torch.zeros(1, 30, dtype=torch.float64), start[:1], 5)
+    assert torch.allclose(empty, start[:1])   # a cell with no words keeps its start
+
+
+def test_decoder_starts_at_the_observed_word_frequency():
+    torch.manual_seed(0)
+    m = TopicModel(6, TopicModelConfig(num_topics=50, hidden=4, background_init=True))
+    assert not bool(m.decoder_ready)
+    counts = torch.tensor([[6.0, 3, 1, 0, 0, 0], [6.0, 3, 1, 0, 0, 0]])
+    m.init_decoder(counts)
+    assert bool(m.decoder_ready)
+    mean_phi = m.topic_word().mean(0)
+    assert mean_phi[0] > mean_phi[1] > mean_phi[2] > mean_phi[3]
+
+
+def test_online_model_recovers_planted_topics():
+    """Cells drawn from 3 planted word distributions: after online training the map's labels are those classes."""
+    import numpy as np
+    from sklearn.metrics import adjusted_mutual_info_score
+    from models.topic_model import refine_theta
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    V = 24
+    phi = rng.dirichlet(np.full(V, 0.1), size=3)
+    cls = rng.integers(0, 3, 600)
+    X = torch.from_numpy(np.stack([rng.multinomial(int(rng.integers(20, 400)), phi[c]) for c in cls]).astype(np.float32))
+    m = TopicModel(V, TopicModelConfig(num_topics=6, hidden=32, neighbour_input=False))
+    opt = torch.optim.Adam(m.parameters(), lr=6e-3, betas=(0.99, 0.999))
+    m.init_decoder(X)
+    for step in range(400):
+        b = X[torch.randint(0, len(X), (64,))]
+        loss = m.loss(b, b)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    m.eval()
+    with torch.no_grad():
+        labels = m.map_theta(X, X).argmax(1).numpy()
+    assert adjusted_mutual_info_score(cls, labels) > 0.8

@@ -194,3 +194,20 @@ def test_export_from_a_trained_run_maps_a_seen_frame(vocab, tmp_path):
     assert len(ids) > 0 and theta.shape == (len(ids), snap.descriptor.num_topics)
     assert torch.allclose(theta.sum(dim=1), torch.ones(len(ids), dtype=theta.dtype), atol=1e-5)
     assert np.isin(ids.numpy(), snap.local_map.cell_ids).all()
+
+
+def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_path):
+    from train.teamtopics import TeamTopics
+    rng = np.random.default_rng(0)
+    team = TeamTopics(41, vocab.hash, rng.dirichlet(np.ones(vocab.size), size=3).astype(np.float32))
+    stale = TeamTopics(1, "another-vocabulary", team.topic_word)
+    got = []
+    sources = iter([None, stale] + [team] * 10)   # none yet, then one for another vocabulary, then the team's
+    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path), tmp_path / "run", vocab=vocab,
+                     hooks=[got.append], team_source=lambda: next(sources))
+    assert got[0].local_map.team_labels is None and got[1].local_map.team_labels is None
+    lm = snap.local_map
+    assert lm.team_round == 41 and lm.team_labels.shape == lm.cell_ids.shape
+    assert set(np.unique(lm.team_labels)) <= {0, 1, 2}
+    back = Snapshot.load(tmp_path / "run" / "final_snapshot.npz")   # the file format keeps them
+    assert back.local_map.team_round == 41 and np.array_equal(back.local_map.team_labels, lm.team_labels)

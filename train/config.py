@@ -14,7 +14,7 @@ class TrainConfig:
     batch_cells: int = 128          # cells per step (BatchNorm needs real minibatches)
     newest_fraction: float = 0.5    # share of each batch drawn from the cells the newest frame touched
     min_cells: int = 16             # no step before the map holds this many cells
-    lr: float = 2e-3
+    lr: float = 6e-3
     beta1: float = 0.99             # AVITM's high-momentum Adam (a component-collapse guard)
     beta2: float = 0.999
     grad_clip: float = 20.0

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder
+from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
 from train.snapshot import Snapshot
-from train.transport import BudgetedPublisher, TransportConfig, open_session, snapshot_key
+from train.teamtopics import TeamTopics, decode_team
+from train.transport import BudgetedPublisher, TransportConfig, open_session, snapshot_key, team_key
 
 log = logging.getLogger("shoal.fleet")
 
@@ -25,10 +27,12 @@ class FleetConfig:
     compression: CompressionConfig = field(default_factory=CompressionConfig)
     vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
-    fusion_method: str = "clear-cos-auto"
+    fusion_method: str = "clear-corr-auto"
     takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
                                               # has been silent this long (then it is a restart and takes over)
     ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
+    team_topics: bool = True                  # the node sends the team topics back after each fusion; robots
+                                              # label their cells with them (the flow-back, README)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FleetConfig":
@@ -90,6 +94,41 @@ class FleetPublisher:
         self.encoder = Encoder(cfg.mission, cfg.compression)
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
+        self._team: TeamTopics | None = None
+        self._team_lock = threading.Lock()
+        self.downlink = {"received": 0, "bytes": 0, "rejected": 0, "stale": 0}
+        self.sub = None
+        if cfg.team_topics:
+            try:
+                self.sub = self.session.declare_subscriber(team_key(cfg.mission), self._on_team)
+            except BaseException:
+                self.pub.undeclare()
+                self._close_session()
+                raise
+
+    def _on_team(self, sample) -> None:
+        self.receive_team(sample.payload.to_bytes())
+
+    def receive_team(self, data: bytes) -> bool:
+        """Keep the newest valid team topics (a bad or older message is counted and dropped)."""
+        with self._team_lock:
+            self.downlink["bytes"] += len(data)
+            try:
+                team = decode_team(data, self.cfg.mission)
+            except MessageError as e:
+                self.downlink["rejected"] += 1
+                log.warning("robot %s: team topics rejected (%s)", self.robot, e)
+                return False
+            if self._team is not None and team.round <= self._team.round:
+                self.downlink["stale"] += 1
+                return False
+            self._team = team
+            self.downlink["received"] += 1
+            return True
+
+    def latest_team(self) -> TeamTopics | None:
+        with self._team_lock:
+            return self._team
 
     def _put(self, payload: bytes) -> None:
         self.pub.put(payload)
@@ -114,11 +153,13 @@ class FleetPublisher:
         s = self.out.stats
         return {"robot": self.robot, "instance": self.encoder.instance, "sent": s.sent, "dropped": s.dropped,
                 "delayed": s.delayed, "bytes_sent": s.bytes_sent,
-                "bytes_per_exchange": s.bytes_sent / s.sent if s.sent else 0.0}
+                "bytes_per_exchange": s.bytes_sent / s.sent if s.sent else 0.0, "downlink": dict(self.downlink)}
 
     def close(self) -> None:
         log.info("robot %s fleet traffic: %s", self.robot, self.report())
         try:
+            if self.sub is not None:
+                self.sub.undeclare()
             self.pub.undeclare()
         finally:
             self._close_session()

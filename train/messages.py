@@ -98,10 +98,11 @@ def inflate(body: bytes, limit: int) -> bytes:
     return out
 
 
-def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES,
-                   max_body: int | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: int | None = None,
+                   schemas: tuple = (MSG_SCHEMA, SNAPSHOT_SCHEMA)) -> tuple[dict, dict[str, np.ndarray]]:
     """Check size, magic, version, lengths, checksum and schema; return (header, arrays).
-    A zlib body may inflate to `max_body` bytes (default INFLATE_RATIO × max_bytes)."""
+    A zlib body may inflate to `max_body` bytes (default INFLATE_RATIO × max_bytes). `schemas`: the header's
+    (schema, snapshot_schema) this reader takes (snapshot_schema None for messages that carry no snapshot)."""
     if len(data) > max_bytes:
         raise MessageError("oversized", f"{len(data)} bytes > limit {max_bytes}")
     if len(data) < PREFIX.size:
@@ -122,7 +123,7 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES,
         body = payload[hlen:]
         if flags & FLAG_ZLIB:
             body = inflate(body, INFLATE_RATIO * max_bytes if max_body is None else max_body)
-        if header.get("schema") != MSG_SCHEMA or header.get("snapshot_schema") != SNAPSHOT_SCHEMA:
+        if (header.get("schema"), header.get("snapshot_schema")) != tuple(schemas):
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
         arrays, off = {}, 0
         for name, dt, shape in header["arrays"]:
@@ -218,6 +219,9 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
         out["theta"] = theta.astype(np.float32 if cfg.theta_bits == 32 else np.float16)
     if cfg.send_coords:
         out["coords"] = m.coords[sel].astype(np.float32)
+    if m.team_labels is not None:   # 65535 = a cell with no team topic
+        out["team_labels"] = np.where(m.team_labels[sel] >= 0, m.team_labels[sel], 65535).astype(np.uint16)
+        meta["team_round"] = int(m.team_round)
     return meta, out
 
 
@@ -242,7 +246,11 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
         np.put_along_axis(theta, idx, val, axis=1)
         theta = (theta / np.maximum(theta.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
     coords = a["coords"].astype(np.float32) if "coords" in a else cell_centres(ids, cell_size).astype(np.float32)
-    return LocalMap(ids, coords, wt.astype(np.float32), theta)
+    team = None
+    if "team_labels" in a:
+        t = a["team_labels"].astype(np.int64)
+        team = np.where(t == 65535, -1, t)
+    return LocalMap(ids, coords, wt.astype(np.float32), theta, team, int(h.get("team_round", -1)) if team is not None else -1)
 
 
 # --- whole messages ------------------------------------------------------------------------------------------
@@ -271,6 +279,7 @@ class Encoder:
 def _can_delta(base: Snapshot, snap: Snapshot) -> bool:
     """Deltas only add/overwrite cells and rows, so the base must be a subset of the new snapshot."""
     return (base.descriptor.topic_word.shape == snap.descriptor.topic_word.shape
+            and base.local_map.team_round == snap.local_map.team_round
             and np.isin(base.local_map.cell_ids, snap.local_map.cell_ids).all())
 
 
@@ -371,6 +380,9 @@ def _overlay(base: LocalMap, new: LocalMap) -> LocalMap:
     """Base cells, overwritten/extended by the cells a delta carries."""
     keep = ~np.isin(base.cell_ids, new.cell_ids)
     cat = lambda f: np.concatenate([f(base)[keep], f(new)])  # noqa: E731
+    team = None   # deltas never cross team rounds (_can_delta), so both carry team labels or neither
+    if base.team_labels is not None and new.team_labels is not None:
+        team = cat(lambda m: m.team_labels)
     return LocalMap(cat(lambda m: m.cell_ids), cat(lambda m: m.coords), cat(lambda m: m.word_totals),
-                    cat(lambda m: m.theta))
+                    cat(lambda m: m.theta), team, new.team_round if team is not None else -1)
 

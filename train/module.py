@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import warnings
+from typing import Callable
 
 import lightning as L
 import numpy as np
@@ -12,6 +13,7 @@ from models.cell_counts import CellMap
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
 from train.config import RobotConfig
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+from train.teamtopics import TeamTopics, reinfer_with_team
 
 # Lightning 2.6 builds torch pytree LeafSpecs, which torch 2.14 flags once per Trainer run: noise, not a fault of ours.
 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
@@ -22,8 +24,10 @@ log = logging.getLogger(__name__)
 class OnlineTopicModule(L.LightningModule):
     """Each training_step consumes one frame: accumulate its cells, then a few steps on a replay batch."""
 
-    def __init__(self, vocab_size: int, vocab_hash: str, cfg: RobotConfig):
+    def __init__(self, vocab_size: int, vocab_hash: str, cfg: RobotConfig,
+                 team_source: Callable[[], TeamTopics | None] | None = None):
         super().__init__()
+        self.team_source = team_source   # the newest team topics a fusion sent back (fleet), or None
         self.automatic_optimization = False
         self.cfg, self.vocab_hash = cfg, vocab_hash
         torch.manual_seed(cfg.train.seed)
@@ -86,6 +90,8 @@ class OnlineTopicModule(L.LightningModule):
             self._good_state = self.model_state()
         self.model.train()
         x, nb = self.batch_tensors(rows)
+        if not bool(self.model.decoder_ready):
+            self.model.init_decoder(torch.from_numpy(self.cell_map.counts))
         out = self.model.loss(x, nb)
         if not torch.isfinite(out["loss"]):
             return self.rollback("loss", reset_optimiser=False)   # no update happened: Adam moments are intact
@@ -119,7 +125,7 @@ class OnlineTopicModule(L.LightningModule):
         out = []
         for s in range(0, len(self.cell_map), chunk):
             rows = np.arange(s, min(s + chunk, len(self.cell_map)))
-            out.append(self.model.theta(*self.batch_tensors(rows)))
+            out.append(self.model.map_theta(*self.batch_tensors(rows)))
         self.model.train(was)
         return torch.cat(out) if out else torch.zeros(0, self.model.K)
 
@@ -130,12 +136,26 @@ class OnlineTopicModule(L.LightningModule):
         tw = expected_topic_word_counts(self.model, counts, theta) if len(theta) else torch.zeros(self.model.K, self.model.V)
         extra = dict(self.stats, frames_seen=self.frames_seen, cells=len(self.cell_map),
                      topics_used=topics_used(theta), num_topics=self.model.K)
+        team_labels, team_round = self.team_labels()
         return Snapshot(robot=self.cfg.robot, frame_index=int(self.last_index), t=float(self.last_t),
                         vocab_hash=self.vocab_hash, cell_size=self.cfg.cells.cell_size,
                         descriptor=TopicDescriptor(tw.numpy(), tw.sum(dim=1).numpy()),
                         local_map=LocalMap(self.cell_map.ids.copy(), self.cell_map.coords(),
-                                           self.cell_map.counts.sum(axis=1), theta.numpy()),
+                                           self.cell_map.counts.sum(axis=1), theta.numpy(), team_labels, team_round),
                         extra=extra).validate()
+
+    def team_labels(self) -> tuple[np.ndarray | None, int]:
+        """Every cell's team topic, re-inferred with the newest team topics a fusion sent (None, -1 without)."""
+        team = self.team_source() if self.team_source is not None else None
+        if team is None or len(self.cell_map) == 0:
+            return None, -1
+        if team.vocab_hash != self.vocab_hash or team.topic_word.shape[1] != self.model.V:
+            log.warning("robot %s: team topics of round %d are for another vocabulary; ignored", self.cfg.robot,
+                        team.round)
+            return None, -1
+        m, c = self.cfg.model, self.cfg.cells
+        docs = self.cell_map.documents(c.neighbour_radius, m.doc_neighbour_weight if m.neighbour_input else 0.0)
+        return reinfer_with_team(docs, team).argmax(axis=1).astype(np.int64), int(team.round)
 
     # --- checkpoints: the cell map and counters travel with the Lightning checkpoint --------------------------
     def on_save_checkpoint(self, checkpoint: dict) -> None:

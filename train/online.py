@@ -26,6 +26,7 @@ from train.config import RobotConfig
 from train.module import OnlineTopicModule, checkpoint_frames_seen
 from train.snapshot import Snapshot
 from train.stream import FrameSource, RobotStream, stream_loader
+from train.teamtopics import TeamTopics
 
 log = logging.getLogger(__name__)
 CKPT_DIR, CKPT_NAME = "checkpoints", "last"
@@ -60,8 +61,11 @@ def reader_stats(frames: FrameSource) -> dict:
 
 def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab: Optional[Vocabulary] = None,
               hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None, export: str | Path | None = None,
-              resume: bool = True) -> Snapshot:
+              resume: bool = True, team_source: Optional[Callable[[], Optional[TeamTopics]]] = None) -> Snapshot:
     """Run one robot over `frames` (an iterable, or a callable returning one); returns the final snapshot.
+
+    team_source: returns the newest team topics a fusion sent back (the fleet's downlink), or None; snapshots
+    then also label every cell with its team topic.
 
     Every snapshot's `extra` holds the module's counters, `hook_errors` and, when the frame source keeps skip
     counts (a `.skipped` mapping, as data.dataset.StreamDataset), `reader_skipped`."""
@@ -69,7 +73,7 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     out.mkdir(parents=True, exist_ok=True)
     voc = resolve_vocabulary(cfg, vocab)
     torch.set_num_threads(cfg.train.threads)
-    module = OnlineTopicModule(voc.size, voc.hash, cfg)
+    module = OnlineTopicModule(voc.size, voc.hash, cfg, team_source=team_source)
     ckpt_path = checkpoint_path(out)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
     stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
@@ -150,7 +154,8 @@ def main(argv=None) -> int:
         try:
             snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
                              export=a.export or None, resume=not a.no_resume,
-                             hooks=[fleet.on_snapshot] if fleet else None)
+                             hooks=[fleet.on_snapshot] if fleet else None,
+                             team_source=fleet.latest_team if fleet else None)
         finally:
             if fleet:
                 fleet.close()

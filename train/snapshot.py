@@ -35,11 +35,16 @@ class TopicDescriptor:
 
 @dataclass
 class LocalMap:
-    """A robot's cells: packed ids (M,), centres (M, 3), word totals (M,), topic distribution θ (M, K)."""
+    """A robot's cells: packed ids (M,), centres (M, 3), word totals (M,), topic distribution θ (M, K).
+
+    team_labels (M,): each cell's team topic (train/teamtopics.py) of fusion round `team_round`, when the robot
+    has received team topics (None before)."""
     cell_ids: np.ndarray
     coords: np.ndarray
     word_totals: np.ndarray
     theta: np.ndarray
+    team_labels: np.ndarray | None = None
+    team_round: int = -1
 
     def labels(self) -> np.ndarray:
         return np.argmax(self.theta, axis=1) if len(self.theta) else np.zeros(0, dtype=np.int64)
@@ -72,16 +77,19 @@ class Snapshot:
             raise ValueError(f"robot {self.robot}: local map shapes do not agree with {M} cells and K={tw.shape[0]}")
         if not np.isfinite(m.theta).all():
             raise ValueError(f"robot {self.robot}: local map has non-finite topic distributions")
+        if m.team_labels is not None and (m.team_labels.shape != (M,) or m.team_round < 0):
+            raise ValueError(f"robot {self.robot}: team labels must be (M,) with a round >= 0")
         return self
 
     # --- file format: one .npz, arrays plus a JSON header -------------------------------------------
     def to_bytes(self) -> bytes:
         header = {"schema": self.schema, "robot": self.robot, "frame_index": int(self.frame_index),
                   "t": float(self.t), "vocab_hash": self.vocab_hash, "cell_size": float(self.cell_size),
-                  "extra": self.extra}
+                  "extra": self.extra, "team_round": int(self.local_map.team_round)}
+        team = {} if self.local_map.team_labels is None else {"team_labels": self.local_map.team_labels.astype(np.int32)}
         buf = io.BytesIO()
         np.savez_compressed(
-            buf, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+            buf, **team, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
             topic_word=self.descriptor.topic_word.astype(np.float32),
             topic_weights=self.descriptor.topic_weights.astype(np.float32),
             cell_ids=self.local_map.cell_ids.astype(np.int64), coords=self.local_map.coords.astype(np.float32),
@@ -96,7 +104,9 @@ class Snapshot:
             snap = cls(robot=str(h["robot"]), frame_index=int(h["frame_index"]), t=float(h["t"]),
                        vocab_hash=str(h["vocab_hash"]), cell_size=float(h["cell_size"]),
                        descriptor=TopicDescriptor(z["topic_word"], z["topic_weights"]),
-                       local_map=LocalMap(z["cell_ids"], z["coords"], z["word_totals"], z["theta"]),
+                       local_map=LocalMap(z["cell_ids"], z["coords"], z["word_totals"], z["theta"],
+                                          z["team_labels"] if "team_labels" in z.files else None,
+                                          int(h.get("team_round", -1))),
                        schema=str(h["schema"]), extra=dict(h.get("extra", {})))
         except Exception as e:  # zip, json and key errors all mean the same thing to a caller
             raise ValueError(f"not a readable snapshot: {type(e).__name__}: {e}") from None

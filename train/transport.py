@@ -64,6 +64,12 @@ def fleet_key(mission: str) -> str:
     return f"shoal/{mission}/robot/*/snapshot"
 
 
+def team_key(mission: str) -> str:
+    """Where the fusion node publishes the team topics (the downlink every robot subscribes to)."""
+    snapshot_key(mission, "node")   # the same checks of the mission name
+    return f"shoal/{mission}/team/topics"
+
+
 def robot_from_key(key: str) -> str | None:
     parts = str(key).split("/")
     return parts[3] if len(parts) == 5 and parts[0] == "shoal" and parts[2] == "robot" else None

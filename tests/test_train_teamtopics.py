@@ -1,0 +1,139 @@
+"""Team topics that flow back: pooling, re-inference, the downlink message, and the fleet's use of team labels."""
+import numpy as np
+import pytest
+
+from eval.fusion import fuse_with_reported_team_labels, fuse_with_team_topics, team_topics
+from eval.metrics import CellGroundTruth, score_map
+from train.messages import MessageError, pack_message
+from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+from train.teamtopics import (TeamTopics, decode_team, encode_team, pooled_team_topics, reinfer_with_team)
+
+V, CLASSES = 40, 3
+PHI = np.random.default_rng(0).dirichlet(np.full(V, 0.1), size=CLASSES)
+
+
+def robot(name, classes, perm, rng, words=60):
+    """A robot whose topic perm[c] describes class c, with each cell's words drawn from its class."""
+    counts = np.stack([rng.multinomial(words, PHI[c]) for c in classes]).astype(np.float64)
+    K = CLASSES
+    theta = np.full((len(classes), K), 0.01)
+    theta[np.arange(len(classes)), perm[classes]] = 1.0
+    tw = np.zeros((K, V))
+    for c in range(CLASSES):
+        tw[perm[c]] = counts[classes == c].sum(0)
+    ids = np.arange(len(classes), dtype=np.int64) + 1000 * int(name[1:])
+    snap = Snapshot(name, 10, 1.0, "v", 0.8, TopicDescriptor(tw.astype(np.float32), tw.sum(1).astype(np.float32)),
+                    LocalMap(ids, np.zeros((len(ids), 3)), counts.sum(1).astype(np.float32), theta.astype(np.float32)))
+    return snap, counts
+
+
+def team(n=4, cells=90, seed=1):
+    rng = np.random.default_rng(seed)
+    out = [robot(f"r{i}", np.arange(cells) % CLASSES, rng.permutation(CLASSES), rng) for i in range(n)]
+    gt = CellGroundTruth(np.sort(np.concatenate([s.local_map.cell_ids for s, _ in out])), None)
+    gt = CellGroundTruth(gt.cell_ids, (gt.cell_ids % 1000) % CLASSES)
+    return [s for s, _ in out], [c for _, c in out], gt
+
+
+def test_pooled_team_topics_are_distributions_of_the_matched_topics():
+    tw = [np.array([[1.0, 0, 3], [0, 2, 0]]), np.array([[0, 4.0, 0], [2, 0, 6]])]
+    t = pooled_team_topics(tw, [np.array([0, 1]), np.array([1, 0])], "v", round_=7)
+    assert t.round == 7 and t.num_topics == 2
+    assert np.allclose(t.topic_word.sum(1), 1.0)
+    assert np.allclose(t.topic_word[0], [0.25, 0, 0.75], atol=1e-4) and np.allclose(t.topic_word[1], [0, 1, 0], atol=1e-4)
+    with pytest.raises(ValueError, match="no matched"):
+        pooled_team_topics(tw, [np.array([-1, -1]), np.array([-1, -1])], "v")
+
+
+def test_reinference_labels_cells_by_the_team_topic_of_their_class():
+    rng = np.random.default_rng(3)
+    cls = np.arange(60) % CLASSES
+    docs = np.stack([rng.multinomial(30, PHI[c]) for c in cls]).astype(np.float64)
+    theta = reinfer_with_team(docs, TeamTopics(0, "v", PHI[[2, 0, 1]].astype(np.float32)))
+    assert np.allclose(theta.sum(1), 1.0, atol=1e-5)
+    assert (theta.argmax(1) == np.array([1, 2, 0])[cls]).all()
+
+
+def test_flowback_fusion_names_every_robot_s_cells_by_team_topics():
+    snaps, counts, gt = team()
+    fused, t = fuse_with_team_topics(snaps, counts)
+    assert t.num_topics == CLASSES and fused.method == "flowback"
+    assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="documents"):
+        fuse_with_team_topics(snaps, [c[:5] for c in counts])
+
+
+def test_team_message_round_trip_and_rejections():
+    t = TeamTopics(12, "vh", PHI.astype(np.float32))
+    data = encode_team(t, "m")
+    back = decode_team(data, "m")
+    assert back.round == 12 and back.vocab_hash == "vh" and np.allclose(back.topic_word, t.topic_word, atol=1e-6)
+    with pytest.raises(MessageError) as e:
+        decode_team(data, "other")
+    assert e.value.reason == "wrong_mission"
+    bad = bytearray(data)
+    bad[-1] ^= 0xFF
+    with pytest.raises(MessageError) as e:
+        decode_team(bytes(bad), "m")
+    assert e.value.reason == "checksum"
+    nan = pack_message({"schema": "shoal-team/1", "mission": "m", "round": 1, "vocab_hash": "vh"},
+                       {"topic_word": np.full((2, 3), np.nan, np.float32)})
+    with pytest.raises(MessageError) as e:
+        decode_team(nan, "m")
+    assert e.value.reason == "malformed"
+
+
+def test_node_translates_team_labels_of_an_earlier_round():
+    snaps, counts, gt = team()
+    t0 = team_topics(snaps)
+    # robot r0 reports team labels of round 5 (those topics, in another order); the others only own topics
+    perm = np.array([2, 0, 1])
+    old = TeamTopics(5, "v", t0.topic_word[perm])
+    inv = np.argsort(perm)
+    labels = inv[t0_labels(snaps[0], t0)]   # the same labelling, in round 5's ids
+    lm = snaps[0].local_map
+    snaps[0] = Snapshot(snaps[0].robot, 11, 1.0, "v", 0.8, snaps[0].descriptor,
+                        LocalMap(lm.cell_ids, lm.coords, lm.word_totals, lm.theta, labels, 5))
+    fused, new = fuse_with_reported_team_labels(snaps, {5: old}, round_=6)
+    assert new.round == 6
+    assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
+    # a round the node no longer knows: the robot's own topics label its cells
+    fused, _ = fuse_with_reported_team_labels(snaps, {}, round_=7)
+    assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
+
+
+def t0_labels(snap, t0):
+    """Each cell's team topic id in t0 (via its class's descriptor)."""
+    return reinfer_with_team(snap.descriptor.topic_word[snap.local_map.labels()], t0).argmax(1)
+
+
+class _Stub:
+    """A transport session stand-in: publishers and subscribers that record what they are given."""
+
+    def __init__(self):
+        self.put, self.subs = [], {}
+
+    def declare_publisher(self, key):
+        return type("P", (), {"put": lambda _, data: self.put.append(data), "undeclare": lambda _: None})()
+
+    def declare_subscriber(self, key, cb):
+        self.subs[key] = cb
+        return type("S", (), {"undeclare": lambda _: None})()
+
+
+def test_robot_keeps_the_newest_valid_team_topics_and_counts_the_downlink():
+    from train.fleet import FleetConfig, FleetPublisher
+    from train.transport import team_key
+    stub = _Stub()
+    pub = FleetPublisher(FleetConfig(mission="m"), "r01", session=stub)
+    assert team_key("m") in stub.subs and pub.latest_team() is None
+    t5, t4 = TeamTopics(5, "v", PHI.astype(np.float32)), TeamTopics(4, "v", PHI.astype(np.float32))
+    assert pub.receive_team(encode_team(t5, "m"))
+    assert not pub.receive_team(encode_team(t4, "m"))          # older round
+    assert not pub.receive_team(encode_team(t5, "other"))      # another mission
+    assert not pub.receive_team(b"garbage")
+    assert pub.latest_team().round == 5
+    d = pub.report()["downlink"]
+    assert d["received"] == 1 and d["stale"] == 1 and d["rejected"] == 2 and d["bytes"] > 0
+    off = FleetPublisher(FleetConfig(mission="m", team_topics=False), "r02", session=_Stub())
+    assert off.sub is None

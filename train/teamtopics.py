@@ -1,0 +1,72 @@
+"""Team topics that flow back to the robots (beyond the paper).
+
+After a fusion, each global label's pooled descriptor (the sum of the expected word counts of every robot topic
+matched to it) is a team topic. The team topics go back to every robot, which re-infers its own cells with them
+(the same EM as its map inference, over the team's topics instead of its own), so every robot names the same
+terrain the same way, with statistics pooled over the team. Anchor: Doherty, Flaspohler, Roy, Girdhar,
+IROS 2018 (distributed topic models that share topics instead of observations).
+
+Downlink message: the same framing as a snapshot (train/messages.py), schema `shoal-team/1`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from models.topic_model import refine_theta
+from train.messages import MessageError, pack_message, unpack_message
+
+TEAM_SCHEMA = "shoal-team/1"
+
+
+@dataclass(frozen=True)
+class TeamTopics:
+    round: int               # which fusion made them (increasing)
+    vocab_hash: str
+    topic_word: np.ndarray   # (m, V) word distributions, rows sum to 1
+
+    @property
+    def num_topics(self) -> int:
+        return int(self.topic_word.shape[0])
+
+
+def pooled_team_topics(descriptors: list[np.ndarray], tables: list[np.ndarray], vocab_hash: str,
+                       round_: int = 0) -> TeamTopics:
+    """Team topic g = the normalised sum of every robot topic k with tables[r][k] == g (−1: not matched)."""
+    m = max((int(t.max()) for t in tables if len(t)), default=-1) + 1
+    if m <= 0:
+        raise ValueError("no matched topics to pool into team topics")
+    pooled = np.zeros((m, descriptors[0].shape[1]), np.float64)
+    for d, t in zip(descriptors, tables):
+        keep = t >= 0
+        np.add.at(pooled, t[keep], d[keep])
+    pooled += 1e-6 * pooled.sum(axis=1, keepdims=True).clip(min=1e-12) / pooled.shape[1]   # no word impossible
+    return TeamTopics(round_, vocab_hash, (pooled / pooled.sum(axis=1, keepdims=True)).astype(np.float32))
+
+
+def reinfer_with_team(docs: np.ndarray, team: TeamTopics, iters: int = 30) -> np.ndarray:
+    """θ (M, m) of a robot's cells over the team topics: EM from a flat start on each cell's document
+    (its words + half its neighbours', as the robot's own map inference)."""
+    phi = torch.from_numpy(team.topic_word.astype(np.float64))
+    d = torch.from_numpy(np.asarray(docs, np.float64))
+    theta0 = torch.full((d.shape[0], team.num_topics), 1.0 / team.num_topics, dtype=torch.float64)
+    return refine_theta(phi, d, theta0, iters).numpy().astype(np.float32)
+
+
+def encode_team(team: TeamTopics, mission: str) -> bytes:
+    header = {"schema": TEAM_SCHEMA, "mission": mission, "round": int(team.round), "vocab_hash": team.vocab_hash}
+    return pack_message(header, {"topic_word": team.topic_word.astype(np.float32)}, deflate=True)
+
+
+def decode_team(data: bytes, mission: str) -> TeamTopics:
+    """MessageError (with its counter reason) for anything a robot must not use."""
+    header, arrays = unpack_message(data, schemas=(TEAM_SCHEMA, None))
+    if header.get("mission") != mission:
+        raise MessageError("wrong_mission", f"mission {header.get('mission')!r} is not {mission!r}")
+    tw = arrays.get("topic_word")
+    if tw is None or tw.ndim != 2 or tw.shape[0] == 0 or not np.isfinite(tw).all() or (tw < 0).any():
+        raise MessageError("malformed", "team topics must be a non-empty finite non-negative m×V matrix")
+    tw = tw / np.maximum(tw.sum(axis=1, keepdims=True), 1e-12)
+    return TeamTopics(int(header.get("round", 0)), str(header.get("vocab_hash", "")), tw.astype(np.float32))
