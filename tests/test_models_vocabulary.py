@@ -91,13 +91,17 @@ def test_colour_words_bins():
 
 def test_words_per_frame_and_cache(backbone, tmp_path):
     v = build_vocabulary(synthetic_frames(6, x0=-40), backbone, CFG)
-    ex = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path)), backbone)
+    ex = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0), backbone)
     fr = next(synthetic_frames(1))
     w = ex(fr)
     assert w.pixels.shape == (3 * 8 * 10, 2) and w.ids.shape == (3 * 8 * 10,)
     assert w.ids.min() >= 0 and w.ids.max() < v.size
-    w2 = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path)), backbone)(fr)
+    w2 = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0), backbone)(fr)
     assert np.array_equal(w.ids, w2.ids)
+    # the default drops blocks within 24 px of the edge (80×64 image: 4×2 of the 10×8 blocks stay), same cache
+    inner = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path)), backbone)(fr)
+    assert inner.ids.shape == (3 * 4 * 2,) and (inner.pixels >= 24).all()
+    assert inner.nan_skipped == 0
     assert any(tmp_path.rglob("*.npy"))
     bad = next(synthetic_frames(1))
     bad.rgb = bad.rgb.astype(np.float32)

@@ -12,7 +12,7 @@ V, CLASSES = 40, 3
 PHI = np.random.default_rng(0).dirichlet(np.full(V, 0.1), size=CLASSES)
 
 
-def robot(name, classes, perm, rng, words=60):
+def robot(name, classes, perm, rng, words=400):
     """A robot whose topic perm[c] describes class c, with each cell's words drawn from its class."""
     counts = np.stack([rng.multinomial(words, PHI[c]) for c in classes]).astype(np.float64)
     K = CLASSES
