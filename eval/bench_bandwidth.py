@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.fuse import fuse_map, load_ground_truth
+from eval.fusion import RECOMMENDED
 from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
 
@@ -165,7 +166,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", required=True, type=Path, help="run folder with one sub-folder per robot")
     ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes)")
     ap.add_argument("--dataset", default=None, help="dataset folder: ground truth from its labelled frames")
-    ap.add_argument("--method", default="clear-corr-auto")
+    ap.add_argument("--method", default=RECOMMENDED)
     ap.add_argument("--robots", default="r[0-9]*", help="glob of the robot folders inside --run")
     ap.add_argument("--out", type=Path, default=Path("reports/bandwidth"))
     a = ap.parse_args(argv)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import log
-from eval.fusion import FusionConfig
+from eval.fusion import RECOMMENDED, FusionConfig
 from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, train_dataset
 
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
         print(f"| K={cands[c][0]:<3d} {describe(cands[c][1])} | {cells} | {mean[c]:.3f} |")
     K, best = cands[int(np.argmax(mean))]
     print(f"best: K={K} {describe(best)}  (default now: K={RunConfig().robot.model.num_topics} "
-          f"{describe(('clear-corr-auto', FusionConfig()))})")
+          f"{describe((RECOMMENDED, FusionConfig()))})")
     return 0
 
 

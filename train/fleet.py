@@ -27,7 +27,7 @@ class FleetConfig:
     compression: CompressionConfig = field(default_factory=CompressionConfig)
     vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
-    fusion_method: str = "clear-corr-auto"
+    fusion_method: str = "clear-corr-0.5"    # eval.fusion.RECOMMENDED (train/ cannot import eval/)
     takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
                                               # has been silent this long (then it is a restart and takes over)
     ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
