@@ -1,14 +1,21 @@
-"""The peer a user would try instead: scikit-learn's batch LDA on a robot's cells (same cells, same documents).
+"""The peer a user would try instead: batch variational-Bayes LDA on a robot's cells (same cells, same documents).
 
-A cell's document is its words plus half its neighbours' (as the neural model's), K topics, batch variational
-Bayes over every cell the robot mapped. Used by eval/ as a comparison row, never by a robot's online run.
+A cell's document is its words plus half its neighbours' (as the neural model's), K topics, batch VB over every
+cell the robot mapped. The maths and random draws are scikit-learn's `LatentDirichletAllocation(learning_method=
+"batch")` (tests/test_lda.py checks they agree); its E-step loops over documents in Python (~1 min per team robot),
+so the E-step here updates every unconverged document at once on the sparse matrix. Used by eval/ as a comparison
+row, never by a robot's online run.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import LatentDirichletAllocation
+import scipy.sparse as sp
+from scipy.special import digamma
+
+INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
+DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
 
 
 @dataclass(frozen=True)
@@ -18,14 +25,64 @@ class LdaConfig:
     seed: int = 0
 
 
+def dirichlet_expectation(g: np.ndarray) -> np.ndarray:
+    """exp E[log x] under Dirichlet(g), row by row."""
+    return np.exp(digamma(g) - digamma(g.sum(axis=1, keepdims=True)))
+
+
+def word_normalisers(x: sp.csr_matrix, exp_theta: np.ndarray, exp_beta_t: np.ndarray) -> np.ndarray:
+    """Σ_k exp E[log θ_dk] exp E[log β_kw] at each stored (d, w) of `x`, plus eps (the φ normaliser): work in
+    nnz × K, as the per-document loop, where a dense product would cost M × V × K."""
+    per_word = np.repeat(exp_theta, np.diff(x.indptr), axis=0)
+    return np.einsum("ik,ik->i", per_word, exp_beta_t[x.indices]) + np.finfo(x.dtype).eps
+
+
+def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """E-step: (γ, exp E[log θ]) iterated from `gamma`; a document stops once its mean |Δγ| < DOC_TOL."""
+    gamma, beta_t = gamma.copy(), np.ascontiguousarray(exp_beta.T)     # (V, K): word rows gather fast
+    exp_theta = dirichlet_expectation(gamma)
+    active = np.arange(x.shape[0])
+    for _ in range(DOC_ITERS):
+        sub = x[active]
+        ratio = sp.csr_matrix((sub.data / word_normalisers(sub, exp_theta[active], beta_t), sub.indices, sub.indptr),
+                              shape=sub.shape)
+        new = exp_theta[active] * (ratio @ exp_beta.T) + alpha
+        change = np.abs(new - gamma[active]).mean(axis=1)
+        gamma[active] = new
+        exp_theta[active] = dirichlet_expectation(new)
+        active = active[change >= DOC_TOL]
+        if len(active) == 0:
+            break
+    return gamma, exp_theta
+
+
+def topic_statistics(x: sp.csr_matrix, exp_theta: np.ndarray, exp_beta: np.ndarray) -> np.ndarray:
+    """Expected topic–word counts of the M-step, (K, V)."""
+    ratio = sp.csr_matrix((x.data / word_normalisers(x, exp_theta, np.ascontiguousarray(exp_beta.T)), x.indices, x.indptr), shape=x.shape)
+    return np.asarray((ratio.T @ exp_theta).T) * exp_beta
+
+
+def batch_lda(docs: np.ndarray, cfg: LdaConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(normalised θ (M, K), topic–word parameters λ (K, V)) of batch VB with priors 1/K."""
+    dtype = docs.dtype if docs.dtype in (np.float32, np.float64) else np.float64     # as scikit-learn
+    x = sp.csr_matrix(np.asarray(docs, dtype=dtype))
+    k = cfg.num_topics
+    rng = np.random.RandomState(cfg.seed)
+    lam = rng.gamma(INIT_SHAPE, INIT_SCALE, (k, x.shape[1])).astype(dtype)
+    for _ in range(cfg.max_iter):
+        gamma0 = rng.gamma(INIT_SHAPE, INIT_SCALE, (x.shape[0], k)).astype(dtype)
+        _, exp_theta = infer_documents(x, dirichlet_expectation(lam), 1.0 / k, gamma0)
+        lam = 1.0 / k + topic_statistics(x, exp_theta, dirichlet_expectation(lam))
+    gamma, _ = infer_documents(x, dirichlet_expectation(lam), 1.0 / k, np.ones((x.shape[0], k), dtype))
+    return gamma / gamma.sum(axis=1, keepdims=True), lam
+
+
 def fit_lda(docs: np.ndarray, counts: np.ndarray, cfg: LdaConfig = LdaConfig()) -> tuple[np.ndarray, np.ndarray]:
     """(θ (M, K), expected topic–word counts (K, V) of the cells' own words) of batch LDA on `docs`."""
     if len(docs) == 0:
         raise ValueError("LDA needs at least one cell")
-    lda = LatentDirichletAllocation(n_components=cfg.num_topics, max_iter=cfg.max_iter, random_state=cfg.seed,
-                                    learning_method="batch")
-    theta = lda.fit_transform(docs)
-    phi = lda.components_ / lda.components_.sum(axis=1, keepdims=True)
+    theta, lam = batch_lda(docs, cfg)
+    phi = lam / lam.sum(axis=1, keepdims=True)
     p_w = np.maximum(theta @ phi, 1e-12)
     topic_word = phi * (theta.T @ (counts / p_w))       # each observed word split by its responsibility
     return theta.astype(np.float32), topic_word.astype(np.float32)

@@ -1,0 +1,35 @@
+"""The vectorised LDA peer is scikit-learn's batch LDA, only faster."""
+import numpy as np
+import pytest
+from sklearn.decomposition import LatentDirichletAllocation
+
+from models.lda import LdaConfig, batch_lda, fit_lda
+
+
+def corpus(seed=1, m=300, v=50, k=4):
+    rng = np.random.default_rng(seed)
+    topics = rng.dirichlet(np.full(v, 0.1), k)
+    docs = np.stack([rng.multinomial(40, t @ topics) for t in rng.dirichlet(np.full(k, 0.3), m)]).astype(float)
+    docs[: m // 2] += 0.5 * docs[m // 2:]          # fractional counts, as half-weight neighbours give
+    return docs
+
+
+def test_batch_lda_agrees_with_scikit_learn():
+    docs, cfg = corpus(), LdaConfig(num_topics=4, max_iter=8, seed=3)
+    ref = LatentDirichletAllocation(n_components=4, max_iter=8, random_state=3, learning_method="batch")
+    theta_ref = ref.fit_transform(docs)
+    theta, lam = batch_lda(docs, cfg)
+    np.testing.assert_allclose(theta, theta_ref, atol=1e-6)
+    np.testing.assert_allclose(lam, ref.components_, rtol=1e-6)
+
+
+def test_fit_lda_splits_every_observed_word():
+    docs = corpus(seed=2)
+    theta, topic_word = fit_lda(docs, docs, LdaConfig(num_topics=4, max_iter=5))
+    assert theta.shape == (len(docs), 4) and np.allclose(theta.sum(axis=1), 1, atol=1e-5)
+    np.testing.assert_allclose(topic_word.sum(axis=0), docs.sum(axis=0), rtol=1e-4)
+
+
+def test_fit_lda_rejects_an_empty_map():
+    with pytest.raises(ValueError, match="at least one cell"):
+        fit_lda(np.zeros((0, 5)), np.zeros((0, 5)))
