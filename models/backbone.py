@@ -67,7 +67,10 @@ def load_backbone(cfg: BackboneConfig = BackboneConfig()) -> Backbone:
         raise ValueError(f"backbone cut {cfg.cut} not supported; use one of {sorted(_CUT_STRIDE)}")
     import torchvision
     path = find_weights(cfg)
-    net = torchvision.models.mobilenet_v2(weights=None)
+    # The CNN is built lazily (a fully cached run never builds it); its random init must not consume the global
+    # torch RNG, or a robot's dropout and hence its map would depend on whether the word cache was warm.
+    with torch.random.fork_rng(devices=[]):
+        net = torchvision.models.mobilenet_v2(weights=None)
     net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
     bb = Backbone(nn.Sequential(*list(net.features.children())[: cfg.cut]), cfg.stride)
     bb.eval()

@@ -45,3 +45,12 @@ def test_missing_weights_error_says_how_to_install(tmp_path):
 def test_unsupported_cut_is_rejected():
     with pytest.raises(ValueError, match="cut"):
         load_backbone(BackboneConfig(cut=5))
+
+
+def test_loading_the_backbone_leaves_the_global_rng_alone():
+    # A robot builds the CNN only on a word-cache miss; its training must not depend on that.
+    torch.manual_seed(0)
+    load_backbone()
+    after_load = torch.rand(3)
+    torch.manual_seed(0)
+    assert torch.equal(after_load, torch.rand(3))
