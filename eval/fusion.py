@@ -188,9 +188,15 @@ def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: Fu
 def team_topics(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig(),
                 round_: int = 0) -> TeamTopics:
     """The fusion's global topics as word distributions: what flows back to every robot."""
+    return _tables_and_team(snaps, method, cfg, round_)[1]
+
+
+def _tables_and_team(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig, round_: int
+                     ) -> tuple[list[np.ndarray], TeamTopics]:
+    """Each robot's topic → global label table, and the team topics pooled over them."""
     check_compatible(snaps)
     tables = topic_tables(snaps, method, cfg)
-    return pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
+    return tables, pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
 
 
 def nearest_topics(old: np.ndarray, new: np.ndarray, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
@@ -214,9 +220,7 @@ def fuse_with_reported_team_labels(snaps: Sequence[Snapshot], teams: dict[int, T
     team topics; a robot that labelled its cells with the team topics of an earlier round (`teams` holds the
     rounds this node sent) keeps those labels, each translated to the current global label whose team topic is
     nearest. Robots without team labels (or of a round the node no longer knows) are labelled as in fusion."""
-    check_compatible(snaps)
-    tables = topic_tables(snaps, method, cfg)
-    team = pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
+    tables, team = _tables_and_team(snaps, method, cfg, round_)
     labels = []
     for s, t in zip(snaps, tables):
         lab = t[s.local_map.labels()] if len(s.local_map.cell_ids) else np.zeros(0, np.int64)

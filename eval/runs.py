@@ -72,9 +72,7 @@ def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[np.n
     cmap = robot_cell_map(run_dir)
     if not np.array_equal(cmap.ids, snap.local_map.cell_ids):
         raise ValueError(f"{run_dir}: checkpoint cells differ from the final snapshot's")
-    m = cfg.robot.model
-    w = m.doc_neighbour_weight if m.neighbour_input else 0.0
-    return cmap.documents(cfg.robot.cells.neighbour_radius, w), cmap.counts.copy()
+    return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.counts.copy()
 
 
 def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:

@@ -33,7 +33,7 @@ class OnboardTopicMap(nn.Module):
         self.enc, self.mu, self.bn_mu = model.enc, model.mu, model.bn_mu
         self.register_buffer("phi", model.topic_word().detach().clone())
         self.input_norm = model.cfg.input_norm
-        self.doc_weight = float(model.cfg.doc_neighbour_weight) if model.cfg.neighbour_input else 0.0
+        self.doc_weight = model.cfg.document_weight
         self.refine_iters, self.border = model.cfg.refine_iters, border_px
         self.stride = self.backbone.stride
         self.hue_bins, self.intensity_bins = vocab.cfg.hue_bins, vocab.cfg.intensity_bins

@@ -71,8 +71,9 @@ def batch_lda(docs: np.ndarray, cfg: LdaConfig) -> tuple[np.ndarray, np.ndarray]
     lam = rng.gamma(INIT_SHAPE, INIT_SCALE, (k, x.shape[1])).astype(dtype)
     for _ in range(cfg.max_iter):
         gamma0 = rng.gamma(INIT_SHAPE, INIT_SCALE, (x.shape[0], k)).astype(dtype)
-        _, exp_theta = infer_documents(x, dirichlet_expectation(lam), 1.0 / k, gamma0)
-        lam = 1.0 / k + topic_statistics(x, exp_theta, dirichlet_expectation(lam))
+        exp_beta = dirichlet_expectation(lam)
+        _, exp_theta = infer_documents(x, exp_beta, 1.0 / k, gamma0)
+        lam = 1.0 / k + topic_statistics(x, exp_theta, exp_beta)
     gamma, _ = infer_documents(x, dirichlet_expectation(lam), 1.0 / k, np.ones((x.shape[0], k), dtype))
     return gamma / gamma.sum(axis=1, keepdims=True), lam
 

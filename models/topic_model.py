@@ -33,6 +33,11 @@ class TopicModelConfig:
     background_init: bool = True  # start every topic at the log word frequency of the first cells (+ noise)
     refine_iters: int = 20        # EM steps of θ under the decoder at map time (0 = the encoder's θ)
 
+    @property
+    def document_weight(self) -> float:
+        """Weight of the neighbours' words in a cell's document (0 when neighbours are not used)."""
+        return float(self.doc_neighbour_weight) if self.neighbour_input else 0.0
+
 
 def laplace_prior(alpha: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Mean and variance of the diagonal Laplace approximation of Dirichlet(alpha) in the softmax basis."""
@@ -107,8 +112,8 @@ class TopicModel(nn.Module):
         return torch.softmax(mu, dim=1)
 
     def document(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
-        w = self.cfg.doc_neighbour_weight
-        return counts + w * neighbour_counts if (w and self.cfg.neighbour_input) else counts
+        w = self.cfg.document_weight
+        return counts + w * neighbour_counts if w else counts
 
     def map_theta(self, counts: torch.Tensor, neighbour_counts: torch.Tensor) -> torch.Tensor:
         """θ (M, K) of mapped cells: the encoder's θ refined by EM under the decoder's topics."""
@@ -136,10 +141,11 @@ class TopicModel(nn.Module):
 def refine_theta(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, iters: int) -> torch.Tensor:
     """EM for each document's topic proportions with the topics φ fixed (maximum likelihood, LDA's E-step with
     a flat prior): θ_k ← θ_k Σ_w x_w φ_kw / p(w | θ), renormalised. Cells with no words keep their θ."""
+    has_words = docs.sum(dim=1, keepdim=True) > 0
     for _ in range(iters):
         p_w = (theta @ phi).clamp_min(1e-12)
         new = theta * ((docs / p_w) @ phi.t())
-        theta = torch.where(docs.sum(dim=1, keepdim=True) > 0, new / new.sum(dim=1, keepdim=True).clamp_min(1e-12), theta)
+        theta = torch.where(has_words, new / new.sum(dim=1, keepdim=True).clamp_min(1e-12), theta)
     return theta
 
 
