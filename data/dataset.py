@@ -13,11 +13,13 @@ in `StreamDataset.skipped`; a bad dataset.json or poses.csv header is a ValueErr
 """
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import logging
 import re
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Mapping, Optional
@@ -137,6 +139,9 @@ def encode_labels(labels: np.ndarray, dtype: type) -> np.ndarray:
     return np.where(lab < 0, top, lab).astype(dtype)
 
 
+WRITER_THREADS = 2   # PNG encoders beside the frame producer (2 cores here)
+
+
 def write_png(path: Path, img: np.ndarray) -> None:
     if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise ValueError(f"could not write {path}")
@@ -168,7 +173,10 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
     (sdir / "depth").mkdir(exist_ok=True)
     camera, last_t, labelled = None, -np.inf, None
     ldtype = np.uint8 if classes is not None and len(classes) < 255 else (np.uint16 if classes else None)
-    with open(sdir / "poses.csv", "w", newline="") as f:
+    # PNG encoding (cv2 releases the GIL) overlaps with producing the next frame: the renderer's speed, not
+    # the encoder's, sets the pace. A bounded queue keeps memory flat; a failed write surfaces at the next frame.
+    pending: collections.deque = collections.deque()
+    with open(sdir / "poses.csv", "w", newline="") as f, ThreadPoolExecutor(max_workers=WRITER_THREADS) as pool:
         w = csv.writer(f)
         w.writerow(POSE_HEADER)
         for n, fr in enumerate(frames):
@@ -179,10 +187,14 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
                 raise ValueError(f"{sdir.name} frame {fr.index}: time stamp {fr.t} not after {last_t}")
             last_t = fr.t
             labelled = check_labelled(sdir, fr, labelled)
-            write_frame(sdir, fr, depth_scale, ldtype)
+            pending.append(pool.submit(write_frame, sdir, fr, depth_scale, ldtype))
+            while len(pending) > 2 * WRITER_THREADS or (pending and pending[0].done()):
+                pending.popleft().result()
             w.writerow(pose_row(fr.index, fr.t, fr.pose))
             if progress:
                 progress(n + 1)
+        while pending:
+            pending.popleft().result()
     return camera
 
 

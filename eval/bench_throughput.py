@@ -1,11 +1,15 @@
-"""Per-robot throughput on this CPU at 320×240: words + cells + online model updates (target ≥ 10 frames/s,
-word cache off) and the TorchScript onboard inference path (target ≥ 30 frames/s). Prints numbers only.
+"""Per-robot throughput over a long mission: time per frame and memory against frames seen, for the online robot
+(words + cells + model steps + its periodic snapshots and checkpoints; word cache off) and the TorchScript onboard
+path. One robot over the `paper` world's 12 parts in sequence, rendered on the fly (render time is excluded: it is
+the simulator's cost, not the robot's). Targets: ≥ 10 frames/s per robot, and the time per frame at the last window
+within 1.2× of the first. Prints a table, writes it as JSON with --out.
 
-    python eval/bench_throughput.py [--frames 60]
+    python eval/bench_throughput.py [--frames 10000] [--window 100] [--out reports/throughput.json]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -17,11 +21,57 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 
+def memory_mb() -> tuple[float, float]:
+    """(current, peak) resident memory of this process in MB (Linux /proc)."""
+    fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return (int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024)
+
+
+class TimedFrames:
+    """Frames of a stream, recording when the robot asks for each one and how long rendering it took."""
+
+    def __init__(self, stream, n: int):
+        self.stream, self.n = stream, n
+        self.asked, self.render_s, self.memory = [], [], {}
+
+    def __iter__(self):
+        for i in range(self.n):
+            self.asked.append(time.perf_counter())
+            if i in (100, 1000, 10000) or i == self.n - 1:
+                self.memory[i] = memory_mb()
+            t = time.perf_counter()
+            f = self.stream.frame(i)
+            self.render_s.append(time.perf_counter() - t)
+            yield f
+
+    def seconds_per_frame(self) -> np.ndarray:
+        """Robot time of frame i = gap between asking for frames i and i + 1, less rendering frame i."""
+        asked = np.asarray(self.asked)
+        return np.diff(asked) - np.asarray(self.render_s[: len(asked) - 1])
+
+
+def windows(sec: np.ndarray, points: list[int], width: int) -> list[dict]:
+    out = []
+    for p in points:
+        lo, hi = max(p - width, 0), min(p, len(sec))
+        if hi > lo:
+            out.append({"frames": hi, "ms_per_frame": 1000 * float(sec[lo:hi].mean()),
+                        "frames_per_s": float(1 / sec[lo:hi].mean())})
+    return out
+
+
+def curve_points(n: int) -> list[int]:
+    pts = [p for p in (100, 300, 1000, 3000, 10000, 30000) if p < n]
+    return pts + [n - 1]
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--frames", type=int, default=10000)
+    ap.add_argument("--window", type=int, default=100, help="frames averaged at each point of the curve")
     ap.add_argument("--seed", type=int, default=1001, help="world seed (a training world)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (2 helps only on a quiet machine)")
+    ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     from data.simulate import simulate_streams
     from data.world import WorldConfig
@@ -30,30 +80,48 @@ def main(argv=None) -> None:
     from train.online import run_robot
     from train.vocab import training_vocabulary
     voc = training_vocabulary()
-    stream = simulate_streams(WorldConfig(env=1, preset="small", seed=a.seed), n_robots=4, frames=a.frames)["r00"]
-    frames = list(stream)                      # render first: rendering is the simulator's cost, not the robot's
-    cfg = RobotConfig(words=WordsConfig(cache_dir="", threads=a.threads),
-                      train=TrainConfig(progress=False, snapshot_every=10 ** 9, checkpoint_every=10 ** 9))
+    stream = simulate_streams(WorldConfig(env=1, preset="paper", seed=a.seed), frames=-(-a.frames // 12),
+                              single_robot=True)["r00"]
+    cfg = RobotConfig(words=WordsConfig(cache_dir="", threads=a.threads), train=TrainConfig(progress=False))
+    timed = TimedFrames(stream, a.frames)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        run_robot(frames, cfg, Path(tmp) / "run", vocab=voc, export=Path(tmp) / "onboard.pt")
-        online_s = time.perf_counter() - t0   # includes Trainer start-up, the final snapshot, checkpoint, export
+        snap = run_robot(timed, cfg, Path(tmp) / "run", vocab=voc, export=Path(tmp) / "onboard.pt")
+        total = time.perf_counter() - t0
         mod = torch.jit.load(str(Path(tmp) / "onboard.pt"))
+        disk_mb = sum(p.stat().st_size for p in (Path(tmp) / "run" / "checkpoints").rglob("*")) / 2 ** 20
+    online = windows(timed.seconds_per_frame(), curve_points(a.frames), a.window)
+    # TorchScript onboard path: it maps one frame's cells (no accumulating map); same windows of the same stream
     torch.set_num_threads(a.threads)
-    cam = frames[0].camera
+    cam = stream.renderer.camera
     camt = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)
-    ins = [(torch.from_numpy(f.rgb), torch.from_numpy(f.depth), torch.from_numpy(f.pose), camt) for f in frames]
+    ts = []
     with torch.inference_mode():
-        for x in ins[:3]:
-            mod(*x)
-        t0 = time.perf_counter()
-        for x in ins:
-            mod(*x)
-        ts_s = time.perf_counter() - t0
-    print(f"frames {len(frames)} at {cam.width}x{cam.height}, torch threads: CNN {a.threads}, model {cfg.train.threads}")
-    print(f"online (words + cells + {cfg.train.steps_per_frame} steps/frame, no word cache): "
-          f"{len(frames) / online_s:.1f} frames/s  (target >= 10)")
-    print(f"TorchScript onboard inference: {len(frames) / ts_s:.1f} frames/s  (target >= 30)")
+        for w in online:
+            sec = []
+            for i in range(w["frames"] - min(a.window, w["frames"]), w["frames"]):
+                f = stream.frame(i)
+                t = time.perf_counter()
+                mod(torch.from_numpy(f.rgb), torch.from_numpy(f.depth), torch.from_numpy(f.pose), camt)
+                sec.append(time.perf_counter() - t)
+            ts.append({"frames": w["frames"], "ms_per_frame": 1000 * float(np.mean(sec)),
+                       "frames_per_s": float(1 / np.mean(sec))})
+    rep = {"frames": a.frames, "window": a.window, "cells": len(snap.local_map.cell_ids), "total_s": total,
+           "online": online, "torchscript": ts, "checkpoint_disk_mb": disk_mb,
+           "memory_mb": {str(k): {"rss": v[0], "peak": v[1]} for k, v in sorted(timed.memory.items())}}
+    print(f"{a.frames} frames at {cam.width}x{cam.height}, one thread; {rep['cells']} cells at the end; "
+          f"{total:.0f} s in all (rendering included)")
+    print("| frames seen | online ms/frame | online frames/s | TorchScript frames/s |")
+    print("|---|---|---|---|")
+    for o, t in zip(online, ts):
+        print(f"| {o['frames']} | {o['ms_per_frame']:.1f} | {o['frames_per_s']:.1f} | {t['frames_per_s']:.1f} |")
+    print(f"last / first window: {online[-1]['ms_per_frame'] / online[0]['ms_per_frame']:.2f}× (target ≤ 1.2)")
+    print("memory (MB, RSS / peak) at frame: " + ", ".join(f"{k}: {v['rss']:.0f} / {v['peak']:.0f}"
+                                                      for k, v in rep["memory_mb"].items())
+          + f"; checkpoint files {disk_mb:.1f} MB")
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(rep, indent=1))
 
 
 if __name__ == "__main__":

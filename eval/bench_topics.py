@@ -74,8 +74,8 @@ def run_lda(payloads, K: int, V: int, tcfg: TrainConfig, cell_size: float):
             n_new = int(round(tcfg.batch_cells * tcfg.newest_fraction))
             b = np.concatenate([rng.choice(rows, n_new, replace=len(rows) < n_new),
                                 rng.integers(0, len(cmap), tcfg.batch_cells - n_new)])
-            lda.partial_fit(cmap.counts[b])
-    theta = lda.transform(cmap.counts)
+            lda.partial_fit(cmap.dense(b))
+    theta = lda.transform(cmap.csr())
     return cmap.ids, theta.argmax(axis=1), time.perf_counter() - t0
 
 

@@ -20,12 +20,11 @@ from data.atomic_files import atomic_write
 from eval.fusion import FLOWBACK, RECOMMENDED, FusedMap, parse_method, team_topics
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
-from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
+from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, trial_job,
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
-from eval.runs import (RunConfig, code_version, exchange_bytes, ground_truth_for, lda_snapshot, robot_documents,
-                       train_dataset)
-from train.snapshot import Snapshot
+from eval.runs import (SINGLE, RunConfig, code_version, exchange_bytes, ground_truth_for, lda_snapshots,
+                       robot_documents, run_jobs, train_dataset, worker_count)
 from train.teamtopics import encode_team
 
 
@@ -52,13 +51,16 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
     partial = out / f".partial-{name}-{key}.json"
     done = load_partial(partial)
     team = team_inputs(runs, cfg)
-    for trial in range(cfg.protocol.trials):
-        if str(trial) in done:
-            continue
-        t0 = time.time()
-        done[str(trial)] = run_trial(team, gt, trial, cfg.protocol)
+    todo = [t for t in range(cfg.protocol.trials) if str(t) not in done]
+
+    def save(i: int, result: dict) -> None:   # each finished trial, so a killed experiment resumes there
+        done[str(todo[i])] = result
         atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
-        log(f"{name}: trial {trial + 1}/{cfg.protocol.trials} fused in {time.time() - t0:.1f}s")
+    t0 = time.time()
+    run_jobs(trial_job, [(team, gt, t, cfg.protocol) for t in todo], worker_count(cfg.runs), log,
+             f"{name}: trial", on_done=save)
+    if todo:
+        log(f"{name}: {len(todo)} trials fused in {time.time() - t0:.1f}s")
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
     single = single_scores(runs.single, gt, cfg.protocol.fusion)
     entry = {
@@ -71,7 +73,7 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         "viewing_leak": leak_summary(runs.final.values(), gt),
     }
     if LDA in cfg.protocol.methods:
-        lda_single = lda_snapshot(runs.run_dir("single"), runs.single, cfg.runs)
+        lda_single = team.lda_single
         entry["lda-single"] = {"mean": score_map(lda_single.local_map.cell_ids, lda_single.local_map.labels(), gt).ami,
                                "std": 0.0}
         entry["viewing_leak_lda"] = leak_summary(team.lda.values(), gt)
@@ -86,11 +88,12 @@ def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
     methods = cfg.protocol.methods
     docs = {s: robot_documents(runs.run_dir(s), snap, cfg.runs)[0] for s, snap in runs.final.items()} \
         if FLOWBACK in methods else None
-    lda = None
+    lda, lda_single = None, None
     if LDA in methods:
         log(f"{runs.name}: scikit-learn LDA peer on every robot's cells")
-        lda = {s: lda_snapshot(runs.run_dir(s), snap, cfg.runs) for s, snap in runs.final.items()}
-    return TeamInputs(runs.final, docs, lda)
+        lda = lda_snapshots(runs, cfg.runs, progress=log)
+        lda_single = lda.pop(SINGLE, None)
+    return TeamInputs(runs.final, docs, lda, lda_single)
 
 
 def method_bytes(team: TeamInputs, method: str) -> int:

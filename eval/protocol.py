@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 
 from eval.fusion import (FLOWBACK, METHODS, RECOMMENDED, FusedMap, FusionConfig, fuse_snapshots, fuse_with_team_topics,
                          merge_own_topics)
@@ -18,10 +19,11 @@ PROTOCOL_METHODS = METHODS + (FLOWBACK, LDA)
 @dataclass
 class TeamInputs:
     """What a trial fuses, per stream: final snapshots, and for the flow-back and LDA rows the robots' cell
-    documents and the LDA peer's snapshots (None when those rows are not run)."""
+    documents and the LDA peer's snapshots, its single robot's too (None when those rows are not run)."""
     final: dict[str, Snapshot]
-    docs: dict[str, np.ndarray] | None = None
+    docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents (CSR)
     lda: dict[str, Snapshot] | None = None
+    lda_single: Snapshot | None = None
 
 
 @dataclass
@@ -77,6 +79,13 @@ def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolCo
         for m in cfg.methods:
             out[m][str(n)] = score_method(team, chosen, m, gt, cfg.fusion)
     return out
+
+
+def trial_job(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
+    """run_trial in a worker process beside others: one torch thread each (CLEAR's eigh), no oversubscription."""
+    import torch
+    torch.set_num_threads(1)
+    return run_trial(team, gt, trial, cfg)
 
 
 def summarise_trials(trials: Sequence[dict]) -> dict:

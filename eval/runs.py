@@ -8,12 +8,15 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
-import torch
+import scipy.sparse as sp
 
 from data.dataset import iter_frames, read_info
 from data.types import Frame
@@ -23,6 +26,7 @@ from models.cell_counts import CellMap
 from models.lda import LdaConfig, fit_lda
 from train.config import RobotConfig, TrainConfig
 from train.messages import CompressionConfig, encode_snapshot
+from train.module import load_robot_map
 from train.online import checkpoint_path, run_robot
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.vocab import vocabulary_for_dataset
@@ -36,6 +40,8 @@ class RunConfig:
     max_frames: int | None = None     # first N frames of each stream (quick runs); None = all
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
     gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
+    workers: int = 0                  # robot runs (and LDA fits) side by side in spawned processes; 0 = one per
+                                      # CPU core (a script calling train_dataset needs the __main__ guard)
     lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
 
     def with_topics(self, k: int | None) -> "RunConfig":
@@ -61,18 +67,16 @@ class DatasetRuns:
 
 def robot_cell_map(run_dir: Path) -> CellMap:
     """A finished robot's cell map (counts per cell), from its last checkpoint."""
-    ck = torch.load(checkpoint_path(run_dir), map_location="cpu", weights_only=False)["shoal"]
-    return CellMap.from_state({"ids": ck["map_ids"].numpy(), "counts": ck["map_counts"].numpy(), "V": ck["V"],
-                               "cell_size": ck["cell_size"]})
+    return load_robot_map(checkpoint_path(run_dir))
 
 
-def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
+def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(documents, counts) of a finished robot's cells in its final snapshot's cell order (what the robot itself
     holds: the flow-back re-inference and the LDA peer run on them)."""
     cmap = robot_cell_map(run_dir)
     if not np.array_equal(cmap.ids, snap.local_map.cell_ids):
         raise ValueError(f"{run_dir}: checkpoint cells differ from the final snapshot's")
-    return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.counts.copy()
+    return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.csr()
 
 
 def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:
@@ -88,6 +92,15 @@ def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:
                   extra=dict(snap.extra, model="sklearn-lda"))
     out.save(path)
     return out
+
+
+def lda_snapshots(runs: DatasetRuns, cfg: RunConfig, progress: Callable[[str], None] = print) -> dict[str, Snapshot]:
+    """The LDA peer of every robot and of the single robot ('single'), `workers` at a time, longest first."""
+    names = ([SINGLE] if runs.single is not None else []) + sorted(runs.final)
+    snaps = dict(runs.final, **({SINGLE: runs.single} if runs.single is not None else {}))
+    out = run_jobs(lda_snapshot, [(runs.run_dir(n), snaps[n], cfg) for n in names], worker_count(cfg), progress,
+                   f"{runs.name}: LDA peer")
+    return dict(zip(names, out))
 
 
 def stream_frames(dataset: Path, stream: str, max_frames: int | None) -> Iterator[Frame]:
@@ -132,28 +145,56 @@ def load_series(out: Path) -> list[Snapshot]:
     return [Snapshot.load(p) for p in sorted((out / "snapshots").glob("*.npz"))]
 
 
+def worker_count(cfg: RunConfig) -> int:
+    return max(1, cfg.workers or os.cpu_count() or 1)
+
+
+def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: RunConfig, vocab) -> Snapshot:
+    """One robot run in a worker process (frames are re-opened there: generators do not pickle)."""
+    frames = (lambda: all_frames(dataset, streams, cfg.max_frames)) if name == SINGLE else \
+        (lambda: stream_frames(dataset, streams[0], cfg.max_frames))
+    return train_one(frames, name, out, cfg, vocab)
+
+
+def run_jobs(fn, jobs: list[tuple], workers: int, progress: Callable[[str], None], what: str,
+             on_done: Callable[[int, object], None] | None = None) -> list:
+    """fn(*job) for every job, `workers` processes at a time (in-process when 1); results in job order, and
+    on_done(i, result) as each finishes (e.g. to save it). Each robot uses one torch thread, so two workers use a
+    2-core machine fully."""
+    out = [None] * len(jobs)
+
+    def finished(i: int, result, n: int) -> None:
+        out[i] = result
+        if on_done is not None:
+            on_done(i, result)
+        progress(f"{what} {n}/{len(jobs)} done")
+    if workers <= 1 or len(jobs) <= 1:
+        for i, j in enumerate(jobs):
+            finished(i, fn(*j), i + 1)
+        return out
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *j): i for i, j in enumerate(jobs)}
+        for n, f in enumerate(as_completed(futures), start=1):
+            finished(futures[f], f.result(), n)
+    return out
+
+
 def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print,
                   with_single: bool = True) -> DatasetRuns:
+    """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time."""
     info = read_info(dataset)
     vocab = vocabulary_for_dataset(str(dataset))
     root = run_folder(dataset, cfg, vocab.hash)
-    final, series = {}, {}
-    for i, s in enumerate(info.streams):
-        progress(f"{info.name}: robot {s} ({i + 1}/{len(info.streams)}) → {root / s}")
-        final[s] = train_one(lambda s=s: stream_frames(dataset, s, cfg.max_frames), s, root / s, cfg, vocab)
-        series[s] = load_series(root / s)
-    single = None
-    if with_single:
-        progress(f"{info.name}: single robot over all {len(info.streams)} streams → {root / SINGLE}")
-        said = set()
-
-        def every_500(snap: Snapshot) -> None:  # the single robot is the longest silent stretch of a run
-            n = snap.extra.get("frames_seen", 0)
-            if n % 500 == 0 and n not in said:   # the final snapshot may repeat the last periodic one
-                said.add(n)
-                progress(f"{info.name}: single robot at {n} frames")
-        single = train_one(lambda: all_frames(dataset, info.streams, cfg.max_frames), SINGLE, root / SINGLE, cfg,
-                           vocab, hooks=[every_500])
+    # the single robot last: it then reads the words the team's runs cached instead of computing them in step
+    jobs = [(dataset, [s], s, root / s, cfg, vocab) for s in info.streams] + \
+        ([(dataset, list(info.streams), SINGLE, root / SINGLE, cfg, vocab)] if with_single else [])
+    todo = [j for j in jobs if not (j[3] / "DONE").is_file()]
+    progress(f"{info.name}: {len(jobs) - len(todo)} of {len(jobs)} runs cached; training {len(todo)} "
+             f"({worker_count(cfg)} at a time) under {root}")
+    run_jobs(_train_job, todo, worker_count(cfg), progress, f"{info.name}: robot run")
+    final = {s: Snapshot.load(root / s / "final_snapshot.npz") for s in info.streams}
+    series = {s: load_series(root / s) for s in info.streams}
+    single = Snapshot.load(root / SINGLE / "final_snapshot.npz") if with_single else None
     cell_size = float(next(iter(final.values())).cell_size)
     return DatasetRuns(info.name or Path(dataset).name, root, cell_size, final, series, single,
                        load_series(root / SINGLE) if with_single else [])

@@ -126,11 +126,11 @@ def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backb
     """The eager pipeline on one frame (what the onboard module must reproduce): (cell ids, θ) numpy."""
     from models.cell_counts import CellMap, count_frame_words
     words = WordExtractor(vocab, WordsConfig(cache_dir="", border_px=border_px), backbone)(frame)
-    cm = CellMap(vocab.size, cells.cell_size)
+    cm = CellMap(vocab.size, cells.cell_size, radius=cells.neighbour_radius)
     rows = cm.add(count_frame_words(words, frame, vocab.size, cells))
     was = model.training
     model.eval()
-    x = torch.from_numpy(cm.counts[rows])
+    x = torch.from_numpy(cm.dense(rows))
     nb = torch.from_numpy(cm.neighbour_counts(rows, cells.neighbour_radius))
     theta = model.map_theta(x, nb)
     model.train(was)

@@ -14,9 +14,12 @@ import math
 from dataclasses import dataclass
 from typing import Dict, Tuple
 
+import numpy as np
+import scipy.sparse as sp
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from models.sparse_em import expected_counts_sparse
 
 
 @dataclass(frozen=True)
@@ -149,10 +152,13 @@ def refine_theta(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, ite
     return theta
 
 
-def expected_topic_word_counts(model: TopicModel, counts: torch.Tensor, theta: torch.Tensor,
-                               chunk: int = 2048) -> torch.Tensor:
-    """K×V expected word counts: each observed word split over topics by its posterior responsibility."""
+def expected_topic_word_counts(model: TopicModel, counts, theta: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """K×V expected word counts: each observed word split over topics by its posterior responsibility.
+    `counts`: a dense (M, V) tensor, or a scipy CSR (a robot's sparse map; only stored words are visited)."""
     phi = model.topic_word()
+    if sp.issparse(counts):
+        return torch.from_numpy(expected_counts_sparse(phi.detach().numpy().astype(np.float64), counts,
+                                                       theta.numpy()).astype(np.float32))
     out = torch.zeros_like(phi)
     for s in range(0, counts.shape[0], chunk):
         x, th = counts[s: s + chunk], theta[s: s + chunk]

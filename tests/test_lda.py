@@ -15,7 +15,7 @@ def corpus(seed=1, m=300, v=50, k=4):
 
 
 def test_batch_lda_agrees_with_scikit_learn():
-    docs, cfg = corpus(), LdaConfig(num_topics=4, max_iter=8, seed=3)
+    docs, cfg = corpus(), LdaConfig(num_topics=4, max_iter=8, seed=3, warm_start=False)
     ref = LatentDirichletAllocation(n_components=4, max_iter=8, random_state=3, learning_method="batch")
     theta_ref = ref.fit_transform(docs)
     theta, lam = batch_lda(docs, cfg)
@@ -33,3 +33,14 @@ def test_fit_lda_splits_every_observed_word():
 def test_fit_lda_rejects_an_empty_map():
     with pytest.raises(ValueError, match="at least one cell"):
         fit_lda(np.zeros((0, 5)), np.zeros((0, 5)))
+
+
+def test_warm_started_passes_fit_nearly_as_well():
+    """The faster warm-started option stays a fit of the same quality class (within 5 % likelihood)."""
+    docs = corpus(seed=4)
+
+    def log_likelihood(warm):
+        theta, lam = batch_lda(docs, LdaConfig(num_topics=4, max_iter=15, seed=0, warm_start=warm))
+        return float((docs * np.log(theta @ (lam / lam.sum(axis=1, keepdims=True)))).sum())
+    cold, warm = log_likelihood(False), log_likelihood(True)
+    assert warm >= cold - 0.05 * abs(cold)

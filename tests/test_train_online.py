@@ -1,5 +1,4 @@
 import json
-import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -13,7 +12,7 @@ from models.backbone import load_backbone
 from models.vocabulary import VocabConfig, build_vocabulary
 from models.words import WordsConfig
 from train.config import RobotConfig, TrainConfig
-from train.module import OnlineTopicModule
+from train.module import OnlineTopicModule, load_robot_map
 from train.online import run_robot, train_on_payloads
 from train.snapshot import SCHEMA, Snapshot
 from synthetic_frames import synthetic_frames
@@ -87,13 +86,16 @@ def test_killed_robot_resumes_without_losing_cells(vocab, tmp_path):
     assert r.returncode == 9, r.stderr[-2000:]
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)
     assert ck["shoal"]["frames_seen"] == 10
-    before = set(ck["shoal"]["map_ids"].tolist())
+    assert "map_ids" not in ck["shoal"] and ck["shoal"]["map_files"]   # the map lives in files beside it
+    before = set(load_robot_map(tmp_path / "run" / "checkpoints" / "last.ckpt").ids.tolist())
     snap = run_robot(lambda: synthetic_frames(16), cfg_for(tmp_path), tmp_path / "run", vocab=vocab)
     assert snap.extra["frames_seen"] == 16
     assert before <= set(snap.local_map.cell_ids.tolist())
     ref = run_robot(lambda: synthetic_frames(16), cfg_for(tmp_path), tmp_path / "ref", vocab=vocab)
-    assert np.array_equal(np.sort(ref.local_map.cell_ids), np.sort(snap.local_map.cell_ids))
-    assert np.isclose(ref.local_map.word_totals.sum(), snap.local_map.word_totals.sum())
+    assert np.array_equal(ref.local_map.cell_ids, snap.local_map.cell_ids)     # same cells, same order
+    assert np.array_equal(ref.local_map.word_totals, snap.local_map.word_totals)
+    a, b = (load_robot_map(p / "checkpoints" / "last.ckpt") for p in (tmp_path / "run", tmp_path / "ref"))
+    assert np.array_equal(a.csr().toarray(), b.csr().toarray())
     # resuming with another vocabulary is refused
     other = build_vocabulary(synthetic_frames(8, x0=-40), load_backbone(),
                              VocabConfig(num_visual_words=16, max_samples=3000, max_frames=8, seed=5))
@@ -211,3 +213,34 @@ def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_
     assert set(np.unique(lm.team_labels)) <= {0, 1, 2}
     back = Snapshot.load(tmp_path / "run" / "final_snapshot.npz")   # the file format keeps them
     assert back.local_map.team_round == 41 and np.array_equal(back.local_map.team_labels, lm.team_labels)
+
+
+def test_periodic_snapshots_bound_their_work_and_the_final_one_refreshes_every_cell(vocab, tmp_path):
+    m = train_on_payloads(fresh_payloads(vocab, 8), cfg_for(tmp_path), vocab.size, vocab.hash)
+    M = len(m.cell_map)
+    exact = m.make_snapshot(full=True)
+    budget = M // 4
+    m.cfg = replace(m.cfg, train=replace(m.cfg.train, snapshot_cells=budget))
+    m._theta[:M] = -1.0                                  # mark every cached θ stale
+    m._inferred = M - 3                                  # and the last 3 cells new: those are always inferred
+    asked = []
+    real = m.cell_theta
+    m.cell_theta = lambda rows=None: (asked.append(rows), real(rows))[1]
+    snap = m.make_snapshot(full=False)
+    assert len(asked[0]) <= budget and set(range(M - 3, M)) <= set(asked[0].tolist())
+    stale = np.ones(M, bool)
+    stale[asked[0]] = False
+    assert np.all(snap.local_map.theta[stale] == -1.0) and np.allclose(snap.local_map.theta[~stale], exact.local_map.theta[~stale], atol=1e-6)
+    # the sampled descriptor estimates the exact one, scaled to the map's word total
+    assert np.isclose(snap.descriptor.topic_word.sum(), exact.descriptor.topic_word.sum(), rtol=1e-4)
+    m.make_snapshot(full=False)                          # round-robin: the next snapshot refreshes other cells
+    assert len(np.intersect1d(asked[0], asked[1])) < len(asked[1])
+    again = m.make_snapshot(full=True)
+    assert np.allclose(again.local_map.theta, exact.local_map.theta, atol=1e-6)
+
+
+def test_a_checkpoint_of_the_dense_map_era_still_loads():
+    from train.module import checkpoint_cell_map
+    ids, counts = torch.tensor([7, 3, 9]), torch.tensor([[0., 2.], [1., 0.], [0., 0.]])
+    m = checkpoint_cell_map({"map_ids": ids, "map_counts": counts, "V": 2, "cell_size": 0.8}, None)
+    assert np.array_equal(m.ids, [7, 3, 9]) and np.array_equal(m.csr().toarray(), counts.numpy())

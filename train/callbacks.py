@@ -37,10 +37,10 @@ class SnapshotCallback(L.Callback):
     def run_extra(self) -> dict:
         return dict(self.run_stats() if self.run_stats else {}, hook_errors=self.hook_errors)
 
-    def emit(self, module, name: str) -> Snapshot:
-        snap = module.make_snapshot()
+    def emit(self, module, name: str, full: bool = True) -> Snapshot:
+        snap = module.make_snapshot(full)
         snap.extra.update(self.run_extra())
-        snap.save(self.out_dir / name)
+        snap.save(self.out_dir / name, compress=full)   # periodic ones: writing costs what the map costs
         self.last, self._last_at = snap, module.frames_seen
         errors_before = self.hook_errors
         for hook in self.hooks:
@@ -51,14 +51,14 @@ class SnapshotCallback(L.Callback):
                 log.warning("snapshot hook %r failed: %s: %s", hook, type(e).__name__, e)
         if self.hook_errors != errors_before:   # the file also counts the failures of its own hooks
             snap = replace(snap, extra=dict(snap.extra, hook_errors=self.hook_errors))
-            snap.save(self.out_dir / name)
+            snap.save(self.out_dir / name, compress=full)
             self.last = snap
         return snap
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
         n = module.frames_seen
         if n and n % self.every == 0 and n != self._last_at and len(module.cell_map):
-            self.emit(module, f"snapshots/{n:06d}.npz")
+            self.emit(module, f"snapshots/{n:06d}.npz", full=False)   # bounded work, whatever the map's size
 
     def on_train_end(self, trainer, module) -> None:
         if len(module.cell_map):

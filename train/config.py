@@ -19,6 +19,8 @@ class TrainConfig:
     beta2: float = 0.999
     grad_clip: float = 20.0
     snapshot_every: int = 50        # frames between snapshots
+    snapshot_cells: int = 4096      # cells a periodic snapshot re-infers at most (new and revisited first, then the
+                                    # longest-unrefreshed) and samples for the descriptor; the final one does all
     checkpoint_every: int = 50      # frames between Lightning checkpoints (resume points)
     seed: int = 0
     threads: int = 1                # torch threads for the small model (more only adds spin-wait on 2 cores)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import warnings
+from pathlib import Path
 from typing import Callable
 
 import lightning as L
@@ -12,6 +13,7 @@ import torch
 from models.cell_counts import CellMap
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
 from train.config import RobotConfig
+from train.mapstore import MapJournal
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, reinfer_with_team
 
@@ -19,6 +21,7 @@ from train.teamtopics import TeamTopics, reinfer_with_team
 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
 
 log = logging.getLogger(__name__)
+MAP_DIR = "map"   # the incremental cell-map files, beside the checkpoint
 
 
 class OnlineTopicModule(L.LightningModule):
@@ -32,8 +35,13 @@ class OnlineTopicModule(L.LightningModule):
         self.cfg, self.vocab_hash = cfg, vocab_hash
         torch.manual_seed(cfg.train.seed)
         self.model = TopicModel(vocab_size, cfg.model)
-        self.cell_map = CellMap(vocab_size, cfg.cells.cell_size)
+        self.cell_map = CellMap(vocab_size, cfg.cells.cell_size, radius=cfg.cells.neighbour_radius)
+        self.journal: MapJournal | None = None   # set by train.online: incremental map checkpoints beside the ckpt
         self.rng = np.random.default_rng(cfg.train.seed)
+        self._theta = np.zeros((0, cfg.model.num_topics), np.float32)   # every cell's θ as last re-inferred
+        self._touched: list[np.ndarray] = []   # map rows the frames since the last snapshot touched
+        self._next_refresh = 0                 # round-robin pointer over the map for bounded snapshots
+        self._inferred = 0                     # rows [0, _inferred) hold a θ (cells come in row order)
         self.frames_seen = 0
         self.last_index, self.last_t = -1, 0.0
         self.stats = {"steps": 0, "nan_steps": 0, "no_depth_frames": 0, "bad_frames": 0,
@@ -56,6 +64,9 @@ class OnlineTopicModule(L.LightningModule):
             self.stats["no_depth_frames" if batch["skip"] == "no_depth" else "bad_frames"] += 1
             return None
         rows = self.cell_map.add(batch["counts"])
+        if self.journal is not None:
+            self.journal.record(batch["counts"])
+        self._touched.append(rows)
         if len(self.cell_map) < self.cfg.train.min_cells:
             return None
         loss = None   # stays None with steps_per_frame=0 (mapping only) or when every step was rolled back
@@ -75,7 +86,7 @@ class OnlineTopicModule(L.LightningModule):
         return np.concatenate([new, old])
 
     def batch_tensors(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.from_numpy(self.cell_map.counts[rows])
+        x = torch.from_numpy(self.cell_map.dense(rows))
         nb = torch.from_numpy(self.cell_map.neighbour_counts(rows, self.cfg.cells.neighbour_radius))
         return x, nb
 
@@ -91,7 +102,7 @@ class OnlineTopicModule(L.LightningModule):
         self.model.train()
         x, nb = self.batch_tensors(rows)
         if not bool(self.model.decoder_ready):
-            self.model.init_decoder(torch.from_numpy(self.cell_map.counts))
+            self.model.init_decoder(torch.from_numpy(self.cell_map.word_frequency())[None, :])
         out = self.model.loss(x, nb)
         if not torch.isfinite(out["loss"]):
             return self.rollback("loss", reset_optimiser=False)   # no update happened: Adam moments are intact
@@ -118,30 +129,71 @@ class OnlineTopicModule(L.LightningModule):
 
     # --- the local map and the snapshot ------------------------------------------------------------------
     @torch.no_grad()
-    def cell_theta(self, chunk: int = 4096) -> torch.Tensor:
-        """θ (M, K) of every mapped cell with the current encoder (eval mode: BN running stats)."""
+    def cell_theta(self, rows: np.ndarray | None = None, chunk: int = 4096) -> torch.Tensor:
+        """θ (len(rows), K) of these mapped cells (default: all) with the current model (eval mode: BN running
+        stats)."""
+        rows = np.arange(len(self.cell_map)) if rows is None else rows
         was = self.model.training
         self.model.eval()
-        out = []
-        for s in range(0, len(self.cell_map), chunk):
-            rows = np.arange(s, min(s + chunk, len(self.cell_map)))
-            out.append(self.model.map_theta(*self.batch_tensors(rows)))
+        out = [self.model.map_theta(*self.batch_tensors(rows[s: s + chunk])) for s in range(0, len(rows), chunk)]
         self.model.train(was)
         return torch.cat(out) if out else torch.zeros(0, self.model.K)
 
+    def rows_to_refresh(self, full: bool) -> np.ndarray:
+        """Every row (final snapshot, or a map within the budget); else every never-inferred row (new cells, or
+        all after a resume) plus rows touched since the last snapshot, topped up round-robin to `snapshot_cells`:
+        a snapshot then costs what the frames since the last one brought, not what the map holds."""
+        M, budget, done = len(self.cell_map), self.cfg.train.snapshot_cells, self._inferred
+        if full or M <= budget:
+            return np.arange(M)
+        room = max(budget - (M - done), 0)
+        touched = np.unique(np.concatenate(self._touched)) if self._touched else np.zeros(0, np.int64)
+        touched = touched[touched < done][-room:] if room else touched[:0]
+        extra = (self._next_refresh + np.arange(max(room - len(touched), 0))) % max(done, 1)
+        self._next_refresh = int((self._next_refresh + len(extra)) % max(done, 1))
+        return np.union1d(np.union1d(touched, extra), np.arange(done, M))
+
+    def refresh_theta(self, full: bool) -> np.ndarray:
+        M = len(self.cell_map)
+        if len(self._theta) < M:
+            grown = np.zeros((max(M, 2 * len(self._theta)), self.model.K), np.float32)
+            grown[: len(self._theta)] = self._theta
+            self._theta = grown
+        rows = self.rows_to_refresh(full)
+        self._theta[rows] = self.cell_theta(rows).numpy()
+        self._touched, self._inferred = [], M
+        return self._theta[:M]
+
     @torch.no_grad()
-    def make_snapshot(self) -> Snapshot:
-        theta = self.cell_theta()
-        counts = torch.from_numpy(self.cell_map.counts)
-        tw = expected_topic_word_counts(self.model, counts, theta) if len(theta) else torch.zeros(self.model.K, self.model.V)
+    def descriptor(self, theta: np.ndarray, full: bool) -> np.ndarray:
+        """Expected topic-word counts (K, V) over the map; above the budget, over a uniform sample of cells scaled
+        to the map's word total (its own RNG: snapshots never change training)."""
+        M, budget = len(self.cell_map), self.cfg.train.snapshot_cells
+        if M == 0:
+            return np.zeros((self.model.K, self.model.V), np.float32)
+        rows = np.arange(M)
+        if not full and M > budget:
+            rows = np.sort(np.random.default_rng([self.cfg.train.seed, self.frames_seen]).choice(M, budget, replace=False))
+        counts = self.cell_map.csr(rows)
+        tw = expected_topic_word_counts(self.model, counts, torch.from_numpy(theta[rows])).numpy()
+        if len(rows) < M:
+            tw *= self.cell_map.word_totals().sum() / max(float(counts.sum()), 1e-12)
+        return tw
+
+    @torch.no_grad()
+    def make_snapshot(self, full: bool = True) -> Snapshot:
+        """The robot's snapshot. full=False (periodic snapshots) bounds the work by `snapshot_cells` whatever the
+        map's size: cells not refreshed keep the θ of their last inference."""
+        theta = self.refresh_theta(full)
+        tw = self.descriptor(theta, full)
         extra = dict(self.stats, frames_seen=self.frames_seen, cells=len(self.cell_map),
-                     topics_used=topics_used(theta), num_topics=self.model.K)
+                     topics_used=topics_used(torch.from_numpy(theta)), num_topics=self.model.K)
         team_labels, team_round = self.team_labels()
         return Snapshot(robot=self.cfg.robot, frame_index=int(self.last_index), t=float(self.last_t),
                         vocab_hash=self.vocab_hash, cell_size=self.cfg.cells.cell_size,
-                        descriptor=TopicDescriptor(tw.numpy(), tw.sum(dim=1).numpy()),
+                        descriptor=TopicDescriptor(tw, tw.sum(axis=1)),
                         local_map=LocalMap(self.cell_map.ids.copy(), self.cell_map.coords(),
-                                           self.cell_map.counts.sum(axis=1), theta.numpy(), team_labels, team_round),
+                                           self.cell_map.word_totals(), theta.copy(), team_labels, team_round),
                         extra=extra).validate()
 
     def team_labels(self) -> tuple[np.ndarray | None, int]:
@@ -159,12 +211,14 @@ class OnlineTopicModule(L.LightningModule):
 
     # --- checkpoints: the cell map and counters travel with the Lightning checkpoint --------------------------
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        st = self.cell_map.state()
-        checkpoint["shoal"] = {
-            "vocab_hash": self.vocab_hash, "frames_seen": self.frames_seen, "last_index": self.last_index,
-            "last_t": self.last_t, "stats": dict(self.stats), "rng": self.rng.bit_generator.state,
-            "map_ids": torch.from_numpy(st["ids"]), "map_counts": torch.from_numpy(st["counts"]),
-            "V": st["V"], "cell_size": st["cell_size"]}
+        s = {"vocab_hash": self.vocab_hash, "frames_seen": self.frames_seen, "last_index": self.last_index,
+             "last_t": self.last_t, "stats": dict(self.stats), "rng": self.rng.bit_generator.state,
+             "V": self.cell_map.V, "cell_size": self.cell_map.cell_size}
+        if self.journal is not None:   # only what changed since the last checkpoint is written
+            s["map_files"] = self.journal.save(self.cell_map, self.frames_seen)
+        else:
+            s["map_state"] = self.cell_map.state()
+        checkpoint["shoal"] = s
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         s = checkpoint.get("shoal")
@@ -172,11 +226,29 @@ class OnlineTopicModule(L.LightningModule):
             raise ValueError("checkpoint has no shoal robot state (not written by train.online)")
         if s["vocab_hash"] != self.vocab_hash:
             raise ValueError(f"checkpoint vocabulary {s['vocab_hash']} does not match this run's {self.vocab_hash}")
-        self.cell_map = CellMap.from_state({"ids": s["map_ids"].numpy(), "counts": s["map_counts"].numpy(),
-                                            "V": s["V"], "cell_size": s["cell_size"]})
+        if "map_files" in s and self.journal is None:
+            raise ValueError("checkpoint keeps its cell map in files beside it: load it through train.online")
+        self.cell_map = checkpoint_cell_map(s, self.journal)
         self.frames_seen, self.last_index, self.last_t = s["frames_seen"], s["last_index"], s["last_t"]
         self.stats.update(s["stats"])
         self.rng.bit_generator.state = s["rng"]
+
+
+def checkpoint_cell_map(s: dict, journal: MapJournal | None) -> CellMap:
+    """The cell map of a checkpoint's shoal state: its files (through `journal`) or the state stored inline."""
+    if "map_files" in s:
+        return journal.load(s["map_files"], int(s["V"]), float(s["cell_size"]))
+    if "map_ids" in s:   # written before the sparse map: dense counts inline
+        return CellMap.from_state({"ids": s["map_ids"].numpy(), "counts": s["map_counts"].numpy(), "V": s["V"],
+                                   "cell_size": s["cell_size"]})
+    return CellMap.from_state(dict(s["map_state"], V=s["V"], cell_size=s["cell_size"]))
+
+
+def load_robot_map(ckpt_path) -> CellMap:
+    """A finished (or stopped) robot's cell map, from its checkpoint and the map files beside it."""
+    ckpt_path = Path(ckpt_path)
+    s = torch.load(ckpt_path, map_location="cpu", weights_only=False)["shoal"]
+    return checkpoint_cell_map(s, MapJournal(ckpt_path.parent / MAP_DIR))
 
 
 def checkpoint_frames_seen(path) -> int:

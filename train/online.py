@@ -23,7 +23,8 @@ from models.vocabulary import Vocabulary
 from models.words import WordExtractor
 from train.callbacks import ResumeCheckpoint, SnapshotCallback
 from train.config import RobotConfig
-from train.module import OnlineTopicModule, checkpoint_frames_seen
+from train.mapstore import MapJournal
+from train.module import MAP_DIR, OnlineTopicModule, checkpoint_frames_seen
 from train.snapshot import Snapshot
 from train.stream import FrameSource, RobotStream, stream_loader
 from train.teamtopics import TeamTopics
@@ -75,6 +76,7 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     torch.set_num_threads(cfg.train.threads)
     module = OnlineTopicModule(voc.size, voc.hash, cfg, team_source=team_source)
     ckpt_path = checkpoint_path(out)
+    module.journal = MapJournal(ckpt_path.parent / MAP_DIR)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
     stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
     snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: reader_stats(frames))

@@ -82,13 +82,13 @@ class Snapshot:
         return self
 
     # --- file format: one .npz, arrays plus a JSON header -------------------------------------------
-    def to_bytes(self) -> bytes:
+    def to_bytes(self, compress: bool = True) -> bytes:
         header = {"schema": self.schema, "robot": self.robot, "frame_index": int(self.frame_index),
                   "t": float(self.t), "vocab_hash": self.vocab_hash, "cell_size": float(self.cell_size),
                   "extra": self.extra, "team_round": int(self.local_map.team_round)}
         team = {} if self.local_map.team_labels is None else {"team_labels": self.local_map.team_labels.astype(np.int32)}
         buf = io.BytesIO()
-        np.savez_compressed(
+        (np.savez_compressed if compress else np.savez)(
             buf, **team, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
             topic_word=self.descriptor.topic_word.astype(np.float32),
             topic_weights=self.descriptor.topic_weights.astype(np.float32),
@@ -112,8 +112,9 @@ class Snapshot:
             raise ValueError(f"not a readable snapshot: {type(e).__name__}: {e}") from None
         return snap.validate()
 
-    def save(self, path: str | Path) -> Path:
-        return atomic_write_bytes(path, self.to_bytes())  # a reader never sees half a snapshot
+    def save(self, path: str | Path, compress: bool = True) -> Path:
+        """compress=False: ~10× faster to write (a long mission's periodic snapshots), ~2× larger."""
+        return atomic_write_bytes(path, self.to_bytes(compress))  # a reader never sees half a snapshot
 
     @classmethod
     def load(cls, path: str | Path) -> "Snapshot":

@@ -13,9 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+import scipy.sparse as sp
 
-from models.topic_model import refine_theta
+from models.sparse_em import refine_theta_sparse
 from train.messages import MessageError, pack_message, unpack_message
 
 TEAM_SCHEMA = "shoal-team/1"
@@ -46,13 +46,11 @@ def pooled_team_topics(descriptors: list[np.ndarray], tables: list[np.ndarray], 
     return TeamTopics(round_, vocab_hash, (pooled / pooled.sum(axis=1, keepdims=True)).astype(np.float32))
 
 
-def reinfer_with_team(docs: np.ndarray, team: TeamTopics, iters: int = 30) -> np.ndarray:
+def reinfer_with_team(docs, team: TeamTopics, iters: int = 30) -> np.ndarray:
     """θ (M, m) of a robot's cells over the team topics: EM from a flat start on each cell's document
-    (its words + half its neighbours', as the robot's own map inference)."""
-    phi = torch.from_numpy(team.topic_word.astype(np.float64))
-    d = torch.from_numpy(np.asarray(docs, np.float64))
-    theta0 = torch.full((d.shape[0], team.num_topics), 1.0 / team.num_topics, dtype=torch.float64)
-    return refine_theta(phi, d, theta0, iters).numpy().astype(np.float32)
+    (its words + half its neighbours', as the robot's own map inference; dense or CSR)."""
+    theta0 = np.full((docs.shape[0], team.num_topics), 1.0 / team.num_topics)
+    return refine_theta_sparse(team.topic_word.astype(np.float64), sp.csr_matrix(docs), theta0, iters).astype(np.float32)
 
 
 def encode_team(team: TeamTopics, mission: str) -> bytes:
