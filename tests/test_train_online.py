@@ -240,7 +240,10 @@ def test_periodic_snapshots_bound_their_work_and_the_final_one_refreshes_every_c
 
 
 def test_a_checkpoint_of_the_dense_map_era_still_loads():
+    from models.cells import pack_cells
     from train.module import checkpoint_cell_map
-    ids, counts = torch.tensor([7, 3, 9]), torch.tensor([[0., 2.], [1., 0.], [0., 0.]])
+    ids = torch.from_numpy(pack_cells(np.array([[0, 0, 0], [1, 0, 0], [5, 5, 0]])))
+    counts = torch.tensor([[0., 2.], [1., 0.], [0., 0.]])
     m = checkpoint_cell_map({"map_ids": ids, "map_counts": counts, "V": 2, "cell_size": 0.8}, None)
-    assert np.array_equal(m.ids, [7, 3, 9]) and np.array_equal(m.csr().toarray(), counts.numpy())
+    assert np.array_equal(m.ids, ids.numpy()) and np.array_equal(m.csr().toarray(), counts.numpy())
+    assert np.array_equal(m.neighbour_counts(np.arange(3), 1), [[1., 0.], [0., 2.], [0., 0.]])
