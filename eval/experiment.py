@@ -20,11 +20,11 @@ from data.atomic_files import atomic_write
 from eval.fusion import FLOWBACK, RECOMMENDED, FusedMap, parse_method, team_topics
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
-from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, trial_job,
+from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
 from eval.runs import (SINGLE, RunConfig, code_version, exchange_bytes, ground_truth_for, lda_snapshots,
-                       robot_documents, run_jobs, train_dataset, worker_count)
+                       robot_documents, run_jobs, train_dataset)
 from train.teamtopics import encode_team
 
 
@@ -57,8 +57,8 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         done[str(todo[i])] = result
         atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
     t0 = time.time()
-    run_jobs(trial_job, [(team, gt, t, cfg.protocol) for t in todo], worker_count(cfg.runs), log,
-             f"{name}: trial", on_done=save)
+    # one at a time: CLEAR's eigh and the EM's BLAS already use every core (two side by side measured no faster)
+    run_jobs(run_trial, [(team, gt, t, cfg.protocol) for t in todo], 1, log, f"{name}: trial", on_done=save)
     if todo:
         log(f"{name}: {len(todo)} trials fused in {time.time() - t0:.1f}s")
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]

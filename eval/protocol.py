@@ -81,13 +81,6 @@ def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolCo
     return out
 
 
-def trial_job(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
-    """run_trial in a worker process beside others: one torch thread each (CLEAR's eigh), no oversubscription."""
-    import torch
-    torch.set_num_threads(1)
-    return run_trial(team, gt, trial, cfg)
-
-
 def summarise_trials(trials: Sequence[dict]) -> dict:
     """Per method and robot count: mean, std and the per-trial values (the results.json layout)."""
     summary: dict = {}
