@@ -149,11 +149,12 @@ def worker_count(cfg: RunConfig) -> int:
     return max(1, cfg.workers or os.cpu_count() or 1)
 
 
-def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: RunConfig, vocab) -> Snapshot:
-    """One robot run in a worker process (frames are re-opened there: generators do not pickle)."""
+def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: RunConfig, vocab) -> None:
+    """One robot run in a worker process (frames are re-opened there: generators do not pickle). Its snapshots
+    stay on disk, where train_dataset reads them: nothing is sent back."""
     frames = (lambda: all_frames(dataset, streams, cfg.max_frames)) if name == SINGLE else \
         (lambda: stream_frames(dataset, streams[0], cfg.max_frames))
-    return train_one(frames, name, out, cfg, vocab)
+    train_one(frames, name, out, cfg, vocab)
 
 
 def run_jobs(fn, jobs: list[tuple], workers: int, progress: Callable[[str], None], what: str,

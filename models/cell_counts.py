@@ -209,15 +209,15 @@ class CellMap:
 
     def neighbour_counts(self, rows: np.ndarray, radius: int) -> np.ndarray:
         """Summed counts (len(rows), V) of each cell's cross neighbours that are in the map."""
-        out = np.zeros((len(rows), self.V), np.float32)
         if radius <= 0 or len(rows) == 0:
-            return out
+            return np.zeros((len(rows), self.V), np.float32)
         nb = self._nb[rows] if radius == self.radius else self.rows_of(neighbour_ids(self.ids[rows], radius))
         hit_row, hit_col = np.nonzero(nb >= 0)
         src = nb[hit_row, hit_col]
         pos, owner = slot_indices(self._start[src], self._len[src])
         flat = hit_row[owner] * self.V + self._words[pos]
-        return np.bincount(flat, weights=self._vals[pos], minlength=out.size).astype(np.float32).reshape(out.shape)
+        n = len(rows) * self.V
+        return np.bincount(flat, weights=self._vals[pos], minlength=n).astype(np.float32).reshape(len(rows), self.V)
 
     def documents(self, radius: int, neighbour_weight: float) -> sp.csr_matrix:
         """(M, V) CSR: every cell's words plus `neighbour_weight` × its cross neighbours' (the topic model's

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import digamma
 
-from models.sparse_em import expected_counts_sparse, stored_mixture
+from models.sparse_em import expected_counts_sparse, responsibility_weights
 
 INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
 DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
@@ -41,10 +41,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     exp_theta = dirichlet_expectation(gamma)
     active = np.arange(x.shape[0])
     for _ in range(DOC_ITERS):
-        sub = x[active]
-        ratio = sp.csr_matrix((sub.data / stored_mixture(sub, exp_theta[active], beta_t), sub.indices, sub.indptr),
-                              shape=sub.shape)
-        new = exp_theta[active] * (ratio @ exp_beta.T) + alpha
+        new = exp_theta[active] * (responsibility_weights(x[active], exp_theta[active], beta_t) @ exp_beta.T) + alpha
         change = np.abs(new - gamma[active]).mean(axis=1)
         gamma[active] = new
         exp_theta[active] = dirichlet_expectation(new)
@@ -56,7 +53,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
 
 def topic_statistics(x: sp.csr_matrix, exp_theta: np.ndarray, exp_beta: np.ndarray) -> np.ndarray:
     """Expected topic–word counts of the M-step, (K, V)."""
-    ratio = sp.csr_matrix((x.data / stored_mixture(x, exp_theta, np.ascontiguousarray(exp_beta.T)), x.indices, x.indptr), shape=x.shape)
+    ratio = responsibility_weights(x, exp_theta, np.ascontiguousarray(exp_beta.T))
     return np.asarray((ratio.T @ exp_theta).T) * exp_beta
 
 
