@@ -22,11 +22,15 @@ import numpy as np
 
 from eval.fuse import fuse_map, load_ground_truth
 from eval.fusion import RECOMMENDED
+from train.auth import TAG_BYTES, sign, verify
 from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
 
+BENCH_KEY = bytes(range(32))   # any key: only the tag's size matters here
+
 C = CompressionConfig
 SMALL = dict(dtype="float16", compact_ids=True, send_coords=False, deflate=True)
+SORTED = dict(theta_top=1, send_extra=False, deflate=True)   # the map as sorted steps, labels and log2 totals
 SETTINGS: dict[str, CompressionConfig] = {
     "float32 (uncompressed)": C(),
     "float16": C(dtype="float16"),
@@ -52,6 +56,20 @@ SETTINGS: dict[str, CompressionConfig] = {
     "top32, θ top3 q8, delta/5 tol.1": C(top_words=32, theta_top=3, theta_bits=8, keyframe_every=5, delta_tol=0.1,
                                          **SMALL),
     "top16, θ argmax, delta/5 tol.25": C(top_words=16, theta_top=1, keyframe_every=5, delta_tol=0.25, **SMALL),
+    "sorted map, f16": C(map_coding="sorted", theta_top=1, send_extra=False, **SMALL),
+    "sorted map, log8": C(map_coding="sorted", descriptor_coding="log8", **SORTED),
+    "sorted map, log8, delta/5": C(map_coding="sorted", descriptor_coding="log8", keyframe_every=5, **SORTED),
+    "sorted map, log8, lzma": C(map_coding="sorted", descriptor_coding="log8", codec="lzma", **SORTED),
+    "sorted map, log8, lzma, delta/5": C(map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                         keyframe_every=5, **SORTED),
+    "sorted, log8, top64, delta/5": C(top_words=64, map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                      keyframe_every=5, **SORTED),
+    "sorted, log8, top16, delta/5": C(top_words=16, map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                      keyframe_every=5, **SORTED),
+    "sorted, log8, top4, delta/5": C(top_words=4, map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                     keyframe_every=5, **SORTED),
+    "sorted, log8, top1, delta/5": C(top_words=1, map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                     keyframe_every=5, **SORTED),
 }
 
 
@@ -82,9 +100,9 @@ def transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int],
     """Encode a robot's series, decode each message as a node would; (message sizes, last decoded snapshot)."""
     enc, keyframes, sizes, last = Encoder("bench", cfg), {}, [], None
     for s in series:
-        data = enc.encode(s)
-        sizes.append(len(data))
-        h, a = unpack_message(data, max(len(data), 1), max_body=sys.maxsize)  # our own message: no bomb
+        signed = sign(enc.encode(s), BENCH_KEY)   # as the fleet sends it: the 32-byte HMAC tag is counted
+        sizes.append(len(signed))
+        h, a = unpack_message(verify(signed, BENCH_KEY), len(signed), max_body=sys.maxsize)  # ours: no bomb
         snap = decode_snapshot(h, a, keyframes.get(h["base_seq"]) if h["kind"] == "delta" else None)
         if h["kind"] == "key":
             keyframes[h["seq"]] = snap
@@ -114,7 +132,8 @@ def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
         if reference is None:
             reference = fused
         rows.append({"setting": name, "bytes_per_exchange": float(np.mean(sizes)),
-                     "bytes_last": float(np.mean([len(Encoder("b", cfg).encode(x[-1])) for x in series.values()])),
+                     "bytes_last": float(np.mean([len(Encoder("b", cfg).encode(x[-1])) + TAG_BYTES
+                                                  for x in series.values()])),
                      "agreement": agreement(fused, reference), "cells": int(len(fused.cell_ids)),
                      "seconds": time.perf_counter() - t0, "config": asdict(cfg)})
         r = rows[-1]

@@ -7,6 +7,7 @@ robot subsets with every method per trial, and writes results.json, table1.md an
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import sys
@@ -23,8 +24,9 @@ from eval.metrics import CellGroundTruth, score_map, viewing_leak
 from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
-from eval.runs import (SINGLE, RunConfig, code_version, exchange_bytes, ground_truth_for, lda_snapshots,
-                       robot_documents, run_jobs, train_dataset)
+from data.dataset import read_info
+from eval.runs import (SINGLE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
+                       lda_task, load_ground_truth, load_runs, robot_documents, robot_tasks, run_tasks, worker_count)
 from train.teamtopics import encode_team
 
 
@@ -41,26 +43,16 @@ def log(msg: str) -> None:
 
 def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
     """Everything for one dataset: trained runs → trials → summary dict (the results.json entry)."""
-    runs = train_dataset(dataset, cfg.runs, progress=log)
-    gt = ground_truth_for(dataset, runs, cfg.runs, progress=log)
-    name = runs.name
-    out.mkdir(parents=True, exist_ok=True)
-    # Finished trials, so an interrupted experiment resumes; keyed by the runs, the protocol and the matching and
-    # scoring code, so a change to any of them starts the trials afresh.
-    key = hashlib.sha256(repr((runs.root.name, cfg.protocol, code_version(("clear", "eval")))).encode()).hexdigest()[:10]
-    partial = out / f".partial-{name}-{key}.json"
-    done = load_partial(partial)
-    team = team_inputs(runs, cfg)
-    todo = [t for t in range(cfg.protocol.trials) if str(t) not in done]
-
-    def save(i: int, result: dict) -> None:   # each finished trial, so a killed experiment resumes there
-        done[str(todo[i])] = result
-        atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
+    root, partial, tasks = dataset_tasks(dataset, out, cfg)
     t0 = time.time()
-    # one at a time: CLEAR's eigh and the EM's BLAS already use every core (two side by side measured no faster)
-    run_jobs(run_trial, [(team, gt, t, cfg.protocol) for t in todo], 1, log, f"{name}: trial", on_done=save)
-    if todo:
-        log(f"{name}: {len(todo)} trials fused in {time.time() - t0:.1f}s")
+    log(f"{root.name}: {len(tasks)} tasks ({worker_count(cfg.runs)} at a time) under {root}")
+    run_tasks(tasks, worker_count(cfg.runs), log)
+    if any(t.fn is run_trial for t in tasks):
+        log(f"{root.name}: trained, fitted and fused in {time.time() - t0:.1f}s")
+    runs = load_runs(dataset, root)
+    gt = load_ground_truth(root)
+    team = team_inputs(runs, cfg)
+    done = load_partial(partial)
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
     single = single_scores(runs.single, gt, cfg.protocol.fusion)
     entry = {
@@ -78,22 +70,65 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
                                "std": 0.0}
         entry["viewing_leak_lda"] = leak_summary(team.lda.values(), gt)
     if FLOWBACK in cfg.protocol.methods:   # downlink: the team topics of a fusion of every robot, per robot
-        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(team_topics(list(runs.final.values())), name))}
-    figures(name, runs, team, gt, entry, out, cfg)
-    return name, entry
+        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(team_topics(list(runs.final.values())), runs.name))}
+    figures(runs.name, runs, team, gt, entry, out, cfg)
+    return runs.name, entry
+
+
+def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Path:
+    """Finished trials, so an interrupted experiment resumes; keyed by the runs, the protocol and the matching and
+    scoring code, so a change to any of them starts the trials afresh."""
+    key = hashlib.sha256(repr((root.name, cfg.protocol, code_version(("clear", "eval")))).encode()).hexdigest()[:10]
+    return out / f".partial-{name}-{key}.json"
+
+
+def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path, Path, list[Task]]:
+    """The work a dataset still needs, as tasks that keep every core busy: the robot runs; ground truth; each
+    robot's LDA fit as soon as that robot is done (beside the single robot's run); the single robot's fit; then
+    the trials not yet finished, beside that fit. Returns (run folder, partial-trials file, tasks): the file is
+    named once, here, so code edited while the experiment runs cannot orphan its trials."""
+    root, tasks = robot_tasks(dataset, cfg.runs)
+    info = read_info(dataset)
+    name = info.name or Path(dataset).name
+    run_task = {t.args[2]: i for i, t in enumerate(tasks)}    # stream (or 'single') → its robot-run task
+    tasks.append(Task(f"{name}: ground truth", ground_truth_task, (dataset, root, cfg.runs)))
+    ready = tuple(i for n, i in run_task.items() if n != SINGLE) + (len(tasks) - 1,)   # what the trials wait
+                                                                                       # for (not the single robot)
+    if LDA in cfg.protocol.methods:
+        for n in list(info.streams) + [SINGLE]:
+            if not lda_path(root / n, cfg.runs).is_file():
+                after = (run_task[n],) if n in run_task else ()
+                tasks.append(Task(f"{name}: LDA peer {n}", lda_task, (root / n, cfg.runs), after=after))
+                ready += () if n == SINGLE else (len(tasks) - 1,)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = partial_path(name, root, out, cfg)
+    done = load_partial(partial)
+    inputs = functools.cache(lambda: (team_inputs(load_runs(dataset, root, with_single=False), cfg),
+                                      load_ground_truth(root)))
+
+    def save(t: int):
+        def keep(result: dict) -> None:   # each finished trial, so a killed experiment resumes there
+            done[str(t)] = result
+            atomic_write(partial, lambda p: p.write_text(json.dumps(done)))
+        return keep
+    for t in range(cfg.protocol.trials):
+        if str(t) not in done:
+            tasks.append(Task(f"{name}: trial {t}", run_trial, lambda t=t: (*inputs(), t, cfg.protocol),
+                              after=ready, done=save(t)))
+    return root, partial, tasks
 
 
 def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
-    """The final snapshots, plus what the flow-back and LDA rows need when they are among the methods."""
+    """The final snapshots, plus what the flow-back and LDA rows need when they are among the methods (read from
+    the runs' folders: the tasks wrote them)."""
     methods = cfg.protocol.methods
     docs = {s: robot_documents(runs.run_dir(s), snap, cfg.runs)[0] for s, snap in runs.final.items()} \
         if FLOWBACK in methods else None
-    lda, lda_single = None, None
+    lda, single = None, None
     if LDA in methods:
-        log(f"{runs.name}: scikit-learn LDA peer on every robot's cells")
-        lda = lda_snapshots(runs, cfg.runs, progress=log)
-        lda_single = lda.pop(SINGLE, None)
-    return TeamInputs(runs.final, docs, lda, lda_single)
+        lda = {s: lda_snapshot(runs.run_dir(s), cfg.runs) for s in runs.final}
+        single = lda_snapshot(runs.run_dir(SINGLE), cfg.runs) if runs.single is not None else None
+    return TeamInputs(runs.final, docs, lda, single)
 
 
 def method_bytes(team: TeamInputs, method: str) -> int:

@@ -21,6 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from train.auth import AuthConfig, write_keys  # noqa: E402
 from train.fleet import FleetConfig  # noqa: E402
 from train.messages import CompressionConfig  # noqa: E402
 from train.transport import TransportConfig  # noqa: E402
@@ -61,12 +62,15 @@ def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
     return path
 
 
-def demo_config(port: int) -> FleetConfig:
-    """The compressed setting the bandwidth study recommends, under a per-robot budget."""
+def demo_config(port: int, key_dir: str | None = "keys") -> FleetConfig:
+    """The compressed setting the bandwidth study recommends, under a per-robot budget, signed with the keys in
+    `key_dir` (relative to the config file)."""
     return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
                        budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
-                       compression=CompressionConfig(dtype="float16", theta_top=1, compact_ids=True,
-                                                     send_coords=False, deflate=True))
+                       compression=CompressionConfig(theta_top=1, map_coding="sorted", descriptor_coding="log8",
+                                                     deflate=True, codec="lzma", keyframe_every=5,
+                                                     send_extra=False),
+                       auth=AuthConfig(key_dir))
 
 
 def print_timeline(path: Path, seen: int, t0: float) -> int:
@@ -108,6 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--snapshot-every", type=int, default=5)
     ap.add_argument("--max-seconds", type=float, default=900)
     ap.add_argument("--out", type=Path, default=Path("runs/fleet-demo"))
+    ap.add_argument("--unsigned", action="store_true", help="no message authentication (trusted network only)")
     a = ap.parse_args(argv)
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +122,9 @@ def main(argv=None) -> int:
     streams = [f"r{i:02d}" for i in range(a.robots)]
     vocab = ensure_vocabulary(dataset, out / f"vocab-{dataset.name}.npz")
     gt = ensure_ground_truth(dataset, [f"r{i:02d}" for i in range(12)], out / "ground_truth.npz")
-    cfg_path = demo_config(free_port()).save(out / "fleet.json")
+    if not a.unsigned:   # demo keys, one per robot and the node's, beside the config (kept between runs)
+        write_keys(out / "keys", [f"r{i:02d}" for i in range(12)])
+    cfg_path = demo_config(free_port(), None if a.unsigned else "keys").save(out / "fleet.json")
     node_out = out / "node"
     if node_out.exists():  # a fresh mission each demo run (the cache would otherwise resume the last one)
         import shutil

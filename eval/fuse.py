@@ -23,7 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from eval.fusion import fuse_snapshots, fuse_with_reported_team_labels
+from data.atomic_files import atomic_write
+from eval.fusion import FusionConfig, fuse_snapshots, fuse_with_reported_team_labels
+from train.auth import NODE, TAG_BYTES, Keyring, drop_tag, sign, verify
 from train.fleet import FleetConfig
 from train.messages import MessageError, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
@@ -33,7 +35,8 @@ from train.transport import fleet_key, open_session, robot_from_key, team_key
 log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
                   "key_mismatch", "unknown_vocab", "wrong_cell_size", "wrong_vocab_size", "no_topics",
-                  "non_finite", "missing_base", "duplicate_robot")
+                  "non_finite", "missing_base", "duplicate_robot", "unsigned", "bad_signature", "unknown_key",
+                  "replayed")
 
 
 @dataclass
@@ -50,11 +53,13 @@ class RobotState:
     last_seen: float
     keyframes: dict[int, Snapshot] = field(default_factory=dict)  # seq → decoded keyframe, for deltas
     key_seq: int = -1    # the newest keyframe, also cached on disk so deltas still decode after a node restart
+    epoch: int = -1      # signed fleets: the instance's start and its last sequence number (replay check,
+    seq: int = -1        # kept in the cache across node restarts)
 
 
-def fuse_map(snaps: list[Snapshot], method: str):
+def fuse_map(snaps: list[Snapshot], method: str, cfg: FusionConfig = FusionConfig()):
     """Plain fusion of the robots' own topics (eval.fusion); the node's default adds the team topics."""
-    return fuse_snapshots(snaps, method=method)
+    return fuse_snapshots(snaps, method=method, cfg=cfg)
 
 
 def load_ground_truth(path: str | Path):
@@ -77,6 +82,9 @@ class FusionNode:
         """fuse_fn(snaps, method) → FusedMap replaces the default fusion (tests); the default, with
         cfg.team_topics, also makes each round's team topics and hands their message to publish_team."""
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
+        self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start
+        self.keys = Keyring(cfg.auth) if cfg.auth.enabled else None
+        self.node_key = self.keys.require(NODE) if self.keys is not None and cfg.team_topics else None
         self.publish_team = publish_team
         self.teams: dict[int, TeamTopics] = {}
         self.bytes_out: list[int] = []
@@ -109,6 +117,7 @@ class FusionNode:
     def _judge(self, key: str, payload: bytes) -> Verdict:
         now = self.clock()
         try:
+            payload = self._authenticate(key, payload)
             h, arrays = unpack_message(payload, self.cfg.max_message_bytes)
         except MessageError as e:
             return Verdict(False, e.reason, robot_from_key(key), str(e))
@@ -120,10 +129,14 @@ class FusionNode:
         vocab = self.vocab_hash  # fixed by the config, or by the first accepted message
         if vocab is not None and h.get("vocab_hash") != vocab:
             return Verdict(False, "unknown_vocab", robot, f"vocabulary {h.get('vocab_hash')} is not {vocab}")
+        replay = self._replayed(robot, h) if self.keys is not None else None
+        if replay is not None:
+            return Verdict(False, "replayed", robot, replay)
         state = self._owner(robot, str(h.get("instance")), now)
         if state is None:
             return Verdict(False, "duplicate_robot", robot,
                            f"instance {h.get('instance')} while {self.robots[robot].instance} is live")
+        state.epoch, state.seq = int(h.get("epoch", -1)), int(h["seq"])
         base = state.keyframes.get(int(h.get("base_seq", -1))) if h.get("kind") == "delta" else None
         try:
             snap = decode_snapshot(h, arrays, base)
@@ -141,6 +154,26 @@ class FusionNode:
             return Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}")
         self._accept(snap, state)
         return Verdict(True, "accepted", robot)
+
+    def _authenticate(self, key: str, payload: bytes) -> bytes:
+        """The message without its tag, verified with the key of the robot named by the key expression (the
+        header must then name the same robot: key_mismatch). Without keys a tag is dropped unchecked."""
+        if self.keys is None:
+            return drop_tag(payload)
+        if len(payload) > self.cfg.max_message_bytes + TAG_BYTES:   # before hashing it
+            raise MessageError("oversized", f"{len(payload)} bytes > limit {self.cfg.max_message_bytes}")
+        return verify(payload, self.keys.get(robot_from_key(key) or ""), self.cfg.auth.require)
+
+    def _replayed(self, robot: str, h: dict) -> str | None:
+        """Why a verified message is an old one: an earlier sequence number of the current instance, or any
+        message of an instance that started before it (a replay after a robot or node restart)."""
+        st = self.robots.get(robot)
+        if st is None or st.epoch < 0:
+            return None
+        epoch, seq = int(h.get("epoch", -1)), int(h["seq"])
+        if str(h.get("instance")) == st.instance:
+            return None if seq > st.seq else f"seq {seq} <= {st.seq} already seen from instance {st.instance}"
+        return None if epoch > st.epoch else f"instance {h.get('instance')} started at {epoch}, not after {st.epoch}"
 
     def _misfit(self, snap: Snapshot) -> tuple[str, str] | None:
         """(reason, detail) if the snapshot cannot be fused with the mission's others; one such robot would
@@ -193,10 +226,9 @@ class FusionNode:
     # --- cache ---------------------------------------------------------------------------------------------
     def _save_state(self) -> None:
         state = {"vocab_hash": self.vocab_hash, "cell_size": self.cell_size, "vocab_size": self.vocab_size,
-                 "robots": {r: {"instance": s.instance, "key_seq": s.key_seq} for r, s in self.robots.items()}}
-        tmp = self.cache / "state.json.tmp"
-        tmp.write_text(json.dumps(state))
-        tmp.replace(self.cache / "state.json")
+                 "robots": {r: {"instance": s.instance, "key_seq": s.key_seq, "epoch": s.epoch, "seq": s.seq}
+                            for r, s in self.robots.items()}}
+        atomic_write(self.cache / "state.json", lambda p: p.write_text(json.dumps(state)))
 
     def recover(self) -> None:
         """Reload accepted snapshots; a cached file that no longer reads is logged and skipped."""
@@ -207,16 +239,16 @@ class FusionNode:
             state = json.loads(p.read_text())
             cell_size = None if state.get("cell_size") is None else float(state["cell_size"])
             vocab_size = None if state.get("vocab_size") is None else int(state["vocab_size"])
-            robots = {str(r): (str(info["instance"]), int(info.get("key_seq", -1)))
-                      for r, info in state.get("robots", {}).items()}
+            robots = {str(r): (str(info["instance"]), int(info.get("key_seq", -1)), int(info.get("epoch", -1)),
+                               int(info.get("seq", -1))) for r, info in state.get("robots", {}).items()}
         except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
             log.warning("cache state %s unreadable (%s); starting empty", p, e)
             return
         self.vocab_hash = self.vocab_hash or state.get("vocab_hash")
         self.cell_size, self.vocab_size = cell_size, vocab_size
         now = self.clock()
-        for robot, (instance, key_seq) in robots.items():
-            st = self.robots[robot] = RobotState(instance, now)
+        for robot, (instance, key_seq, epoch, seq) in robots.items():
+            st = self.robots[robot] = RobotState(instance, now, epoch=epoch, seq=seq)
             self._recover_keyframe(robot, st, key_seq)
             f = self.cache / f"{robot}.npz"
             if f.exists():
@@ -272,9 +304,9 @@ class FusionNode:
 
     def _default_fuse(self, snaps: list[Snapshot]):
         if not self.cfg.team_topics:
-            return fuse_map(snaps, self.cfg.fusion_method)
+            return fuse_map(snaps, self.cfg.fusion_method, self.fusion)
         round_ = max([int(time.time() * 1000), *(r + 1 for r in self.teams)])  # increasing, also over restarts
-        fused, team = fuse_with_reported_team_labels(snaps, self.teams, round_, self.cfg.fusion_method)
+        fused, team = fuse_with_reported_team_labels(snaps, self.teams, round_, self.cfg.fusion_method, self.fusion)
         self.teams[round_] = team
         for r in sorted(self.teams)[:-self.KEEP_TEAM_ROUNDS]:
             del self.teams[r]
@@ -282,6 +314,7 @@ class FusionNode:
         np.savez(self.cache / f"team-{round_}.npz", topic_word=team.topic_word, vocab_hash=np.array(team.vocab_hash))
         if self.publish_team is not None:
             data = encode_team(team, self.cfg.mission)
+            data = sign(data, self.node_key) if self.node_key is not None else data
             self.publish_team(data)
             self.bytes_out.append(len(data))
         return fused
@@ -323,9 +356,7 @@ class FusionNode:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)  # readers (tests, dashboards) never see half a report
+    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=2)))  # readers never see half a report
 
 
 def plot_fused(fused, result: dict, path: Path) -> None:
@@ -343,10 +374,8 @@ def plot_fused(fused, result: dict, path: Path) -> None:
     ax.set_title(f"fused map #{result['fusion']}: {result['robots']} robots, {result['cells']} cells{ami}",
                  fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
     plt.close(fig)
-    tmp.replace(path)
 
 
 def close_transport(session, sub) -> None:

@@ -38,6 +38,22 @@ class FusionConfig:
     tau_upper: float = 0.85
     hungarian_max_distance: float | None = None
 
+    def __post_init__(self):
+        if self.weighting not in ("lift", "none"):
+            raise ValueError(f"fusion weighting must be lift or none, got {self.weighting!r}")
+        if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
+            raise ValueError(f"fusion tau_step must be in (0, 1) and tau_upper in (0, 1], got {self.tau_step}, "
+                             f"{self.tau_upper}")
+        if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
+            raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FusionConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown fusion keys {sorted(unknown)}")
+        return cls(**d)
+
 
 @dataclass
 class FusedMap:

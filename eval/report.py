@@ -4,7 +4,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from data.atomic_files import atomic_write
 from eval.fusion import FusionConfig
+
 
 ROWS = [  # (method key, row name, similarity/distance) in the paper's order, shoal's rows after
     ("id", "ID-based matching", "—"),
@@ -59,8 +61,5 @@ def _n_max(results: dict, name: str) -> int:
 
 
 def write_results(results: dict, out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=1))
-    tmp.replace(out / "results.json")
-    (out / "table1.md").write_text(table1(results))
+    atomic_write(out / "results.json", lambda p: p.write_text(json.dumps(results, indent=1)))
+    atomic_write(out / "table1.md", lambda p: p.write_text(table1(results)))

@@ -10,14 +10,17 @@ import itertools
 import json
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
 import scipy.sparse as sp
+import torch
+from threadpoolctl import threadpool_limits
 
+from data.atomic_files import atomic_write
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from eval.fusion import parse_method
@@ -40,8 +43,8 @@ class RunConfig:
     max_frames: int | None = None     # first N frames of each stream (quick runs); None = all
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
     gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
-    workers: int = 0                  # robot runs (and LDA fits) side by side in spawned processes; 0 = one per
-                                      # CPU core (a script calling train_dataset needs the __main__ guard)
+    workers: int = 0                  # tasks (robot runs, LDA fits, trials) side by side in spawned processes;
+                                      # 0 = one per CPU core (a script calling these needs the __main__ guard)
     lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
 
     def with_topics(self, k: int | None) -> "RunConfig":
@@ -79,12 +82,16 @@ def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.c
     return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.csr()
 
 
-def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:
-    """The scikit-learn LDA peer on this robot's cells (cached beside the run)."""
-    key = hashlib.sha256(repr(cfg.lda).encode()).hexdigest()[:8]
-    path = run_dir / f"lda-{key}.npz"
+def lda_path(run_dir: Path, cfg: RunConfig) -> Path:
+    return run_dir / f"lda-{hashlib.sha256(repr(cfg.lda).encode()).hexdigest()[:8]}.npz"
+
+
+def lda_snapshot(run_dir: Path, cfg: RunConfig) -> Snapshot:
+    """The scikit-learn LDA peer on this finished robot's cells (cached beside the run)."""
+    path = lda_path(run_dir, cfg)
     if path.is_file():
         return Snapshot.load(path)
+    snap = Snapshot.load(run_dir / "final_snapshot.npz")
     docs, counts = robot_documents(run_dir, snap, cfg)
     theta, tw = fit_lda(docs, counts, cfg.lda)
     out = replace(snap, descriptor=TopicDescriptor(tw, tw.sum(axis=1)),
@@ -94,13 +101,9 @@ def lda_snapshot(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> Snapshot:
     return out
 
 
-def lda_snapshots(runs: DatasetRuns, cfg: RunConfig, progress: Callable[[str], None] = print) -> dict[str, Snapshot]:
-    """The LDA peer of every robot and of the single robot ('single'), `workers` at a time, longest first."""
-    names = ([SINGLE] if runs.single is not None else []) + sorted(runs.final)
-    snaps = dict(runs.final, **({SINGLE: runs.single} if runs.single is not None else {}))
-    out = run_jobs(lda_snapshot, [(runs.run_dir(n), snaps[n], cfg) for n in names], worker_count(cfg), progress,
-                   f"{runs.name}: LDA peer")
-    return dict(zip(names, out))
+def lda_task(run_dir: Path, cfg: RunConfig) -> None:
+    """An LDA fit as a task: its snapshot stays on disk (lda_snapshot reads it), nothing is sent back."""
+    lda_snapshot(run_dir, cfg)
 
 
 def stream_frames(dataset: Path, stream: str, max_frames: int | None) -> Iterator[Frame]:
@@ -150,49 +153,88 @@ def worker_count(cfg: RunConfig) -> int:
 
 
 def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: RunConfig, vocab) -> None:
-    """One robot run in a worker process (frames are re-opened there: generators do not pickle). Its snapshots
-    stay on disk, where train_dataset reads them: nothing is sent back."""
+    """One robot run as a task (frames are re-opened in the worker: generators do not pickle). Its snapshots stay
+    on disk, where load_runs reads them: nothing is sent back."""
     frames = (lambda: all_frames(dataset, streams, cfg.max_frames)) if name == SINGLE else \
         (lambda: stream_frames(dataset, streams[0], cfg.max_frames))
     train_one(frames, name, out, cfg, vocab)
 
 
-def run_jobs(fn, jobs: list[tuple], workers: int, progress: Callable[[str], None], what: str,
-             on_done: Callable[[int, object], None] | None = None) -> list:
-    """fn(*job) for every job, `workers` processes at a time (in-process when 1); results in job order, and
-    on_done(i, result) as each finishes (e.g. to save it). Each robot uses one torch thread, so two workers use a
-    2-core machine fully."""
-    out = [None] * len(jobs)
+@dataclass(frozen=True)
+class Task:
+    """One unit of an experiment's work: fn(*args) once the tasks at the indices `after` have finished. `args` may
+    be a callable returning them, called when the task starts (inputs that earlier tasks write to disk); `done`
+    gets the result in the calling process (e.g. to save it)."""
+    name: str
+    fn: Callable
+    args: tuple | Callable[[], tuple] = ()
+    after: tuple[int, ...] = ()
+    done: Callable[[object], None] | None = None
 
-    def finished(i: int, result, n: int) -> None:
+
+def one_thread(fn: Callable, *args):
+    """fn(*args) on one torch and one BLAS thread. Tasks run side by side, one per core: two processes with a
+    2-thread BLAS pool each spin against each other on 2 cores (an LDA fit took ~90 s beside another, 15 s alone).
+    Every task runs so, in a worker or not, so a result never depends on how many ran at once (BLAS and eigh sum
+    in an order set by their thread count)."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            return fn(*args)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] = print) -> list:
+    """Every task once those it comes after have finished, `workers` spawned processes at a time (in this process,
+    in list order, when 1); ready tasks start in list order. Results in task order."""
+    for i, t in enumerate(tasks):
+        if any(not 0 <= j < i for j in t.after):
+            raise ValueError(f"task {t.name!r} must come after tasks listed before it, got {t.after}")
+    out: list = [None] * len(tasks)
+    finished: set[int] = set()
+
+    def finish(i: int, result) -> None:
         out[i] = result
-        if on_done is not None:
-            on_done(i, result)
-        progress(f"{what} {n}/{len(jobs)} done")
-    if workers <= 1 or len(jobs) <= 1:
-        for i, j in enumerate(jobs):
-            finished(i, fn(*j), i + 1)
+        finished.add(i)
+        if tasks[i].done is not None:
+            tasks[i].done(result)
+        progress(f"{tasks[i].name} done ({len(finished)}/{len(tasks)})")
+
+    def call(t: Task) -> tuple:
+        return (t.fn, *(t.args() if callable(t.args) else t.args))
+    if workers <= 1 or len(tasks) <= 1:
+        for i, t in enumerate(tasks):
+            finish(i, one_thread(*call(t)))
         return out
+    waiting, running = list(range(len(tasks))), {}
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(fn, *j): i for i, j in enumerate(jobs)}
-        for n, f in enumerate(as_completed(futures), start=1):
-            finished(futures[f], f.result(), n)
+        while waiting or running:
+            for i in [i for i in waiting if finished.issuperset(tasks[i].after)]:
+                waiting.remove(i)
+                running[pool.submit(one_thread, *call(tasks[i]))] = i
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in done:
+                finish(running.pop(f), f.result())
     return out
 
 
-def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print,
-                  with_single: bool = True) -> DatasetRuns:
-    """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time."""
+def robot_tasks(dataset: Path, cfg: RunConfig, with_single: bool = True) -> tuple[Path, list[Task]]:
+    """(run folder, a task per robot run not yet finished): every stream, then the single robot over all of them
+    (last: it then reads the words the team's runs cached instead of computing them again)."""
     info = read_info(dataset)
     vocab = vocabulary_for_dataset(str(dataset))
     root = run_folder(dataset, cfg, vocab.hash)
-    # the single robot last: it then reads the words the team's runs cached instead of computing them in step
-    jobs = [(dataset, [s], s, root / s, cfg, vocab) for s in info.streams] + \
-        ([(dataset, list(info.streams), SINGLE, root / SINGLE, cfg, vocab)] if with_single else [])
-    todo = [j for j in jobs if not (j[3] / "DONE").is_file()]
-    progress(f"{info.name}: {len(jobs) - len(todo)} of {len(jobs)} runs cached; training {len(todo)} "
-             f"({worker_count(cfg)} at a time) under {root}")
-    run_jobs(_train_job, todo, worker_count(cfg), progress, f"{info.name}: robot run")
+    name = info.name or Path(dataset).name
+    runs = [([s], s) for s in info.streams] + ([(list(info.streams), SINGLE)] if with_single else [])
+    return root, [Task(f"{name}: robot run {n}", _train_job, (dataset, streams, n, root / n, cfg, vocab))
+                  for streams, n in runs if not (root / n / "DONE").is_file()]
+
+
+def load_runs(dataset: Path, root: Path, with_single: bool = True) -> DatasetRuns:
+    """The finished runs under `root` (robot_tasks' folder)."""
+    info = read_info(dataset)
     final = {s: Snapshot.load(root / s / "final_snapshot.npz") for s in info.streams}
     series = {s: load_series(root / s) for s in info.streams}
     single = Snapshot.load(root / SINGLE / "final_snapshot.npz") if with_single else None
@@ -201,18 +243,42 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
                        load_series(root / SINGLE) if with_single else [])
 
 
+def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print,
+                  with_single: bool = True) -> DatasetRuns:
+    """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time."""
+    root, tasks = robot_tasks(dataset, cfg, with_single)
+    progress(f"{root.name}: training {len(tasks)} runs not cached ({worker_count(cfg)} at a time) under {root}")
+    run_tasks(tasks, worker_count(cfg), progress)
+    return load_runs(dataset, root, with_single)
+
+
+def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig) -> None:
+    """Majority labelled class per cell over every stream, written beside the runs (once)."""
+    path = root / "ground_truth.npz"
+    if path.is_file():
+        return
+    info = read_info(dataset)
+    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), cfg.robot.cells.cell_size, cfg.gt_stride)
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:   # a file object: np.savez would add .npz to the temp name
+            np.savez(f, cell_ids=gt.cell_ids, classes=gt.classes)
+    atomic_write(path, save)
+
+
+def load_ground_truth(root: Path) -> CellGroundTruth:
+    z = np.load(root / "ground_truth.npz")
+    return CellGroundTruth(z["cell_ids"], z["classes"])
+
+
 def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
                      progress: Callable[[str], None] = print) -> CellGroundTruth:
     """Majority labelled class per cell over every stream (cached beside the runs)."""
-    path = runs.root / "ground_truth.npz"
-    if path.is_file():
-        z = np.load(path)
-        return CellGroundTruth(z["cell_ids"], z["classes"])
-    progress(f"{runs.name}: ground truth per cell")
-    info = read_info(dataset)
-    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), runs.cell_size, cfg.gt_stride)
-    np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
-    return gt
+    if not (runs.root / "ground_truth.npz").is_file():
+        progress(f"{runs.name}: ground truth per cell")
+        ground_truth_task(dataset, runs.root, replace(cfg, robot=replace(cfg.robot, cells=replace(
+            cfg.robot.cells, cell_size=runs.cell_size))))
+    return load_ground_truth(runs.root)
 
 
 def exchange_bytes(snaps: list[Snapshot], method: str) -> int:

@@ -1,10 +1,14 @@
 """Wire format and compression: round trips, bounds, deltas."""
+import json
+import zlib
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from fleet_helpers import make_snapshot
-from train.messages import (MSG_SCHEMA, CompressionConfig, Encoder, MessageError, decode_snapshot, pack_message,
-                            unpack_message)
+from train.messages import (MSG_SCHEMA, PREFIX, CompressionConfig, Encoder, MessageError, decode_snapshot,
+                            pack_message, unpack_message)
 
 
 def roundtrip(snap, cfg, enc=None):
@@ -169,3 +173,73 @@ def test_team_labels_travel_and_deltas_never_cross_a_team_round():
     data = enc.encode(s2)
     h, _ = unpack_message(data)
     assert h["kind"] == "key"    # another round: the receiver must not overlay old team labels
+
+
+def _by_id(m):
+    order = np.argsort(m.cell_ids)
+    return m.cell_ids[order], m.labels()[order], m.word_totals[order]
+
+
+def test_sorted_map_and_log8_descriptor_keep_what_fusion_uses():
+    s = make_snapshot(M=400, V=300)
+    small = CompressionConfig(dtype="float16", theta_top=1, compact_ids=True, send_coords=False, deflate=True)
+    compact = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log8",
+                                send_extra=False)
+    a, _ = roundtrip(s, small)
+    b, d = roundtrip(s, compact)
+    c, d2 = roundtrip(s, replace(compact, codec="lzma"))
+    assert len(c) < len(b) < 0.6 * len(a)
+    np.testing.assert_array_equal(d2.local_map.cell_ids, d.local_map.cell_ids)
+    np.testing.assert_array_equal(d2.descriptor.topic_word, d.descriptor.topic_word)
+    ids, labels, wt = _by_id(d.local_map)
+    ids0, labels0, wt0 = _by_id(s.local_map)
+    np.testing.assert_array_equal(ids, ids0)
+    np.testing.assert_array_equal(labels, labels0)
+    np.testing.assert_allclose(d.local_map.coords[np.argsort(d.local_map.cell_ids)],
+                               s.local_map.coords[np.argsort(s.local_map.cell_ids)], atol=1e-5)
+    assert np.all(np.abs(np.log2(wt) - np.log2(np.maximum(wt0, 1))) <= 1 + 1e-9)     # a base-4 log bin
+    tw, tw0 = d.descriptor.topic_word, s.descriptor.topic_word
+    big = tw0 >= 1e-6 * tw0.max(axis=1, keepdims=True)
+    assert np.all(np.abs(tw[big] / tw0[big] - 1) < 0.033)                                # ±3.2 % in 8 bits
+    with pytest.raises(ValueError, match="theta_top = 1"):
+        CompressionConfig(map_coding="sorted")
+
+
+def test_sorted_map_deltas_send_only_changed_cells_and_rebuild_the_map():
+    cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log8",
+                            keyframe_every=4)
+    enc = Encoder("m", cfg)
+    snaps = [make_snapshot(frame_index=f, grow=40 * f) for f in range(1, 4)]
+    key = decode_snapshot(*unpack_message(enc.encode(snaps[0])))
+    h, a = unpack_message(enc.encode(snaps[1]))
+    assert h["kind"] == "delta" and a["cell_steps"].shape[1] + 1 == 40     # only the new cells travel
+    d = decode_snapshot(h, a, key)
+    ids, labels, _ = _by_id(d.local_map)
+    ids0, labels0, _ = _by_id(snaps[1].local_map)
+    np.testing.assert_array_equal(ids, ids0)
+    np.testing.assert_array_equal(labels, labels0)
+
+
+def test_lzma_arrays_decode_to_their_announced_size_only():
+    s = make_snapshot(M=200)
+    cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log8", codec="lzma")
+    data = Encoder("m", cfg).encode(s)
+    h, a = unpack_message(data)
+    arrays = {k: np.asarray(v) for k, v in a.items()}
+    arrays["theta_idx"] = np.zeros((10 ** 6, 1), np.uint8)   # a bomb: 1 MB of zeros in a few hundred bytes
+    bomb = pack_message({k: v for k, v in h.items() if k != "arrays"}, arrays, deflate=True, codec="lzma")
+    with pytest.raises(MessageError, match="oversized"):
+        unpack_message(bomb, max_bytes=len(bomb), max_body=10 ** 5)
+    hb = json.loads(zlib.decompress(data[PREFIX.size:PREFIX.size + PREFIX.unpack_from(data)[3]]))
+    hb["arrays"][-1][2] = [hb["arrays"][-1][2][0] + 1] + hb["arrays"][-1][2][1:]   # announce one row more
+    lie = pack_header(data, hb)
+    with pytest.raises(MessageError, match="malformed"):
+        unpack_message(lie)
+
+
+def pack_header(data, header):
+    """`data` with its (zlib'd) header replaced, prefix and crc recomputed."""
+    _, v, flags, hlen, blen, _ = PREFIX.unpack_from(data)
+    hb = zlib.compress(json.dumps(header).encode())
+    body = data[PREFIX.size + hlen:]
+    return PREFIX.pack(b"SHOL", v, flags, len(hb), blen, zlib.crc32(hb + body)) + hb + body

@@ -4,9 +4,10 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from train.auth import NODE, AuthConfig, Keyring, drop_tag, sign, verify
 from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
 from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics, decode_team
@@ -28,11 +29,13 @@ class FleetConfig:
     vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
     fusion_method: str = "clear-corr-0.5"    # eval.fusion.RECOMMENDED (train/ cannot import eval/)
+    fusion: dict = field(default_factory=dict)  # eval.fusion.FusionConfig fields; the node refuses unknown ones
     takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
                                               # has been silent this long (then it is a restart and takes over)
     ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
     team_topics: bool = True                  # the node sends the team topics back after each fusion; robots
                                               # label their cells with them (the flow-back, README)
+    auth: AuthConfig = field(default_factory=AuthConfig)   # HMAC-signed messages (train/auth.py)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FleetConfig":
@@ -42,6 +45,9 @@ class FleetConfig:
         d = dict(d)
         d["transport"] = TransportConfig.from_dict(d.get("transport", {}))
         d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
+        d["auth"] = AuthConfig.from_dict(d.get("auth", {}))
+        if not isinstance(d.get("fusion", {}), dict):
+            raise ValueError("fusion must be an object of eval.fusion.FusionConfig settings")
         return cls(**d)
 
     def __post_init__(self):
@@ -64,9 +70,12 @@ class FleetConfig:
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"cannot read fleet config {path}: {e}") from None
         try:
-            return cls.from_dict(d)
+            cfg = cls.from_dict(d)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
+        if cfg.auth.key_dir is not None and not Path(cfg.auth.key_dir).is_absolute():   # beside the config
+            cfg.auth = replace(cfg.auth, key_dir=str(path.parent / cfg.auth.key_dir))
+        return cfg
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -92,6 +101,9 @@ class FleetPublisher:
             self._close_session()
             raise
         self.encoder = Encoder(cfg.mission, cfg.compression)
+        keys = Keyring(cfg.auth) if cfg.auth.enabled else None   # missing keys fail here, before any traffic
+        self.key = keys.require(robot) if keys is not None else None
+        self.node_key = keys.require(NODE) if keys is not None and cfg.team_topics else None
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
         self._team: TeamTopics | None = None
@@ -114,6 +126,7 @@ class FleetPublisher:
         with self._team_lock:
             self.downlink["bytes"] += len(data)
             try:
+                data = verify(data, self.node_key, self.cfg.auth.require) if self.cfg.auth.enabled else drop_tag(data)
                 team = decode_team(data, self.cfg.mission)
             except MessageError as e:
                 self.downlink["rejected"] += 1
@@ -138,6 +151,7 @@ class FleetPublisher:
             raise ValueError(f"fleet publisher for {self.robot} was handed a snapshot of robot {snap.robot}")
         was_key_base = self.encoder.base_seq
         data = self.encoder.encode(snap)
+        data = sign(data, self.key) if self.key is not None else data
         if len(data) > self.cfg.max_message_bytes:
             log.warning("robot %s: %d-byte message over the %d limit, not sent (compress more)", self.robot,
                         len(data), self.cfg.max_message_bytes)

@@ -2,6 +2,8 @@
 
 Layout (little endian):  MAGIC(4) | version u16 | flags u16 | header_len u32 | body_len u32 | crc32 u32
                          | header (UTF-8 JSON) | body (arrays back to back, zlib'd when flags & 1)
+flags & 4 (codec "lzma"): the header is zlib'd and each array is an LZMA2 stream of its own (its compressed length
+is the 4th entry of its header row), so every array is decoded to exactly the size its dtype and shape announce.
 The crc32 covers header + body, so any flipped or missing byte is caught before anything is parsed.
 The header lists each array as [name, dtype, shape]; arrays follow in that order.
 Only the topics a robot uses (`TopicDescriptor.used_topics`) travel: `topic_rows` lists them, `topic_weights` and
@@ -15,8 +17,10 @@ delta never breaks the next; a lost keyframe only costs deltas until the next on
 from __future__ import annotations
 
 import json
+import lzma
 import struct
 import sys
+import time
 import uuid
 import zlib
 from dataclasses import dataclass, field
@@ -31,8 +35,15 @@ VERSION = 1
 MSG_SCHEMA = "shoal-msg/2"  # 2: only used topics are sent (topic_rows)
 PREFIX = struct.Struct("<4sHHIII")
 FLAG_ZLIB = 1
+FLAG_LZMA = 4              # zlib'd header, one LZMA2 stream per array
+# a 1 MiB dictionary: messages are small, and preset 9's default 64 MiB one made each encode allocate ~0.7 GB
+# (15× slower, the same bytes)
+LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 20}]
+MAX_HEADER = 1 << 20       # a compressed header inflates to at most this
+FLAG_SIGNED = 2            # an HMAC tag follows the body (train/auth.py)
 DEFAULT_MAX_BYTES = 4 << 20
 INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
+LOG8_RANGE = np.log(1e7)   # log8 descriptors: values below 1e-7 × their row's largest are sent as 0
 
 
 class MessageError(ValueError):
@@ -56,6 +67,14 @@ class CompressionConfig:
     keyframe_every: int = 1           # 1 = no deltas; N = a keyframe every N messages, deltas in between
     delta_tol: float = 0.02           # a topic row / cell is resent when its L1 change exceeds this
     deflate: bool = False             # zlib the body
+    codec: str = "zlib"               # with deflate: "zlib" (the body as one stream) or "lzma" (header zlib'd,
+                                      # each array its own LZMA2 stream: ~15 % smaller on a compact map)
+    # "sorted": the map as what the fused map uses, coded so deflate finds its spatial runs: cells in id order
+    # with keys as per-axis steps (int16 planes), only each cell's most likely topic (needs theta_top = 1), word
+    # totals as base-4 log bins, coords never sent. "cells": each array as above.
+    map_coding: str = "cells"
+    descriptor_coding: str = "linear"  # "log8": ln(value / row scale) in 8 bits over LOG8_RANGE (dense rows)
+    send_extra: bool = True           # the robot's counters ride in the header (~300 bytes)
 
     def __post_init__(self):
         if self.dtype not in ("float32", "float16"):
@@ -66,6 +85,13 @@ class CompressionConfig:
             raise ValueError("theta_bits=8 needs theta_top > 0 (quantised top-k topics)")
         if not 0 < self.word_mass <= 1 or self.top_words < 0 or self.keyframe_every < 1:
             raise ValueError(f"bad compression settings {self}")
+        if self.map_coding not in ("cells", "sorted") or (self.map_coding == "sorted" and self.theta_top != 1):
+            raise ValueError(f"map_coding must be cells or sorted (sorted needs theta_top = 1), got "
+                             f"{self.map_coding!r} with theta_top={self.theta_top}")
+        if self.codec not in ("zlib", "lzma"):
+            raise ValueError(f"codec must be zlib or lzma, got {self.codec!r}")
+        if self.descriptor_coding not in ("linear", "log8"):
+            raise ValueError(f"descriptor_coding must be linear or log8, got {self.descriptor_coding!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "CompressionConfig":
@@ -76,15 +102,30 @@ class CompressionConfig:
 
 
 # --- framing -----------------------------------------------------------------------------------------------
-def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = False) -> bytes:
+def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = False, codec: str = "zlib") -> bytes:
     """Frame a header and named arrays (no validation: also used by tests to build bad messages)."""
-    header = dict(header, arrays=[[k, a.dtype.str, list(a.shape)] for k, a in arrays.items()])
-    hb = json.dumps(header, separators=(",", ":")).encode()
-    body = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
-    if deflate:
-        body = zlib.compress(body, 6)
+    raw = [np.ascontiguousarray(a).tobytes() for a in arrays.values()]
+    if deflate and codec == "lzma":
+        parts = [lzma.compress(b, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS) for b in raw]
+        rows = [[k, a.dtype.str, list(a.shape), len(c)] for (k, a), c in zip(arrays.items(), parts)]
+        hb = zlib.compress(json.dumps(dict(header, arrays=rows), separators=(",", ":")).encode(), 9)
+        body, flags = b"".join(parts), FLAG_LZMA
+    else:
+        rows = [[k, a.dtype.str, list(a.shape)] for k, a in arrays.items()]
+        hb = json.dumps(dict(header, arrays=rows), separators=(",", ":")).encode()
+        body = zlib.compress(b"".join(raw), 6) if deflate else b"".join(raw)
+        flags = FLAG_ZLIB if deflate else 0
     crc = zlib.crc32(hb + body)
-    return PREFIX.pack(MAGIC, VERSION, FLAG_ZLIB if deflate else 0, len(hb), len(body), crc) + hb + body
+    return PREFIX.pack(MAGIC, VERSION, flags, len(hb), len(body), crc) + hb + body
+
+
+def unlzma(data: bytes, size: int) -> bytes:
+    """One array's LZMA2 stream, which must decode to exactly `size` bytes (never more: no bomb)."""
+    d = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
+    out = d.decompress(data, max_length=size + 1)
+    if len(out) != size or not d.eof or d.unused_data:
+        raise ValueError(f"an LZMA array decodes to {len(out)} bytes, not the {size} its shape announces")
+    return out
 
 
 def inflate(body: bytes, limit: int) -> bytes:
@@ -119,20 +160,29 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
     if zlib.crc32(payload) != crc:
         raise MessageError("checksum", "crc32 mismatch")
     try:
-        header = json.loads(payload[:hlen].decode())
+        per_array = bool(flags & FLAG_LZMA)
+        header = json.loads((inflate(payload[:hlen], MAX_HEADER) if per_array else payload[:hlen]).decode())
         body = payload[hlen:]
+        bound = INFLATE_RATIO * max_bytes if max_body is None else max_body
         if flags & FLAG_ZLIB:
-            body = inflate(body, INFLATE_RATIO * max_bytes if max_body is None else max_body)
+            body = inflate(body, bound)
         if (header.get("schema"), header.get("snapshot_schema")) != tuple(schemas):
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
-        arrays, off = {}, 0
-        for name, dt, shape in header["arrays"]:
+        arrays, off, total = {}, 0, 0
+        for row in header["arrays"]:
+            name, dt, shape = row[:3]
             dt = np.dtype(dt)
             n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
-            if dt.hasobject or off + n > len(body):
+            total += n
+            if total > bound:
+                raise MessageError("oversized", f"arrays announce more than the {bound}-byte bound")
+            m = int(row[3]) if per_array else n   # bytes this array takes in the body
+            if dt.hasobject or m < 0 or off + m > len(body):
                 raise ValueError(f"array {name} runs past the body")
-            arrays[name] = np.frombuffer(body, dtype=dt, count=n // dt.itemsize, offset=off).reshape(shape)
-            off += n
+            raw = unlzma(body[off:off + m], n) if per_array else body
+            arrays[name] = np.frombuffer(raw, dtype=dt, count=n // dt.itemsize,
+                                         offset=0 if per_array else off).reshape(shape)
+            off += m
         if off != len(body):
             raise ValueError(f"{len(body) - off} trailing body bytes")
     except MessageError:
@@ -161,16 +211,37 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     sub = tw[rows].astype(np.float64)
     scale = np.maximum(sub.max(axis=1, initial=0.0), 1e-30)
     out = {"tw_rows": rows.astype(np.uint16), "tw_scale": scale.astype(np.float32)}
+    code = (lambda v: log8_encode(v)) if cfg.descriptor_coding == "log8" else (lambda v: v.astype(cfg.dtype))
     if cfg.top_words == 0 and cfg.word_mass >= 1.0:
-        out["tw_dense"] = (sub / scale[:, None]).astype(cfg.dtype)
+        if cfg.descriptor_coding == "log8":   # word-major: one word's codes across topics sit together (~7 % smaller)
+            out["tw_log8_t"] = np.ascontiguousarray(code(sub / scale[:, None]).T)
+        else:
+            out["tw_dense"] = code(sub / scale[:, None])
         return out
     kept = [keep_words(r, cfg) for r in sub]
     idx = np.concatenate(kept) if kept else np.zeros(0, np.int64)
     vals = np.concatenate([sub[i, k] / scale[i] for i, k in enumerate(kept)]) if kept else np.zeros(0)
     out["tw_nnz"] = np.array([len(k) for k in kept], dtype=np.uint32)
     out["tw_idx"] = idx.astype(np.uint16 if V <= 65536 else np.uint32)
-    out["tw_val"] = vals.astype(cfg.dtype)
+    out["tw_val"] = code(vals)
     return out
+
+
+def log8_encode(v: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] → uint8: 0 below e^-LOG8_RANGE, else 1..255 evenly in ln v (±3.2 % relative error)."""
+    ln = np.log(np.maximum(v, 1e-300))
+    q = np.round(1 + 254 * (ln + LOG8_RANGE) / LOG8_RANGE)
+    return np.where(ln < -LOG8_RANGE, 0, np.clip(q, 1, 255)).astype(np.uint8)
+
+
+def log8_decode(q: np.ndarray) -> np.ndarray:
+    q = q.astype(np.float64)
+    return np.where(q > 0, np.exp((q - 1) / 254 * LOG8_RANGE - LOG8_RANGE), 0.0)
+
+
+def row_values(a: np.ndarray) -> np.ndarray:
+    """Descriptor values of a message array: log8 codes (uint8) or floats."""
+    return log8_decode(a) if a.dtype == np.uint8 else a.astype(np.float64)
 
 
 def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
@@ -178,8 +249,9 @@ def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
     rows, scale = a["tw_rows"].astype(np.int64), a["tw_scale"].astype(np.float64)
     if rows.size and rows.max() >= tw.shape[0]:
         raise ValueError(f"topic row {rows.max()} out of range K={tw.shape[0]}")
-    if "tw_dense" in a:
-        tw[rows] = a["tw_dense"].astype(np.float64) * scale[:, None]
+    if "tw_dense" in a or "tw_log8_t" in a:
+        dense = row_values(a["tw_dense"]) if "tw_dense" in a else log8_decode(a["tw_log8_t"]).T
+        tw[rows] = dense * scale[:, None]
         return
     nnz = a["tw_nnz"].astype(np.int64)
     if len(nnz) != len(rows) or nnz.sum() != len(a["tw_idx"]):
@@ -188,24 +260,35 @@ def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
     tw[rows] = 0.0
     for i, r in enumerate(rows):
         sl = slice(starts[i], starts[i + 1])
-        tw[r, a["tw_idx"][sl].astype(np.int64)] = a["tw_val"][sl].astype(np.float64) * scale[i]
+        tw[r, a["tw_idx"][sl].astype(np.int64)] = row_values(a["tw_val"][sl]) * scale[i]
 
 
 # --- local map -----------------------------------------------------------------------------------------------
 def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[dict, dict[str, np.ndarray]]:
     """Cells `sel` of a local map: ids, word totals, θ (full or quantised top-k), coords if asked."""
     ids = m.cell_ids[sel].astype(np.int64)
+    sorted_map = cfg.map_coding == "sorted"
+    if sorted_map:
+        order = np.argsort(ids, kind="stable")
+        sel, ids = sel[order], ids[order]
     meta, out = {}, {}
     keys = unpack_cells(ids)
+    steps = np.diff(keys, axis=0)
     lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
-    if cfg.compact_ids and len(keys) and (keys - lo).max() < 65536:
+    if sorted_map and len(keys) and np.abs(steps).max(initial=0) < 32768:
+        out["cell_steps"] = np.ascontiguousarray(steps.T).astype(np.int16)   # one plane per axis: long runs
+        meta["key_first"] = [int(v) for v in keys[0]]
+    elif cfg.compact_ids and len(keys) and (keys - lo).max() < 65536:
         out["cell_keys"] = (keys - lo).astype(np.uint16)
         meta["key_origin"] = [int(v) for v in lo]
     else:
         out["cell_ids"] = ids
     wt = m.word_totals[sel].astype(np.float64)
-    meta["wt_scale"] = float(max(wt.max(initial=0.0), 1e-30))
-    out["word_totals"] = (wt / meta["wt_scale"]).astype(cfg.dtype)
+    if sorted_map:   # only the relative evidence of duplicate cells matters to the fused map
+        out["wt_log4"] = wt_log4(wt)
+    else:
+        meta["wt_scale"] = float(max(wt.max(initial=0.0), 1e-30))
+        out["word_totals"] = (wt / meta["wt_scale"]).astype(cfg.dtype)
     theta = m.theta[sel].astype(np.float64)
     if cfg.theta_top:
         k = min(cfg.theta_top, theta.shape[1])
@@ -217,7 +300,7 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
                                 else val.astype(np.float16 if cfg.theta_bits == 16 else np.float32))
     else:
         out["theta"] = theta.astype(np.float32 if cfg.theta_bits == 32 else np.float16)
-    if cfg.send_coords:
+    if cfg.send_coords and not sorted_map:
         out["coords"] = m.coords[sel].astype(np.float32)
     if m.team_labels is not None:   # 65535 = a cell with no team topic
         out["team_labels"] = np.where(m.team_labels[sel] >= 0, m.team_labels[sel], 65535).astype(np.uint16)
@@ -225,13 +308,25 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
     return meta, out
 
 
+def wt_log4(wt: np.ndarray) -> np.ndarray:
+    """Word totals as base-4 log bins: all the fused map uses them for is which duplicate cell holds more words."""
+    return np.clip(np.round(np.log2(np.maximum(wt, 1.0)) / 2), 0, 255).astype(np.uint8)
+
+
 def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) -> LocalMap:
-    if "cell_keys" in a:
+    if "cell_steps" in a:
+        steps = a["cell_steps"].astype(np.int64)
+        if steps.ndim != 2 or steps.shape[0] != 3:
+            raise ValueError(f"cell_steps must be 3 planes, got shape {steps.shape}")
+        first = np.asarray(h["key_first"], np.int64).reshape(1, 3)
+        ids = pack_cells(np.concatenate([first, first + np.cumsum(steps.T, axis=0)]))
+    elif "cell_keys" in a:
         ids = pack_cells(a["cell_keys"].astype(np.int64) + np.asarray(h["key_origin"], np.int64))
     else:
         ids = a["cell_ids"].astype(np.int64)
     M = len(ids)
-    wt = a["word_totals"].astype(np.float64) * float(h["wt_scale"])
+    wt = 4.0 ** a["wt_log4"].astype(np.float64) if "wt_log4" in a else \
+        a["word_totals"].astype(np.float64) * float(h["wt_scale"])
     if "theta" in a:
         theta = a["theta"].astype(np.float32).reshape(M, K)
     else:
@@ -260,6 +355,8 @@ class Encoder:
     mission: str
     cfg: CompressionConfig = field(default_factory=CompressionConfig)
     instance: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    # process start (ms): a later instance of a robot has a larger epoch (the node's replay check)
+    epoch: int = field(default_factory=lambda: time.time_ns() // 1_000_000)
     seq: int = 0
     base: Snapshot | None = None      # what a receiver reconstructed from our last keyframe
     base_seq: int = -1
@@ -268,7 +365,7 @@ class Encoder:
         snap.validate()
         delta = self.base is not None and self.seq % self.cfg.keyframe_every != 0 and _can_delta(self.base, snap)
         data = encode_snapshot(snap, self.mission, self.instance, self.seq, self.cfg,
-                               base=self.base if delta else None, base_seq=self.base_seq)
+                               base=self.base if delta else None, base_seq=self.base_seq, epoch=self.epoch)
         if not delta:  # the receiver's view of a keyframe is its decode, lossy parts included
             own = unpack_message(data, max(len(data), 1), max_body=sys.maxsize)
             self.base, self.base_seq = decode_snapshot(*own), self.seq
@@ -291,22 +388,29 @@ def changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
     return np.flatnonzero((shape_change > tol) | (mass_change > tol))
 
 
-def changed_cells(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
-    """Indices into snap's cells that are new, or whose argmax, θ (L1) or word total moved by more than tol."""
+def changed_cells(base: Snapshot, snap: Snapshot, cfg: CompressionConfig) -> np.ndarray:
+    """Indices into snap's cells that are new, or whose argmax or team label changed, or whose θ (L1) or word
+    total moved by more than delta_tol (a sorted map: whose word-total bin changed — all it sends)."""
     m, b = snap.local_map, base.local_map
     if len(b.cell_ids) == 0:
         return np.arange(len(m.cell_ids))
     order = np.argsort(b.cell_ids)
     j = order[np.clip(np.searchsorted(b.cell_ids[order], m.cell_ids), 0, len(order) - 1)]
     known = b.cell_ids[j] == m.cell_ids
-    th_change = np.abs(m.theta - b.theta[j]).sum(1)
-    wt_change = np.abs(m.word_totals - b.word_totals[j]) / np.maximum(m.word_totals, 1e-12)
-    moved = (th_change > tol) | (wt_change > tol) | (m.labels() != b.labels()[j])
+    moved = m.labels() != b.labels()[j]
+    if cfg.map_coding == "sorted":
+        moved |= wt_log4(m.word_totals) != wt_log4(b.word_totals[j])
+    else:
+        th_change = np.abs(m.theta - b.theta[j]).sum(1)
+        wt_change = np.abs(m.word_totals - b.word_totals[j]) / np.maximum(m.word_totals, 1e-12)
+        moved |= (th_change > cfg.delta_tol) | (wt_change > cfg.delta_tol)
+    if m.team_labels is not None and b.team_labels is not None:
+        moved |= m.team_labels != b.team_labels[j]
     return np.flatnonzero(~known | moved)
 
 
 def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: CompressionConfig,
-                    base: Snapshot | None = None, base_seq: int = -1) -> bytes:
+                    base: Snapshot | None = None, base_seq: int = -1, epoch: int = 0) -> bytes:
     K, V = snap.descriptor.topic_word.shape
     used = snap.descriptor.used_topics(snap.local_map)  # topics a robot never used are not sent
     if base is None:
@@ -314,18 +418,18 @@ def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: 
     else:
         newly_used = np.flatnonzero(base.descriptor.topic_weights == 0)  # the keyframe holds a zero row there
         rows = np.intersect1d(np.union1d(changed_rows(base, snap, cfg.delta_tol), newly_used), used)
-        cells = changed_cells(base, snap, cfg.delta_tol)
+        cells = changed_cells(base, snap, cfg)
     arrays = {"topic_rows": used.astype(np.uint16 if K <= 65536 else np.uint32),
               "topic_weights": snap.descriptor.topic_weights[used].astype(np.float32)}
     arrays.update(encode_rows(snap.descriptor.topic_word, rows, cfg))
     meta, cell_arrays = encode_cells(snap.local_map, cells, cfg)
     arrays.update(cell_arrays)
     header = {"schema": MSG_SCHEMA, "snapshot_schema": snap.schema, "mission": mission, "robot": snap.robot,
-              "instance": instance, "seq": int(seq), "kind": "key" if base is None else "delta",
+              "instance": instance, "epoch": int(epoch), "seq": int(seq), "kind": "key" if base is None else "delta",
               "base_seq": int(base_seq) if base is not None else -1, "frame_index": int(snap.frame_index),
               "t": float(snap.t), "vocab_hash": snap.vocab_hash, "cell_size": float(snap.cell_size),
-              "K": int(K), "V": int(V), "extra": snap.extra, **meta}
-    return pack_message(header, arrays, deflate=cfg.deflate)
+              "K": int(K), "V": int(V), **({"extra": snap.extra} if cfg.send_extra else {}), **meta}
+    return pack_message(header, arrays, deflate=cfg.deflate, codec=cfg.codec)
 
 
 def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot | None = None) -> Snapshot:

@@ -23,6 +23,10 @@ class TransportConfig:
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] | None = None
     multicast_scouting: bool = False
+    # further Zenoh settings, path → value, e.g. TLS/mTLS for real networks (endpoints "tls/host:port"):
+    # {"transport/link/tls/root_ca_certificate": "ca.pem", "transport/link/tls/enable_mtls": true,
+    #  "transport/link/tls/connect_certificate": "robot.pem", "transport/link/tls/connect_private_key": "robot.key"}
+    zenoh: dict = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TransportConfig":
@@ -46,6 +50,11 @@ def zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
     connect = [] if role == "node" else (cfg.connect if cfg.connect is not None else cfg.listen)
     z.insert_json5("listen/endpoints", json.dumps(listen))
     z.insert_json5("connect/endpoints", json.dumps(connect))
+    for path, value in cfg.zenoh.items():
+        try:
+            z.insert_json5(path, json.dumps(value))
+        except Exception as e:   # zenoh's own error names the bad path or value
+            raise ValueError(f"transport zenoh setting {path!r}: {e}") from None
     return z
 
 

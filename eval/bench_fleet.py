@@ -1,0 +1,212 @@
+"""Fleet scale: one fusion node against many robots.
+
+python eval/bench_fleet.py --run runs/env1-paper-seed0-<hash> [--robots 12 50 100 200] [--publishers 100]
+
+1. Fusion latency against robots: the run's final snapshots, copied with shifted cells and new ids up to N robots,
+   sent through the wire format (the fleet demo's compression, signed) into the node's receive path, then one
+   fusion with the node's own function (CLEAR + team topics); each N in a fresh process, so its peak RSS is its own.
+2. 1,000 robots × 20 topics (synthetic: 8 terrains, each robot's topics noisy copies) through the same path.
+3. Loopback load test: `--publishers` robot publishers (light processes replaying the snapshots, no CNN, 10 robots
+   each, one Zenoh session per robot) into a node process; accepted/rejected counters, its peak RSS, and whether
+   every robot's last snapshot arrived.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from eval.fuse import FusionNode, run_node  # noqa: E402
+from eval.fleet_demo import demo_config  # noqa: E402
+from models.cells import pack_cells, unpack_cells  # noqa: E402
+from train.auth import AuthConfig, Keyring, sign, write_keys  # noqa: E402
+from train.fleet import FleetConfig  # noqa: E402
+from train.messages import Encoder  # noqa: E402
+from train.snapshot import LocalMap, Snapshot, TopicDescriptor  # noqa: E402
+from train.transport import TransportConfig, open_session, snapshot_key  # noqa: E402
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def robot_copies(run: Path, n: int) -> list[Snapshot]:
+    """n robots: the run's final snapshots in turn, copy c shifted by c map widths along x (distinct cells)."""
+    base = [Snapshot.load(p / "final_snapshot.npz") for p in sorted(run.glob("r[0-9]*"))]
+    if not base:
+        raise ValueError(f"{run}: no robot folders with a final snapshot")
+    keys = np.concatenate([unpack_cells(s.local_map.cell_ids) for s in base])
+    width = int(keys[:, 0].max() - keys[:, 0].min() + 1)
+    out = []
+    for i in range(n):
+        s, c = base[i % len(base)], i // len(base)
+        k = unpack_cells(s.local_map.cell_ids)
+        k[:, 0] += c * width
+        m = s.local_map
+        lm = LocalMap(pack_cells(k), m.coords + np.float32(c * width * s.cell_size) * np.array([1, 0, 0], np.float32),
+                      m.word_totals, m.theta)
+        out.append(replace(s, robot=f"b{i:04d}", local_map=lm))
+    return out
+
+
+def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrains: int = 8, seed: int = 0):
+    """n robots with k topics each over v words: noisy copies of `terrains` shared word distributions."""
+    rng = np.random.default_rng(seed)
+    protos = rng.dirichlet(np.full(v, 0.05), terrains)
+    out = []
+    for i in range(n):
+        which = rng.integers(0, terrains, k)
+        tw = (protos[which] * 2000 + rng.gamma(0.5, 0.5, (k, v))).astype(np.float32)
+        keys = np.stack([np.arange(cells) + i * cells, np.zeros(cells, int), np.zeros(cells, int)], 1)
+        theta = rng.dirichlet(np.full(k, 0.1), cells).astype(np.float32)
+        lm = LocalMap(pack_cells(keys), np.zeros((cells, 3), np.float32), rng.uniform(5, 50, cells).astype(np.float32),
+                      theta)
+        out.append(Snapshot(f"s{i:04d}", 100, 100.0, "vocab", 0.8, TopicDescriptor(tw, tw.sum(1)), lm))
+    return out
+
+
+def fusion_latency(snaps: list[Snapshot], tmp: Path) -> dict:
+    """Every snapshot signed and received by a node, then one fusion with the node's own function."""
+    cfg = replace(demo_config(0, str(tmp / "keys")), fuse_every_s=0.0)
+    write_keys(tmp / "keys", [s.robot for s in snaps])
+    keys = Keyring(cfg.auth)
+    msgs = [sign(Encoder(cfg.mission, cfg.compression).encode(s), keys.require(s.robot)) for s in snaps]
+    node = FusionNode(cfg, tmp / "node")
+    t0 = time.perf_counter()
+    verdicts = [node.receive(snapshot_key(cfg.mission, s.robot), m) for s, m in zip(snaps, msgs)]
+    t_recv = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = node.fuse()
+    return {"robots": len(snaps), "topics": int(sum(s.descriptor.num_topics for s in snaps)),
+            "cells": res["cells"] if res else 0, "accepted": sum(v.accepted for v in verdicts),
+            "bytes_per_message": float(np.mean([len(m) for m in msgs])),
+            "receive_ms_per_message": 1000 * t_recv / len(snaps), "fusion_s": time.perf_counter() - t0,
+            "labels": res["labels"] if res else 0, "peak_rss_mb": peak_rss_mb()}
+
+
+def _publisher(cfg_path: str, robots: list[str], run: str, n_total: int, messages: int, gap_s: float) -> None:
+    """One light process: `robots` publishers, each sending `messages` snapshots (its copy, frame index rising)."""
+    cfg = FleetConfig.load(cfg_path)
+    snaps = {s.robot: s for s in robot_copies(Path(run), n_total) if s.robot in robots}
+    keys = Keyring(cfg.auth)
+    sessions = {r: open_session(cfg.transport, "robot") for r in robots}
+    pubs = {r: sessions[r].declare_publisher(snapshot_key(cfg.mission, r)) for r in robots}
+    enc = {r: Encoder(cfg.mission, cfg.compression) for r in robots}
+    time.sleep(1.0)   # let every session connect before the first put
+    for i in range(messages):
+        for r in robots:
+            pubs[r].put(sign(enc[r].encode(replace(snaps[r], frame_index=100 + i)), keys.require(r)))
+        time.sleep(gap_s)
+    time.sleep(1.0)
+    for s in sessions.values():
+        s.close()
+
+
+def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10) -> dict:
+    port = _free_port()
+    cfg = FleetConfig(mission="load", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), fuse_every_s=5.0,
+                      team_topics=False, auth=AuthConfig(str(tmp / "keys")), compression=demo_config(0).compression)
+    robots = [f"b{i:04d}" for i in range(n)]
+    write_keys(tmp / "keys", robots)
+    cfg_path = cfg.save(tmp / "fleet.json")
+    ready = tmp / "node.ready"
+    node = subprocess.Popen([sys.executable, "-c", "import sys, json; sys.path.insert(0, %r); from eval.bench_fleet "
+                             "import _node_main; _node_main(%r, %r, %r)" % (str(ROOT), str(cfg_path), str(tmp / "node"),
+                                                                           str(ready))], cwd=ROOT)
+    t_end = time.monotonic() + 60
+    while not ready.exists() and time.monotonic() < t_end:
+        time.sleep(0.2)
+    ctx = multiprocessing.get_context("spawn")
+    t0 = time.perf_counter()
+    procs = [ctx.Process(target=_publisher, args=(str(cfg_path), robots[i:i + per_process], str(run), n, messages, 1.0))
+             for i in range(0, n, per_process)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    (tmp / "node.stop").write_text("stop")
+    node.wait(timeout=300)
+    rep = json.loads((tmp / "node" / "load_report.json").read_text())
+    latest = rep.pop("latest_frames")
+    return dict(rep, robots=n, messages_sent=n * messages, seconds=time.perf_counter() - t0,
+                every_last_snapshot_arrived=all(latest.get(r) == 100 + messages - 1 for r in robots))
+
+
+def _node_main(cfg_path: str, out: str, ready: str) -> None:
+    import threading
+    stop = threading.Event()
+
+    def watch():
+        while not Path(ready).with_name("node.stop").exists():
+            time.sleep(0.2)
+        time.sleep(3.0)   # the last messages land
+        stop.set()
+    threading.Thread(target=watch, daemon=True).start()
+    node = run_node(FleetConfig.load(cfg_path), out, ready_file=ready, stop=stop)
+    rep = {"counters": dict(node.counters), "fusions": node.fusions, "node_peak_rss_mb": peak_rss_mb(),
+           "last_fusion_s": None, "latest_frames": {r: int(s.frame_index) for r, s in node.latest.items()}}
+    (Path(out) / "load_report.json").write_text(json.dumps(rep))
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True, type=Path, help="a run folder (robots' final snapshots)")
+    ap.add_argument("--robots", nargs="+", type=int, default=[12, 50, 100, 200])
+    ap.add_argument("--synthetic", type=int, default=1000, help="robots × 20 topics for the large fusion (0: skip)")
+    ap.add_argument("--publishers", type=int, default=100, help="robots in the loopback load test (0: skip)")
+    ap.add_argument("--messages", type=int, default=3, help="snapshots each publisher sends")
+    ap.add_argument("--one", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, default=Path("reports/fleet-scale.json"))
+    a = ap.parse_args(argv)
+    if a.one:   # one measurement in this (fresh) process, printed as JSON
+        with tempfile.TemporaryDirectory() as d:
+            n = int(a.one[1])
+            snaps = robot_copies(a.run, n) if a.one[0] == "copies" else synthetic_robots(n)
+            print(json.dumps(fusion_latency(snaps, Path(d))))
+        return 0
+    rows = []
+    for kind, n in [("copies", n) for n in a.robots] + ([("synthetic", a.synthetic)] if a.synthetic else []):
+        r = subprocess.run([sys.executable, __file__, "--run", str(a.run), "--one", kind, str(n)], capture_output=True,
+                           text=True, cwd=ROOT)
+        if r.returncode != 0:
+            print(r.stderr[-3000:], file=sys.stderr)
+            return 1
+        row = dict(json.loads(r.stdout.strip().splitlines()[-1]), kind=kind)
+        rows.append(row)
+        print(f"{kind:9s} {row['robots']:5d} robots {row['topics']:6d} topics {row['cells']:8d} cells: "
+              f"receive {row['receive_ms_per_message']:.1f} ms/msg, fusion {row['fusion_s']:.2f} s, "
+              f"{row['labels']} labels, peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+    load = None
+    if a.publishers:
+        with tempfile.TemporaryDirectory() as d:
+            load = load_test(a.run, a.publishers, a.messages, Path(d))
+        print(f"load test: {load['robots']} robot publishers × {a.messages} snapshots in {load['seconds']:.0f} s: "
+              f"counters {load['counters']}, {load['fusions']} fusions, node peak RSS {load['node_peak_rss_mb']:.0f} MB, "
+              f"every robot's last snapshot arrived: {load['every_last_snapshot_arrived']}", flush=True)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps({"fusion": rows, "load_test": load}, indent=1))
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

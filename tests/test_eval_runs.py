@@ -1,0 +1,38 @@
+"""The experiment's task runner: dependencies honoured, results in task order, the same in-process or side by side."""
+import time
+
+import pytest
+
+from eval.runs import Task, run_tasks
+
+
+def _mark(log, name, needs, pause=0.0):
+    """Append `name` to the log; True when every task it needs had already logged itself."""
+    seen = log.read_text().split() if log.exists() else []
+    time.sleep(pause)
+    with open(log, "a") as f:
+        f.write(name + "\n")
+    return all(n in seen for n in needs)
+
+
+def _tasks(log, finished):
+    spec = [("a", (), 0.3), ("b", (), 0.0), ("c", (0, 1), 0.0), ("d", (2,), 0.0), ("e", (), 0.0)]
+    names = [s[0] for s in spec]
+    return [Task(n, _mark, (log, n, [names[j] for j in after], pause) if n != "d" else
+                 (lambda: (log, "d", ["c"])), after, done=finished.append) for n, after, pause in spec]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_tasks_wait_for_what_they_come_after(tmp_path, workers):
+    finished = []
+    out = run_tasks(_tasks(tmp_path / "log", finished), workers, progress=lambda s: None)
+    assert out == [True] * 5 and sorted(finished) == [True] * 5
+    order = (tmp_path / "log").read_text().split()
+    assert sorted(order) == list("abcde") and order.index("c") > max(order.index("a"), order.index("b"))
+    assert order.index("d") > order.index("c")
+
+
+def test_a_task_after_a_later_one_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="after tasks listed before it"):
+        run_tasks([Task("x", _mark, (tmp_path / "l", "x", []), after=(1,)), Task("y", _mark, (tmp_path / "l", "y", []))],
+                  1, progress=lambda s: None)
