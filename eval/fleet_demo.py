@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,6 +114,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-seconds", type=float, default=900)
     ap.add_argument("--out", type=Path, default=Path("runs/fleet-demo"))
     ap.add_argument("--unsigned", action="store_true", help="no message authentication (trusted network only)")
+    ap.add_argument("--budget", type=float, default=20_000, help="bytes/s per robot (125 = a 1 kbit/s acoustic modem)")
+    ap.add_argument("--burst", type=int, default=64_000, help="token-bucket depth in bytes")
+    ap.add_argument("--policy", choices=("drop", "delay", "latest"), default="drop",
+                    help="what a robot does with a snapshot the budget cannot send now (latest: send the newest later)")
     a = ap.parse_args(argv)
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
@@ -124,7 +129,11 @@ def main(argv=None) -> int:
     gt = ensure_ground_truth(dataset, [f"r{i:02d}" for i in range(12)], out / "ground_truth.npz")
     if not a.unsigned:   # demo keys, one per robot and the node's, beside the config (kept between runs)
         write_keys(out / "keys", [f"r{i:02d}" for i in range(12)])
-    cfg_path = demo_config(free_port(), None if a.unsigned else "keys").save(out / "fleet.json")
+    cfg = demo_config(free_port(), None if a.unsigned else "keys")
+    cfg = replace(cfg, budget_bytes_per_s=a.budget, burst_bytes=a.burst, budget_policy=a.policy,
+                  max_delay_s=max(cfg.max_delay_s, 4 * a.burst / a.budget) if a.policy == "latest" else cfg.max_delay_s,
+                  compression=replace(cfg.compression, keyframe_every=1) if a.policy == "latest" else cfg.compression)
+    cfg_path = cfg.save(out / "fleet.json")
     node_out = out / "node"
     if node_out.exists():  # a fresh mission each demo run (the cache would otherwise resume the last one)
         import shutil

@@ -276,3 +276,16 @@ def test_every_fault_over_loopback_is_counted_and_the_fleet_goes_on(tmp_path, mo
     assert report["counters"] == dict(expected)
     assert set(expected) - {"accepted", "stale"} <= set(REJECT_REASONS)
     assert list(np.load(out / "fused.npz")["robots"]) == ["r00", "r01"]
+
+
+def test_latest_policy_sends_the_newest_waiting_message_when_the_budget_allows():
+    sent = []
+    pub = BudgetedPublisher(sent.append, rate=2000, burst=1000, policy="latest", max_delay_s=5.0)
+    first, second, third = b"a" * 800, b"b" * 800, b"c" * 800
+    assert pub.publish(first)
+    assert wait_until(lambda: sent == [first], timeout=2)
+    assert pub.publish(second) and pub.publish(third)   # the bucket holds ~200 bytes: second waits, third replaces it
+    pub.close()                                          # flushes: third goes out after ~0.3 s
+    assert sent == [first, third] and (pub.stats.sent, pub.stats.dropped) == (2, 1)
+    with pytest.raises(ValueError, match="keyframe_every = 1"):
+        FleetConfig(budget_policy="latest", budget_bytes_per_s=100, compression=CompressionConfig(keyframe_every=5))

@@ -22,7 +22,8 @@ class FleetConfig:
     transport: TransportConfig = field(default_factory=TransportConfig)
     budget_bytes_per_s: float | None = None   # per robot; None = unlimited
     burst_bytes: int = 256 * 1024             # token-bucket depth
-    budget_policy: str = "drop"               # drop | delay (then drop after max_delay_s)
+    budget_policy: str = "drop"               # drop | delay (then drop after max_delay_s) | latest (the newest
+                                              # waiting snapshot goes out when the budget allows; no deltas)
     max_delay_s: float = 2.0
     max_message_bytes: int = DEFAULT_MAX_BYTES
     compression: CompressionConfig = field(default_factory=CompressionConfig)
@@ -51,8 +52,10 @@ class FleetConfig:
         return cls(**d)
 
     def __post_init__(self):
-        if self.budget_policy not in ("drop", "delay"):
-            raise ValueError(f"budget_policy must be drop or delay, got {self.budget_policy!r}")
+        if self.budget_policy not in ("drop", "delay", "latest"):
+            raise ValueError(f"budget_policy must be drop, delay or latest, got {self.budget_policy!r}")
+        if self.budget_policy == "latest" and self.compression.keyframe_every != 1:
+            raise ValueError("budget_policy latest may drop any waiting message, so it needs keyframe_every = 1")
         if self.budget_bytes_per_s is not None and not self.budget_bytes_per_s > 0:
             raise ValueError(f"budget_bytes_per_s must be > 0 (null = unlimited), got {self.budget_bytes_per_s}")
         for name in ("burst_bytes", "max_message_bytes"):
@@ -170,6 +173,7 @@ class FleetPublisher:
                 "bytes_per_exchange": s.bytes_sent / s.sent if s.sent else 0.0, "downlink": dict(self.downlink)}
 
     def close(self) -> None:
+        self.out.close()   # policy 'latest': the last snapshot still waiting goes out first (up to max_delay_s)
         log.info("robot %s fleet traffic: %s", self.robot, self.report())
         try:
             if self.sub is not None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -122,19 +123,38 @@ class PublishStats:
 
 class BudgetedPublisher:
     """Publishes payloads under a bytes/s budget. policy 'drop': skip what does not fit now; 'delay': wait up to
-    max_delay_s for tokens, then drop. Every outcome is counted; rate=None means no budget."""
+    max_delay_s for tokens, then drop; 'latest': keep only the newest payload waiting for tokens (an older one
+    still waiting is dropped) and send it from a background thread as soon as the budget allows — what a slow
+    acoustic link wants: the newest map goes out, none is stale on arrival; close() waits up to max_delay_s for it.
+    Every outcome is counted; rate=None means no budget."""
 
     def __init__(self, put: Callable[[bytes], None], rate: float | None, burst: float, policy: str = "drop",
                  max_delay_s: float = 2.0, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep):
-        if policy not in ("drop", "delay"):
-            raise ValueError(f"budget policy must be drop or delay, got {policy!r}")
+        if policy not in ("drop", "delay", "latest"):
+            raise ValueError(f"budget policy must be drop, delay or latest, got {policy!r}")
         self.put, self.policy, self.max_delay_s, self.sleep = put, policy, max_delay_s, sleep
         self.bucket = TokenBucket(rate, burst, clock) if rate is not None else None  # rate <= 0 raises there
         self.stats = PublishStats()
+        self._pending: bytes | None = None
+        self._cv = threading.Condition()
+        self._closed = False
+        self._sender = None
+        if policy == "latest" and self.bucket is not None:
+            self._sender = threading.Thread(target=self._send_latest, name="budgeted-sender", daemon=True)
+            self._sender.start()
 
     def publish(self, payload: bytes) -> bool:
+        """True when sent (or, policy 'latest', queued to be sent); False when dropped."""
         n = len(payload)
+        if self._sender is not None:
+            with self._cv:
+                if self._pending is not None:
+                    self.stats.dropped += 1
+                    log.info("budget: a newer message replaces a waiting %d-byte one", len(self._pending))
+                self._pending = payload
+                self._cv.notify_all()
+            return True
         if self.bucket is not None:
             wait = self.bucket.wait_time(n)
             if wait > 0 and (self.policy == "drop" or wait > self.max_delay_s):
@@ -146,8 +166,42 @@ class BudgetedPublisher:
                 self.stats.delay_s += wait
                 self.sleep(wait)
             self.bucket.consume(n)
+        self._put_counted(payload)
+        return True
+
+    def _put_counted(self, payload: bytes) -> None:
         self.put(payload)
         self.stats.sent += 1
-        self.stats.bytes_sent += n
-        self.stats.sizes.append(n)
-        return True
+        self.stats.bytes_sent += len(payload)
+        self.stats.sizes.append(len(payload))
+
+    def _send_latest(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._closed:
+                    self._cv.wait()
+                if self._pending is None:
+                    return
+                wait = self.bucket.wait_time(len(self._pending))
+                if wait > 0:
+                    self._cv.wait(timeout=wait)   # a newer payload may take its place meanwhile
+                    continue
+                payload, self._pending = self._pending, None
+                self.bucket.consume(len(payload))
+                self._cv.notify_all()
+            self._put_counted(payload)
+
+    def close(self) -> None:
+        """Policy 'latest': wait up to max_delay_s for the waiting payload to go out (then drop it, counted)."""
+        if self._sender is None:
+            return
+        t_end = time.monotonic() + self.max_delay_s
+        with self._cv:
+            while self._pending is not None and time.monotonic() < t_end:
+                self._cv.wait(timeout=min(0.1, max(0.0, t_end - time.monotonic())))
+            if self._pending is not None:
+                self.stats.dropped += 1
+                self._pending = None
+            self._closed = True
+            self._cv.notify_all()
+        self._sender.join(timeout=10)
