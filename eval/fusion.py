@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 import clear
+from data.config_dicts import known_fields
 from train.snapshot import Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team
 
@@ -49,10 +50,7 @@ class FusionConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FusionConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown fusion keys {sorted(unknown)}")
-        return cls(**d)
+        return cls(**known_fields(cls, d, "fusion"))
 
 
 @dataclass

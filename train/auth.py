@@ -25,6 +25,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from data.config_dicts import known_fields
 from train.messages import FLAG_SIGNED, MAGIC, PREFIX, MessageError
 
 TAG_BYTES = 32
@@ -40,10 +41,7 @@ class AuthConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "AuthConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown auth keys {sorted(unknown)}")
-        return cls(**d)
+        return cls(**known_fields(cls, d, "auth"))
 
     @property
     def enabled(self) -> bool:

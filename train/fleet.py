@@ -7,6 +7,7 @@ import threading
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from data.config_dicts import known_fields
 from train.auth import NODE, AuthConfig, Keyring, drop_tag, sign, verify
 from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
 from train.snapshot import Snapshot
@@ -40,10 +41,7 @@ class FleetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FleetConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown fleet config keys {sorted(unknown)}")
-        d = dict(d)
+        d = known_fields(cls, d, "fleet config")
         d["transport"] = TransportConfig.from_dict(d.get("transport", {}))
         d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
         d["auth"] = AuthConfig.from_dict(d.get("auth", {}))

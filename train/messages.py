@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from data.config_dicts import known_fields
 from models.cells import cell_centres, pack_cells, unpack_cells
 from train.snapshot import SCHEMA as SNAPSHOT_SCHEMA, LocalMap, Snapshot, TopicDescriptor
 
@@ -95,10 +96,7 @@ class CompressionConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CompressionConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown compression keys {sorted(unknown)}")
-        return cls(**d)
+        return cls(**known_fields(cls, d, "compression"))
 
 
 # --- framing -----------------------------------------------------------------------------------------------

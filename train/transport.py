@@ -14,6 +14,8 @@ from typing import Callable
 
 import zenoh
 
+from data.config_dicts import known_fields
+
 log = logging.getLogger("shoal.transport")
 
 
@@ -31,10 +33,7 @@ class TransportConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TransportConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown transport keys {sorted(unknown)}")
-        cfg = cls(**d)
+        cfg = cls(**known_fields(cls, d, "transport"))
         if cfg.mode not in ("peer", "client", "router"):
             raise ValueError(f"transport mode must be peer, client or router, got {cfg.mode!r}")
         return cfg
