@@ -82,7 +82,7 @@ def fusion_latency(snaps: list[Snapshot], tmp: Path) -> dict:
     cfg = replace(demo_config(0, str(tmp / "keys")), fuse_every_s=0.0)
     write_keys(tmp / "keys", [s.robot for s in snaps])
     keys = Keyring(cfg.auth)
-    msgs = [sign(Encoder(cfg.mission, cfg.compression).encode(s), keys.require(s.robot)) for s in snaps]
+    msgs = [sign(Encoder(cfg.mission, cfg.compression).encode(s), keys.require_robot(s.robot)) for s in snaps]
     node = FusionNode(cfg, tmp / "node")
     t0 = time.perf_counter()
     verdicts = [node.receive(snapshot_key(cfg.mission, s.robot), m) for s, m in zip(snaps, msgs)]
@@ -107,7 +107,7 @@ def _publisher(cfg_path: str, robots: list[str], run: str, n_total: int, message
     time.sleep(1.0)   # let every session connect before the first put
     for i in range(messages):
         for r in robots:
-            pubs[r].put(sign(enc[r].encode(replace(snaps[r], frame_index=100 + i)), keys.require(r)))
+            pubs[r].put(sign(enc[r].encode(replace(snaps[r], frame_index=100 + i)), keys.require_robot(r)))
         time.sleep(gap_s)
     time.sleep(1.0)
     for s in sessions.values():

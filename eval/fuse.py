@@ -25,7 +25,7 @@ import numpy as np
 
 from data.atomic_files import atomic_write
 from eval.fusion import FusionConfig, fuse_snapshots, fuse_with_reported_team_labels
-from train.auth import NODE, TAG_BYTES, Keyring, drop_tag, sign, verify
+from train.auth import TAG_BYTES, Keyring, drop_tag, is_signed, sign, verify
 from train.fleet import FleetConfig
 from train.messages import MessageError, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
@@ -84,7 +84,7 @@ class FusionNode:
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
         self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start
         self.keys = Keyring(cfg.auth) if cfg.auth.enabled else None
-        self.node_key = self.keys.require(NODE) if self.keys is not None and cfg.team_topics else None
+        self.node_key = self.keys.node_private() if self.keys is not None and cfg.team_topics else None
         self.publish_team = publish_team
         self.teams: dict[int, TeamTopics] = {}
         self.bytes_out: list[int] = []
@@ -117,6 +117,7 @@ class FusionNode:
     def _judge(self, key: str, payload: bytes) -> Verdict:
         now = self.clock()
         try:
+            signed = is_signed(payload)
             payload = self._authenticate(key, payload)
             h, arrays = unpack_message(payload, self.cfg.max_message_bytes)
         except MessageError as e:
@@ -129,14 +130,16 @@ class FusionNode:
         vocab = self.vocab_hash  # fixed by the config, or by the first accepted message
         if vocab is not None and h.get("vocab_hash") != vocab:
             return Verdict(False, "unknown_vocab", robot, f"vocabulary {h.get('vocab_hash')} is not {vocab}")
-        replay = self._replayed(robot, h) if self.keys is not None else None
+        verified = self.keys is not None and signed   # unsigned ones (auth.require false) never move replay state
+        replay = self._replayed(robot, h) if verified else None
         if replay is not None:
             return Verdict(False, "replayed", robot, replay)
         state = self._owner(robot, str(h.get("instance")), now)
         if state is None:
             return Verdict(False, "duplicate_robot", robot,
                            f"instance {h.get('instance')} while {self.robots[robot].instance} is live")
-        state.epoch, state.seq = int(h.get("epoch", -1)), int(h["seq"])
+        if verified:
+            state.epoch, state.seq = int(h.get("epoch", -1)), int(h["seq"])
         base = state.keyframes.get(int(h.get("base_seq", -1))) if h.get("kind") == "delta" else None
         try:
             snap = decode_snapshot(h, arrays, base)
@@ -162,7 +165,7 @@ class FusionNode:
             return drop_tag(payload)
         if len(payload) > self.cfg.max_message_bytes + TAG_BYTES:   # before hashing it
             raise MessageError("oversized", f"{len(payload)} bytes > limit {self.cfg.max_message_bytes}")
-        return verify(payload, self.keys.get(robot_from_key(key) or ""), self.cfg.auth.require)
+        return verify(payload, self.keys.robot(robot_from_key(key) or ""), self.cfg.auth.require)
 
     def _replayed(self, robot: str, h: dict) -> str | None:
         """Why a verified message is an old one: an earlier sequence number of the current instance, or any

@@ -33,7 +33,7 @@ def node_for(tmp_path, keys, clock=None, **kw):
 
 
 def signed(keys, robot, enc, frame, **kw):
-    return sign(enc.encode(make_snapshot(robot, frame_index=frame, **kw)), Keyring(AuthConfig(keys)).require(robot))
+    return sign(enc.encode(make_snapshot(robot, frame_index=frame, **kw)), Keyring(AuthConfig(keys)).require_robot(robot))
 
 
 def test_an_honest_signed_fleet_loses_nothing(tmp_path, keys):
@@ -74,7 +74,7 @@ def test_every_tampered_byte_is_refused(tmp_path, keys):
 
 def test_a_robot_id_is_bound_to_its_key(tmp_path, keys):
     node = node_for(tmp_path, keys)
-    r01 = Keyring(AuthConfig(keys)).require("r01")
+    r01 = Keyring(AuthConfig(keys)).require_robot("r01")
     claims_r00 = Encoder("m").encode(make_snapshot("r00"))
     assert node.receive(snapshot_key("m", "r00"), sign(claims_r00, r01)).reason == "bad_signature"
     assert node.receive(snapshot_key("m", "r01"), sign(claims_r00, r01)).reason == "key_mismatch"
@@ -107,20 +107,22 @@ def test_robots_sign_and_check_the_downlink(tmp_path, keys):
     pub = FleetPublisher(cfg, "r00", session=FakeSession())
     pub.on_snapshot(make_snapshot("r00"))
     sent = pub.session.pub.sent[0]
-    assert verify(sent, Keyring(AuthConfig(keys)).require("r00"))   # the uplink carries r00's tag
+    assert verify(sent, Keyring(AuthConfig(keys)).require_robot("r00"))   # the uplink carries r00's tag
     team = encode_team(TeamTopics(5, "vocab-A", np.full((2, 200), 1 / 200, np.float32)), "m")
-    node_key = Keyring(AuthConfig(keys)).require("node")
+    ring = Keyring(AuthConfig(keys))
     assert not pub.receive_team(team)                                 # unsigned
     assert not pub.receive_team(sign(team, b"\1" * 32))               # forged
-    assert pub.receive_team(sign(team, node_key)) and pub.latest_team().round == 5
-    assert pub.downlink["rejected"] == 2
+    assert not pub.receive_team(sign(team, ring.require_robot("r00")))   # a robot's own key cannot sign team topics
+    assert pub.receive_team(sign(team, ring.node_private())) and pub.latest_team().round == 5
+    assert pub.downlink["rejected"] == 3
 
 
 def test_missing_keys_fail_at_start_with_a_clear_error(tmp_path, keys):
-    with pytest.raises(ValueError, match="no key for 'r07'"):
+    with pytest.raises(ValueError, match="no key for robot 'r07'"):
         FleetPublisher(FleetConfig(mission="m", auth=AuthConfig(keys)), "r07", session=FakeSession())
     with pytest.raises(ValueError, match="cannot name a key"):
         key_path(keys, "../node")
+    assert not list((tmp_path / "keys" / "robots").glob("node*"))   # no robot id reaches the node's key
     with pytest.raises(MessageError, match="unsigned"):
         verify(b"garbage", None)
 
@@ -158,3 +160,21 @@ class FakeSession:
 
     def close(self):
         pass
+
+
+def test_the_node_key_cannot_speak_for_a_robot_nor_can_a_robot_named_node(tmp_path, keys):
+    node = node_for(tmp_path, keys)
+    msg = Encoder("m").encode(make_snapshot("node"))
+    assert node.receive(snapshot_key("m", "node"), sign(msg, Keyring(AuthConfig(keys)).node_private())).reason \
+        == "unknown_key"
+
+
+def test_unsigned_messages_never_move_the_replay_state(tmp_path, keys):
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, team_topics=False, auth=AuthConfig(keys, require=False))
+    node = FusionNode(cfg, tmp_path / "node", clock=Clock(), fuse_fn=simple_fuse)
+    enc = Encoder("m", epoch=1_000)
+    assert node.receive(snapshot_key("m", "r00"), signed(keys, "r00", enc, 10)).accepted
+    liar = Encoder("m", instance=enc.instance, epoch=10 ** 15, seq=10 ** 15)
+    assert node.receive(snapshot_key("m", "r00"), liar.encode(make_snapshot("r00", frame_index=20))).accepted
+    assert node.receive(snapshot_key("m", "r00"), signed(keys, "r00", enc, 30)).accepted   # not locked out
+    assert node.robots["r00"].seq < 10 ** 15

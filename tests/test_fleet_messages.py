@@ -243,3 +243,23 @@ def pack_header(data, header):
     hb = zlib.compress(json.dumps(header).encode())
     body = data[PREFIX.size + hlen:]
     return PREFIX.pack(b"SHOL", v, flags, len(hb), blen, zlib.crc32(hb + body)) + hb + body
+
+
+def test_a_negative_array_size_is_malformed_not_unbounded():
+    h, a = unpack_message(Encoder("m").encode(make_snapshot()))
+    for codec in ("zlib", "lzma"):
+        data = pack_message({k: v for k, v in h.items() if k != "arrays"}, dict(a), deflate=True, codec=codec)
+        hlen = PREFIX.unpack_from(data)[3]
+        raw = data[PREFIX.size:PREFIX.size + hlen]
+        hdr = json.loads(zlib.decompress(raw) if codec == "lzma" else raw)
+        hdr["arrays"][0][2] = [-2]
+        bad = pack_header(data, hdr) if codec == "lzma" else _plain_header(data, hdr)
+        with pytest.raises(MessageError, match="malformed"):
+            unpack_message(bad)
+
+
+def _plain_header(data, header):
+    _, v, flags, hlen, blen, _ = PREFIX.unpack_from(data)
+    hb = json.dumps(header).encode()
+    body = data[PREFIX.size + hlen:]
+    return PREFIX.pack(b"SHOL", v, flags, len(hb), blen, zlib.crc32(hb + body)) + hb + body

@@ -289,3 +289,20 @@ def test_latest_policy_sends_the_newest_waiting_message_when_the_budget_allows()
     assert sent == [first, third] and (pub.stats.sent, pub.stats.dropped) == (2, 1)
     with pytest.raises(ValueError, match="keyframe_every = 1"):
         FleetConfig(budget_policy="latest", budget_bytes_per_s=100, compression=CompressionConfig(keyframe_every=5))
+
+
+def test_latest_sender_survives_a_failed_put_and_refuses_after_close():
+    sent, calls = [], []
+
+    def flaky(p):
+        calls.append(p)
+        if len(calls) == 1:
+            raise RuntimeError("link down")
+        sent.append(p)
+    pub = BudgetedPublisher(flaky, rate=1e6, burst=1e6, policy="latest", max_delay_s=2.0)
+    assert pub.publish(b"a")
+    assert wait_until(lambda: len(calls) == 1, timeout=2)
+    assert pub.publish(b"b")
+    assert wait_until(lambda: sent == [b"b"], timeout=2)
+    pub.close()
+    assert not pub.publish(b"c") and pub.stats.dropped == 2 and pub.stats.sent == 1

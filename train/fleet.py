@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from data.config_dicts import known_fields
-from train.auth import NODE, AuthConfig, Keyring, drop_tag, sign, verify
+from train.auth import SIG_BYTES, AuthConfig, Keyring, drop_tag, sign, verify
 from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
 from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics, decode_team
@@ -103,8 +103,8 @@ class FleetPublisher:
             raise
         self.encoder = Encoder(cfg.mission, cfg.compression)
         keys = Keyring(cfg.auth) if cfg.auth.enabled else None   # missing keys fail here, before any traffic
-        self.key = keys.require(robot) if keys is not None else None
-        self.node_key = keys.require(NODE) if keys is not None and cfg.team_topics else None
+        self.key = keys.require_robot(robot) if keys is not None else None
+        self.node_key = keys.node_public() if keys is not None and cfg.team_topics else None   # verify only
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
         self._team: TeamTopics | None = None
@@ -127,7 +127,8 @@ class FleetPublisher:
         with self._team_lock:
             self.downlink["bytes"] += len(data)
             try:
-                data = verify(data, self.node_key, self.cfg.auth.require) if self.cfg.auth.enabled else drop_tag(data)
+                data = verify(data, self.node_key, self.cfg.auth.require) if self.cfg.auth.enabled \
+                    else drop_tag(data, SIG_BYTES)
                 team = decode_team(data, self.cfg.mission)
             except MessageError as e:
                 self.downlink["rejected"] += 1

@@ -119,6 +119,8 @@ def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = Fa
 
 def unlzma(data: bytes, size: int) -> bytes:
     """One array's LZMA2 stream, which must decode to exactly `size` bytes (never more: no bomb)."""
+    if size < 0:
+        raise ValueError(f"negative array size {size}")
     d = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
     out = d.decompress(data, max_length=size + 1)
     if len(out) != size or not d.eof or d.unused_data:
@@ -170,6 +172,8 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
         for row in header["arrays"]:
             name, dt, shape = row[:3]
             dt = np.dtype(dt)
+            if any(int(x) < 0 for x in shape):   # a negative size would also lift the bounds below
+                raise ValueError(f"array {name} has a negative dimension {shape}")
             n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
             total += n
             if total > bound:

@@ -148,6 +148,9 @@ class BudgetedPublisher:
         n = len(payload)
         if self._sender is not None:
             with self._cv:
+                if self._closed:
+                    self.stats.dropped += 1
+                    return False
                 if self._pending is not None:
                     self.stats.dropped += 1
                     log.info("budget: a newer message replaces a waiting %d-byte one", len(self._pending))
@@ -188,7 +191,11 @@ class BudgetedPublisher:
                 payload, self._pending = self._pending, None
                 self.bucket.consume(len(payload))
                 self._cv.notify_all()
-            self._put_counted(payload)
+            try:
+                self._put_counted(payload)
+            except Exception:   # one failed put must not end the sender (later snapshots would vanish)
+                log.exception("budget: sending a %d-byte message failed; dropped", len(payload))
+                self.stats.dropped += 1
 
     def close(self) -> None:
         """Policy 'latest': wait up to max_delay_s for the waiting payload to go out (then drop it, counted)."""
