@@ -178,3 +178,9 @@ def test_unsigned_messages_never_move_the_replay_state(tmp_path, keys):
     assert node.receive(snapshot_key("m", "r00"), liar.encode(make_snapshot("r00", frame_index=20))).accepted
     assert node.receive(snapshot_key("m", "r00"), signed(keys, "r00", enc, 30)).accepted   # not locked out
     assert node.robots["r00"].seq < 10 ** 15
+
+
+def test_a_restart_gets_a_later_epoch_even_when_the_clock_went_back(tmp_path):
+    from train.fleet import next_epoch
+    first = next_epoch(tmp_path, 5_000)
+    assert next_epoch(tmp_path, 4_000) == first + 1 and next_epoch(tmp_path, 9_000) == 9_000

@@ -66,7 +66,8 @@ def test_robot_killed_and_restarted_loses_no_cell(tmp_path):
     procs = []
     try:
         assert wait_for(lambda: (tmp_path / "ready").exists(), 20)
-        procs.append(subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+        procs.append(subprocess.Popen(args + ["0.25"], cwd=ROOT, env=env, stdout=subprocess.PIPE,   # slow: killed
+                                      stderr=subprocess.STDOUT))                                   # mid-stream
         # kill it once the node holds a snapshot from mid-stream and a checkpoint exists
         def mid_stream():
             s = held(out / "cache")

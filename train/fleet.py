@@ -7,6 +7,7 @@ import threading
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from data.atomic_files import atomic_write
 from data.config_dicts import known_fields
 from train.auth import SIG_BYTES, AuthConfig, Keyring, drop_tag, sign, verify
 from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
@@ -91,7 +92,9 @@ class FleetConfig:
 class FleetPublisher:
     """Robot side: encode each snapshot (keyframes/deltas), publish it under the budget, count every byte."""
 
-    def __init__(self, cfg: FleetConfig, robot: str, session=None):
+    def __init__(self, cfg: FleetConfig, robot: str, session=None, state_dir: str | Path | None = None):
+        """state_dir (the robot's run folder): where the last instance's epoch is kept, so a restart always
+        starts a later instance, even when the robot's clock went backwards (the node's replay check)."""
         self.cfg, self.robot = cfg, robot
         key = snapshot_key(cfg.mission, robot)  # a bad robot id fails before any session is opened
         self.session = session if session is not None else open_session(cfg.transport, "robot")
@@ -102,6 +105,8 @@ class FleetPublisher:
             self._close_session()
             raise
         self.encoder = Encoder(cfg.mission, cfg.compression)
+        if state_dir is not None:
+            self.encoder.epoch = next_epoch(Path(state_dir), self.encoder.epoch)
         keys = Keyring(cfg.auth) if cfg.auth.enabled else None   # missing keys fail here, before any traffic
         self.key = keys.require_robot(robot) if keys is not None else None
         self.node_key = keys.node_public() if keys is not None and cfg.team_topics else None   # verify only
@@ -186,7 +191,19 @@ class FleetPublisher:
             self.session.close()
 
 
-def fleet_hook(config: str | Path | FleetConfig, robot_id: str) -> FleetPublisher:
+def next_epoch(state_dir: Path, now_ms: int) -> int:
+    """This instance's epoch: the clock, or one past the last instance's when the clock is behind it."""
+    f = state_dir / "fleet_epoch"
+    try:
+        last = int(f.read_text().strip())
+    except (OSError, ValueError):
+        last = -1
+    epoch = max(int(now_ms), last + 1)
+    atomic_write(f, lambda p: p.write_text(f"{epoch}\n"))
+    return epoch
+
+
+def fleet_hook(config: str | Path | FleetConfig, robot_id: str, state_dir: str | Path | None = None) -> FleetPublisher:
     """What train/online.py calls for `--fleet CONFIG`: an object with on_snapshot(snapshot) and close()."""
     cfg = config if isinstance(config, FleetConfig) else FleetConfig.load(config)
-    return FleetPublisher(cfg, robot_id)
+    return FleetPublisher(cfg, robot_id, state_dir=state_dir)

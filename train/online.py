@@ -152,7 +152,7 @@ def main(argv=None) -> int:
         fleet = None
         if a.fleet:
             from train.fleet import fleet_hook
-            fleet = fleet_hook(a.fleet, a.stream)
+            fleet = fleet_hook(a.fleet, a.stream, state_dir=out)
         try:
             snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
                              export=a.export or None, resume=not a.no_resume,
