@@ -30,7 +30,7 @@ from train.fleet import FleetConfig
 from train.messages import MessageError, decode_snapshot, unpack_message
 from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics, encode_team
-from train.transport import fleet_key, open_session, robot_from_key, team_key
+from train.transport import BudgetedPublisher, fleet_key, open_session, robot_from_key, team_key
 
 log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
@@ -86,6 +86,7 @@ class FusionNode:
         self.keys = Keyring(cfg.auth) if cfg.auth.enabled else None
         self.node_key = self.keys.node_private() if self.keys is not None and cfg.team_topics else None
         self.publish_team = publish_team
+        self.downlink: BudgetedPublisher | None = None   # run_node's budgeted team-topics sender (counted)
         self.teams: dict[int, TeamTopics] = {}
         self.bytes_out: list[int] = []
         self.cache = self.out / "cache"
@@ -344,6 +345,8 @@ class FusionNode:
                                     for r, b in sorted(self.bytes_in.items())},
                 "team_topics": {"rounds_sent": len(self.bytes_out), "bytes_per_round": float(np.mean(self.bytes_out))
                                 if self.bytes_out else 0.0,
+                                **({"delivered": self.downlink.stats.sent, "dropped": self.downlink.stats.dropped}
+                                   if self.downlink is not None else {}),
                                 "robots_on_team_labels": sum(s.local_map.team_labels is not None
                                                              for s in self.latest.values())},
                 "last_fusion": self.last_result}
@@ -420,7 +423,9 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
         sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
         if cfg.team_topics:
             team_pub = session.declare_publisher(team_key(cfg.mission))
-            node.publish_team = team_pub.put
+            node.downlink = BudgetedPublisher(team_pub.put, cfg.downlink_bytes_per_s, cfg.downlink_burst_bytes,
+                                              "latest", max_delay_s=2.0)
+            node.publish_team = node.downlink.publish
         if ready_file:
             Path(ready_file).write_text("ready\n")
         t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -435,6 +440,8 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
         try:
             node.publish_team = None   # the final fusion after the transport closes sends nothing
             try:
+                if node.downlink is not None:
+                    node.downlink.close()   # the newest round still waiting for the budget: up to 2 s
                 if team_pub is not None:
                     team_pub.undeclare()
             finally:

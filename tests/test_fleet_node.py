@@ -187,3 +187,19 @@ def test_deltas_after_a_node_restart_decode_against_the_cached_keyframe(tmp_path
     node2 = node_for(tmp_path)
     assert node2.receive(key("r00"), msgs[2]).accepted and node2.counters["missing_base"] == 0
     assert len(node2.latest["r00"].local_map.cell_ids) == len(make_snapshot(grow=3).local_map.cell_ids)
+
+
+def test_the_downlink_budget_sends_the_newest_team_topics_it_can_afford(tmp_path):
+    from train.transport import BudgetedPublisher
+    sent = []
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
+    node.downlink = BudgetedPublisher(sent.append, rate=1.0, burst=1, policy="latest", max_delay_s=0.5)
+    node.publish_team = node.downlink.publish
+    enc = [Encoder("m") for _ in range(2)]
+    for f in (10, 20, 30):   # three fusions, three rounds of team topics
+        for i, e in enumerate(enc):
+            node.receive(key(f"r0{i}"), e.encode(make_snapshot(f"r0{i}", frame_index=f, seed=i)))
+        assert node.fuse() is not None
+    node.downlink.close()
+    team = node.report()["team_topics"]
+    assert team["rounds_sent"] == 3 and len(sent) == 1 == team["delivered"] and team["dropped"] == 2

@@ -39,6 +39,8 @@ class FleetConfig:
     team_topics: bool = True                  # the node sends the team topics back after each fusion; robots
                                               # label their cells with them (the flow-back, README)
     auth: AuthConfig = field(default_factory=AuthConfig)   # HMAC-signed messages (train/auth.py)
+    downlink_bytes_per_s: float | None = None  # the node's budget for team topics (one broadcast); None = unlimited;
+    downlink_burst_bytes: int = 64 * 1024      # the newest round waiting goes out when it allows (policy latest)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FleetConfig":
@@ -55,9 +57,10 @@ class FleetConfig:
             raise ValueError(f"budget_policy must be drop, delay or latest, got {self.budget_policy!r}")
         if self.budget_policy == "latest" and self.compression.keyframe_every != 1:
             raise ValueError("budget_policy latest may drop any waiting message, so it needs keyframe_every = 1")
-        if self.budget_bytes_per_s is not None and not self.budget_bytes_per_s > 0:
-            raise ValueError(f"budget_bytes_per_s must be > 0 (null = unlimited), got {self.budget_bytes_per_s}")
-        for name in ("burst_bytes", "max_message_bytes"):
+        for name in ("budget_bytes_per_s", "downlink_bytes_per_s"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0 (null = unlimited), got {getattr(self, name)}")
+        for name in ("burst_bytes", "max_message_bytes", "downlink_burst_bytes"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_delay_s", "fuse_every_s", "takeover_after_s"):
