@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.fuse import fuse_map, load_ground_truth
+from eval.fuse import fuse_map
 from eval.fusion import RECOMMENDED
+from eval.metrics import load_ground_truth
 from train.auth import TAG_BYTES, sign, verify
 from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message
 from train.snapshot import Snapshot

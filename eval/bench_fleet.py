@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from eval.fuse import FusionNode, run_node  # noqa: E402
-from eval.fleet_demo import demo_config  # noqa: E402
+from eval.fleet_demo import demo_config, free_port  # noqa: E402
 from models.cells import pack_cells, unpack_cells  # noqa: E402
 from train.auth import AuthConfig, Keyring, sign, write_keys  # noqa: E402
 from train.fleet import FleetConfig  # noqa: E402
@@ -115,14 +115,14 @@ def _publisher(cfg_path: str, robots: list[str], run: str, n_total: int, message
 
 
 def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10) -> dict:
-    port = _free_port()
+    port = free_port()
     cfg = FleetConfig(mission="load", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), fuse_every_s=5.0,
                       team_topics=False, auth=AuthConfig(str(tmp / "keys")), compression=demo_config(0).compression)
     robots = [f"b{i:04d}" for i in range(n)]
     write_keys(tmp / "keys", robots)
     cfg_path = cfg.save(tmp / "fleet.json")
     ready = tmp / "node.ready"
-    node = subprocess.Popen([sys.executable, "-c", "import sys, json; sys.path.insert(0, %r); from eval.bench_fleet "
+    node = subprocess.Popen([sys.executable, "-c", "import sys; sys.path.insert(0, %r); from eval.bench_fleet "
                              "import _node_main; _node_main(%r, %r, %r)" % (str(ROOT), str(cfg_path), str(tmp / "node"),
                                                                            str(ready))], cwd=ROOT)
     t_end = time.monotonic() + 60
@@ -156,15 +156,8 @@ def _node_main(cfg_path: str, out: str, ready: str) -> None:
     threading.Thread(target=watch, daemon=True).start()
     node = run_node(FleetConfig.load(cfg_path), out, ready_file=ready, stop=stop)
     rep = {"counters": dict(node.counters), "fusions": node.fusions, "node_peak_rss_mb": peak_rss_mb(),
-           "last_fusion_s": None, "latest_frames": {r: int(s.frame_index) for r, s in node.latest.items()}}
+           "latest_frames": {r: int(s.frame_index) for r, s in node.latest.items()}}
     (Path(out) / "load_report.json").write_text(json.dumps(rep))
-
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv=None) -> int:

@@ -26,7 +26,8 @@ from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, fr
 from eval.report import write_results
 from data.dataset import read_info
 from eval.runs import (SINGLE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
-                       lda_task, load_ground_truth, load_runs, robot_documents, robot_tasks, run_tasks, worker_count)
+                       lda_task, load_runs, robot_documents, robot_tasks, run_ground_truth, run_tasks,
+                       worker_count)
 from train.teamtopics import encode_team
 
 
@@ -50,7 +51,7 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
     if any(t.fn is run_trial for t in tasks):
         log(f"{root.name}: trained, fitted and fused in {time.time() - t0:.1f}s")
     runs = load_runs(dataset, root)
-    gt = load_ground_truth(root)
+    gt = run_ground_truth(root)
     team = team_inputs(runs, cfg)
     done = load_partial(partial)
     trials = [done[str(t)] for t in range(cfg.protocol.trials)]
@@ -104,7 +105,7 @@ def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path
     partial = partial_path(name, root, out, cfg)
     done = load_partial(partial)
     inputs = functools.cache(lambda: (team_inputs(load_runs(dataset, root, with_single=False), cfg),
-                                      load_ground_truth(root)))
+                                      run_ground_truth(root)))
 
     def save(t: int):
         def keep(result: dict) -> None:   # each finished trial, so a killed experiment resumes there

@@ -25,6 +25,7 @@ import numpy as np
 
 from data.atomic_files import atomic_write
 from eval.fusion import FusionConfig, fuse_snapshots, fuse_with_reported_team_labels
+from eval.metrics import load_ground_truth
 from train.auth import TAG_BYTES, Keyring, drop_tag, is_signed, sign, verify
 from train.fleet import FleetConfig
 from train.messages import MessageError, decode_snapshot, unpack_message
@@ -60,17 +61,6 @@ class RobotState:
 def fuse_map(snaps: list[Snapshot], method: str, cfg: FusionConfig = FusionConfig()):
     """Plain fusion of the robots' own topics (eval.fusion); the node's default adds the team topics."""
     return fuse_snapshots(snaps, method=method, cfg=cfg)
-
-
-def load_ground_truth(path: str | Path):
-    from eval.metrics import CellGroundTruth
-    try:
-        z = np.load(path)
-        ids, cls = z["cell_ids"].astype(np.int64), z["classes"].astype(np.int64)
-    except (OSError, KeyError, ValueError) as e:
-        raise ValueError(f"cannot read ground truth {path}: {e}") from None
-    order = np.argsort(ids)
-    return CellGroundTruth(ids[order], cls[order])
 
 
 class FusionNode:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -25,6 +26,17 @@ class CellGroundTruth:
             return np.full(len(ids), -1, dtype=np.int64)
         pos = np.clip(np.searchsorted(self.cell_ids, ids), 0, len(self.cell_ids) - 1)
         return np.where(self.cell_ids[pos] == ids, self.classes[pos], -1)
+
+
+def load_ground_truth(path: str | Path) -> CellGroundTruth:
+    """A ground-truth file (npz with cell_ids, classes), ids sorted; ValueError if it does not read."""
+    try:
+        z = np.load(path)
+        ids, cls = z["cell_ids"].astype(np.int64), z["classes"].astype(np.int64)
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"cannot read ground truth {path}: {e}") from None
+    order = np.argsort(ids)
+    return CellGroundTruth(ids[order], cls[order])
 
 
 def frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.ndarray:

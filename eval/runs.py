@@ -24,7 +24,7 @@ from data.atomic_files import atomic_write
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from eval.fusion import parse_method
-from eval.metrics import CellGroundTruth, cell_ground_truth
+from eval.metrics import CellGroundTruth, cell_ground_truth, load_ground_truth
 from models.cell_counts import CellMap
 from models.lda import LdaConfig, fit_lda
 from train.config import RobotConfig, TrainConfig
@@ -252,13 +252,15 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
     return load_runs(dataset, root, with_single)
 
 
-def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig) -> None:
-    """Majority labelled class per cell over every stream, written beside the runs (once)."""
+def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig, cell_size: float | None = None) -> None:
+    """Majority labelled class per cell over every stream, written beside the runs (once); cells of `cell_size`
+    (default: the robots' configured one)."""
     path = root / "ground_truth.npz"
     if path.is_file():
         return
     info = read_info(dataset)
-    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), cfg.robot.cells.cell_size, cfg.gt_stride)
+    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), cell_size or cfg.robot.cells.cell_size,
+                           cfg.gt_stride)
 
     def save(tmp: Path) -> None:
         with open(tmp, "wb") as f:   # a file object: np.savez would add .npz to the temp name
@@ -266,9 +268,8 @@ def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig) -> None:
     atomic_write(path, save)
 
 
-def load_ground_truth(root: Path) -> CellGroundTruth:
-    z = np.load(root / "ground_truth.npz")
-    return CellGroundTruth(z["cell_ids"], z["classes"])
+def run_ground_truth(root: Path) -> CellGroundTruth:
+    return load_ground_truth(root / "ground_truth.npz")
 
 
 def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
@@ -276,9 +277,8 @@ def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
     """Majority labelled class per cell over every stream (cached beside the runs)."""
     if not (runs.root / "ground_truth.npz").is_file():
         progress(f"{runs.name}: ground truth per cell")
-        ground_truth_task(dataset, runs.root, replace(cfg, robot=replace(cfg.robot, cells=replace(
-            cfg.robot.cells, cell_size=runs.cell_size))))
-    return load_ground_truth(runs.root)
+        ground_truth_task(dataset, runs.root, cfg, runs.cell_size)
+    return run_ground_truth(runs.root)
 
 
 def exchange_bytes(snaps: list[Snapshot], method: str) -> int:

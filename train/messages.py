@@ -41,7 +41,7 @@ FLAG_LZMA = 4              # zlib'd header, one LZMA2 stream per array
 # (15× slower, the same bytes)
 LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 20}]
 MAX_HEADER = 1 << 20       # a compressed header inflates to at most this
-FLAG_SIGNED = 2            # an HMAC tag follows the body (train/auth.py)
+FLAG_SIGNED = 2            # a tag follows the body: HMAC up, Ed25519 down (train/auth.py)
 DEFAULT_MAX_BYTES = 4 << 20
 INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
 LOG8_RANGE = np.log(1e7)   # log8 descriptors: values below 1e-7 × their row's largest are sent as 0
@@ -213,7 +213,7 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     sub = tw[rows].astype(np.float64)
     scale = np.maximum(sub.max(axis=1, initial=0.0), 1e-30)
     out = {"tw_rows": rows.astype(np.uint16), "tw_scale": scale.astype(np.float32)}
-    code = (lambda v: log8_encode(v)) if cfg.descriptor_coding == "log8" else (lambda v: v.astype(cfg.dtype))
+    code = log8_encode if cfg.descriptor_coding == "log8" else (lambda v: v.astype(cfg.dtype))
     if cfg.top_words == 0 and cfg.word_mass >= 1.0:
         if cfg.descriptor_coding == "log8":   # word-major: one word's codes across topics sit together (~7 % smaller)
             out["tw_log8_t"] = np.ascontiguousarray(code(sub / scale[:, None]).T)
