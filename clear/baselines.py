@@ -6,7 +6,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from .matching import Matching, as_dense_affinity, check_view_sizes, matching_from_labels, resolve_dtype
-from .multiway import hungarian_assign, symmetrise_and_force_distinct
+from .steps import hungarian_assign, symmetrise_and_force_distinct
 from .similarity import as_descriptors, distance
 
 

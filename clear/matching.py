@@ -110,6 +110,8 @@ def _check_values(values: torch.Tensor | np.ndarray, what: str) -> None:
 
 def as_dense_affinity(affinity, device, dtype) -> torch.Tensor:
     """Validate a dense n×n affinity and return it as a tensor on `device`."""
+    if sp.issparse(affinity):
+        affinity = affinity.toarray()
     if isinstance(affinity, torch.Tensor):
         if affinity.is_sparse or affinity.layout != torch.strided:
             affinity = affinity.to_dense()

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import leak_summary, log
-from eval.fusion import FLOWBACK, RECOMMENDED, FusionConfig
+from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig
 from eval.metrics import score_map
 from eval.protocol import TeamInputs, score_method
 from eval.runs import RunConfig, ground_truth_for, robot_documents, train_dataset

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.fuse import fuse_map
-from eval.fusion import RECOMMENDED
+from eval.methods import RECOMMENDED
 from eval.metrics import load_ground_truth
 from train.auth import TAG_BYTES, sign, verify
 from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message

@@ -19,7 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.fusion import RECOMMENDED, FusionConfig, fuse_snapshots  # noqa: E402
+from eval.fusion import fuse_snapshots  # noqa: E402
+from eval.methods import RECOMMENDED, FusionConfig  # noqa: E402
 from eval.metrics import CellGroundTruth, score_map  # noqa: E402
 from eval.runs import RunConfig, ground_truth_for, train_dataset  # noqa: E402
 from train.snapshot import Snapshot  # noqa: E402

@@ -18,14 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from data.atomic_files import atomic_write
-from eval.fusion import FLOWBACK, RECOMMENDED, FusedMap, parse_method, team_topics
+from eval.fusion import FusedMap, team_topics
+from eval.methods import FLOWBACK, LDA, PROTOCOL_METHODS, RECOMMENDED, get
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
-from eval.protocol import (LDA, PROTOCOL_METHODS, ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
+from eval.protocol import (ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
 from data.dataset import read_info
-from eval.runs import (SINGLE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
+from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
                        lda_task, load_runs, robot_documents, robot_tasks, run_ground_truth, run_tasks,
                        worker_count)
 from train.teamtopics import encode_team
@@ -79,7 +80,7 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
 def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Path:
     """Finished trials, so an interrupted experiment resumes; keyed by the runs, the protocol and the matching and
     scoring code, so a change to any of them starts the trials afresh."""
-    key = hashlib.sha256(repr((root.name, cfg.protocol, code_version(("clear", "eval")))).encode()).hexdigest()[:10]
+    key = hashlib.sha256(repr((root.name, cfg.protocol, code_version(TRIAL_CODE))).encode()).hexdigest()[:10]
     return out / f".partial-{name}-{key}.json"
 
 
@@ -189,8 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     for m in a.methods:  # refuse a typo before hours of training, not after
         try:
-            if m != LDA:
-                parse_method(m)
+            if not get(m).in_trials:
+                ap.error(f"{m!r} is a single-robot row, always scored; --methods takes fused methods")
         except ValueError as e:
             ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),

@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 
 from data.atomic_files import atomic_write
-from eval.fusion import FusionConfig, fuse_snapshots, fuse_with_reported_team_labels
+from eval.fusion import fuse_snapshots, fuse_with_reported_team_labels
+from eval.methods import FusionConfig
 from eval.metrics import load_ground_truth
 from train.auth import TAG_BYTES, Keyring, drop_tag, is_signed, sign, verify
 from train.fleet import FleetConfig

@@ -8,49 +8,12 @@ from typing import Sequence
 import numpy as np
 
 import clear
-from data.config_dicts import known_fields
+from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
+                          match_with_clear)
 from train.snapshot import Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team
 
-# Methods of the paper's protocol plus shoal's own; `single`/`single-merged` are runs, not matchings.
-# clear-corr-*: shoal's variant (lifted descriptors, correlation, own-topic merge); -auto picks τ per mission.
-FLOWBACK = "flowback"   # the recommended matching, then team topics flow back and every robot re-infers its cells
-METHODS = ("clear-corr-0.5", "clear-corr-auto", "clear-cos-0.75", "clear-to-0.75", "hungarian-l1", "hungarian-l2",
-           "hungarian-cos", "spectral", "id")
-# The recommended matching (flowback builds on it): τ = 0.5, the best fixed τ on the training worlds of both kinds;
-# the label-free stable τ (clear-corr-auto) is up to 0.05 below it there (README), so it is not the default yet.
-RECOMMENDED = "clear-corr-0.5"
-CLEAR_METRICS = ("cos", "to", "corr")
 log = logging.getLogger("shoal.fusion")
-
-
-@dataclass(frozen=True)
-class FusionConfig:
-    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults chosen on training worlds (README).
-
-    merge_own: a robot's own duplicate topics may merge (CLEAR without per-view distinctness).
-    weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so
-    words every terrain shares (colour casts, blur) stop making unrelated topics look alike; or "none".
-    tau_step, tau_upper: the grid of the stable-τ search (clear.stable_threshold) for -auto.
-    """
-    merge_own: bool = True
-    weighting: str = "lift"
-    tau_step: float = 0.02
-    tau_upper: float = 0.85
-    hungarian_max_distance: float | None = None
-
-    def __post_init__(self):
-        if self.weighting not in ("lift", "none"):
-            raise ValueError(f"fusion weighting must be lift or none, got {self.weighting!r}")
-        if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
-            raise ValueError(f"fusion tau_step must be in (0, 1) and tau_upper in (0, 1], got {self.tau_step}, "
-                             f"{self.tau_upper}")
-        if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
-            raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FusionConfig":
-        return cls(**known_fields(cls, d, "fusion"))
 
 
 @dataclass
@@ -98,78 +61,10 @@ def check_compatible(snaps: Sequence[Snapshot]) -> None:
             raise ValueError(f"robot {s.robot}: cell size {s.cell_size} differs from {ref.cell_size}")
 
 
-def parse_method(method: str) -> tuple[str, str | None, float | str | None]:
-    """'clear-cos-0.75' → ('clear', 'cos', 0.75); 'hungarian-l2' → ('hungarian', 'l2', None); 'id' → ('id', None, None)."""
-    parts = method.split("-")
-    kind = parts[0]
-    if kind in ("id", "spectral", FLOWBACK) and len(parts) == 1:
-        return kind, None, None
-    if kind == "hungarian" and len(parts) == 2 and parts[1] in ("l1", "l2", "cos"):
-        return kind, parts[1], None
-    if kind == "clear" and len(parts) == 3 and parts[1] in CLEAR_METRICS:
-        if parts[2] == "auto":
-            return kind, parts[1], "auto"
-        try:
-            return kind, parts[1], float(parts[2])
-        except ValueError:
-            pass
-    raise ValueError(f"unknown matching method {method!r}; known: {', '.join(METHODS + (FLOWBACK,))} "
-                     f"(clear-<cos|to|corr>-<tau|auto>)")
-
-
-def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
-    """Global label of every (robot, used topic) row, in robot order; descriptors are (K_r, V) expected counts."""
-    kind, metric, tau = parse_method(method)
-    sizes = [int(d.shape[0]) for d in descriptors]
-    X = np.concatenate(descriptors, axis=0).astype(np.float64)
-    if kind == "id":
-        raise ValueError("'id' matching uses topic indices, not descriptors; see fuse_snapshots")
-    if kind == FLOWBACK:
-        raise ValueError("'flowback' needs every robot's cell documents; see fuse_with_team_topics")
-    if kind == "hungarian":
-        dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[metric]
-        m = clear.match_hungarian(_distributions(X), sizes, metric=dist, max_distance=cfg.hungarian_max_distance)
-        return m.labels.cpu().numpy()
-    P = _distributions(X)
-    if kind == "spectral":
-        return clear.match_spectral(_similarity(P, "cos"), sizes).labels.cpu().numpy()
-    ours = metric == "corr"   # shoal's variant; cos/to are the paper's (raw descriptors, one topic per robot)
-    sim = _similarity(reweight(P, cfg.weighting) if ours else P, metric)
-    distinct = not (ours and cfg.merge_own)
-    t = choose_tau(sim, sizes, X.sum(axis=1), distinct, cfg) if tau == "auto" else float(tau)
-    return clear.match(clear.association_graph(sim, t), sizes, distinct=distinct).labels.cpu().numpy()
-
-
-def reweight(P: np.ndarray, weighting: str) -> np.ndarray:
-    if weighting == "none":
-        return P
-    if weighting == "lift":
-        return P / (P.mean(axis=0, keepdims=True) + 1e-6)
-    raise ValueError(f"unknown descriptor weighting {weighting!r} (none | lift)")
-
-
-def _similarity(P: np.ndarray, metric: str) -> np.ndarray:
-    sim = clear.similarity(P, metric=metric)
-    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
-
-
-def choose_tau(sim: np.ndarray, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
-    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold), each topic
-    weighted by its word mass. Too few topics to judge (< 3) → every topic apart (τ above any similarity)."""
-    if len(sim) < 3:
-        return float(np.max(sim)) + 1.0
-    return clear.stable_threshold(sim, sizes, weights=weights, step=cfg.tau_step, upper=cfg.tau_upper,
-                                  distinct=distinct).tau
-
-
-def _distributions(X: np.ndarray) -> np.ndarray:
-    return X / np.maximum(X.sum(axis=1, keepdims=True), 1e-12)
-
-
 def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> list[np.ndarray]:
     """Per robot, a (K,) table local topic → global label (-1 for topics never used, which are never sent)."""
     tables = [np.full(s.descriptor.num_topics, -1, dtype=np.int64) for s in snaps]
-    if parse_method(method)[0] == "id":
+    if get(method).kind == "id":
         return [np.arange(s.descriptor.num_topics) for s in snaps]
     used = [s.descriptor.used_topics(s.local_map) for s in snaps]
     labels = match_topics([s.descriptor.topic_word[u] for s, u in zip(snaps, used)], method, cfg)
@@ -218,8 +113,8 @@ def nearest_topics(old: np.ndarray, new: np.ndarray, cfg: FusionConfig = FusionC
     descriptors lifted by the mean of `new`, as the matching compares topics)."""
     mean = new.mean(axis=0, keepdims=True) + 1e-6
     lift = (lambda p: p / mean) if cfg.weighting == "lift" else (lambda p: p)  # noqa: E731
-    return _similarity_between(lift(_distributions(old.astype(np.float64))),
-                               lift(_distributions(new.astype(np.float64)))).argmax(axis=1)
+    return _similarity_between(lift(distributions(old.astype(np.float64))),
+                               lift(distributions(new.astype(np.float64)))).argmax(axis=1)
 
 
 def _similarity_between(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -274,7 +169,8 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
 def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig(), method: str = RECOMMENDED) -> Snapshot:
     """'single-merged': one robot's duplicate topics merged by the same CLEAR step as `method` (a clear-corr
     method: same weighting and τ rule, distinct=False, one view) — the fair single-robot comparison."""
-    if parse_method(method)[:2] != ("clear", "corr"):
+    m = get(method)
+    if m.match is not match_with_clear or m.metric != "corr":
         raise ValueError(f"merging a robot's own topics needs a clear-corr method, got {method!r}")
     used = snap.descriptor.used_topics(snap.local_map)
     if len(used) == 0:

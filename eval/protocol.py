@@ -7,13 +7,10 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from eval.fusion import (FLOWBACK, METHODS, RECOMMENDED, FusedMap, FusionConfig, fuse_snapshots, fuse_with_team_topics,
-                         merge_own_topics)
+from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, merge_own_topics
+from eval.methods import PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
 from eval.metrics import CellGroundTruth, score_map
 from train.snapshot import Snapshot
-
-LDA = "lda"   # the scikit-learn LDA peer per robot, fused by the recommended matching
-PROTOCOL_METHODS = METHODS + (FLOWBACK, LDA)
 
 
 @dataclass
@@ -52,12 +49,13 @@ def score_fusion(snaps: Sequence[Snapshot], method: str, gt: CellGroundTruth, cf
 
 def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionConfig) -> FusedMap:
     """One method's fused map of the chosen robots."""
-    if method == FLOWBACK:
+    kind = get(method).kind
+    if kind == "flowback":
         if team.docs is None:
             raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
         return fuse_with_team_topics([team.final[s] for s in chosen], [team.docs[s] for s in chosen],
                                      RECOMMENDED, cfg)[0]
-    if method == LDA:
+    if kind == "lda":
         if team.lda is None:
             raise ValueError("the lda row needs the LDA peer's snapshots (TeamInputs.lda)")
         return fuse_snapshots([team.lda[s] for s in chosen], RECOMMENDED, cfg)

@@ -5,27 +5,7 @@ import json
 from pathlib import Path
 
 from data.atomic_files import atomic_write
-from eval.fusion import FusionConfig
-
-
-ROWS = [  # (method key, row name, similarity/distance) in the paper's order, shoal's rows after
-    ("id", "ID-based matching", "—"),
-    ("hungarian-l1", "Hungarian matching", "L1 distance"),
-    ("hungarian-l2", "Hungarian matching", "L2 distance"),
-    ("hungarian-cos", "Hungarian matching", "cosine distance"),
-    ("spectral", "Spectral (Pachauri 2013)", "cosine similarity"),
-    ("clear-to-0.75", "CLEAR, τ = 0.75", "topic overlap"),
-    ("clear-cos-0.75", "CLEAR, τ = 0.75 (paper)", "cosine similarity"),
-    ("clear-corr-auto", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})",
-     "correlation of lifted descriptors"),
-    ("clear-corr-0.5", "CLEAR, shoal's matching: τ = 0.5 ({variant})", "correlation of lifted descriptors"),
-    ("flowback", "shoal's matching + team topics flow back, robots re-infer their cells", "correlation of lifted descriptors"),
-    ("lda", "scikit-learn LDA per robot, fused by shoal's matching", "correlation of lifted descriptors"),
-    ("single", "Single robot", "—"),
-    ("single-merged", "Single robot, own topics merged", "correlation of lifted descriptors"),
-    ("lda-single", "scikit-learn LDA, single robot", "—"),
-]
-SINGLE_ROWS = ("single", "single-merged", "lda-single")
+from eval.methods import REGISTRY, FusionConfig, get
 
 
 def table1(results: dict) -> str:
@@ -33,11 +13,13 @@ def table1(results: dict) -> str:
     names = list(results["datasets"])
     head = "| method | similarity / distance | " + " | ".join(f"{n} (AMI, {_n_max(results, n)} robots)" for n in names)
     lines = [head + " |", "|---|---|" + "---|" * len(names)]
-    for key, row, metric in ROWS:
+    extra = {k for d in results["datasets"].values() for k in d["ami"]} - {m.name for m in REGISTRY}
+    for method in list(REGISTRY) + [get(k) for k in sorted(extra)]:
+        key, row, metric = method.name, method.row, method.measure
         cells = []
         for n in names:
             d = results["datasets"][n]
-            if key in SINGLE_ROWS:
+            if not method.in_trials:
                 v = d.get(key)
             else:
                 per_n = d["ami"].get(key, {})

@@ -5,6 +5,7 @@ rerun reuses it and two configurations never collide; a run killed half-way resu
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import itertools
 import json
@@ -23,7 +24,7 @@ from threadpoolctl import threadpool_limits
 from data.atomic_files import atomic_write
 from data.dataset import iter_frames, read_info
 from data.types import Frame
-from eval.fusion import parse_method
+from eval.methods import get
 from eval.metrics import CellGroundTruth, cell_ground_truth, load_ground_truth
 from models.cell_counts import CellMap
 from models.lda import LdaConfig, fit_lda
@@ -115,13 +116,65 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None) -> Ite
     return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames) for s in streams)
 
 
-def code_version(packages: tuple[str, ...] = ("models", "train")) -> str:
-    """Hash of the code in `packages` (default: what trains a robot), so a cached result never outlives the code
-    that made it."""
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("data", "models", "train", "clear", "eval")
+ROBOT_CODE = ("train.online", "train.vocab", "data.dataset")   # what a robot run's result depends on
+TRIAL_CODE = ("eval.protocol",)                                 # what a trial's AMI depends on
+
+
+def module_file(name: str) -> Path | None:
+    """The source file of a project module ('clear' → clear/__init__.py), None if there is none."""
+    base = ROOT.joinpath(*name.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def module_level_imports(tree: ast.Module):
+    """Import statements run when the module loads (top level, inside top-level if/try); imports inside
+    functions are the optional paths of CLIs (the fleet, exports) and are not followed."""
+    todo = list(tree.body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        elif isinstance(node, (ast.If, ast.Try)):
+            todo.extend(node.body + node.orelse + getattr(node, "finalbody", []) +
+                        [s for h in getattr(node, "handlers", []) for s in h.body])
+
+
+def imported_modules(name: str) -> set[str]:
+    """Project modules that module `name` imports when it loads."""
+    f = module_file(name)
+    if f is None:
+        return set()
+    pkg = name.split(".") if f.name == "__init__.py" else name.split(".")[:-1]
+    out = set()
+    for node in module_level_imports(ast.parse(f.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+            continue
+        base = node.module or ""
+        if node.level:  # relative: from .steps import x, from . import dense
+            base = ".".join(pkg[:len(pkg) - node.level + 1] + ([node.module] if node.module else []))
+        out.add(base)
+        out.update(f"{base}.{a.name}" for a in node.names)  # `from pkg import module`
+    return {m for m in out if m.split(".")[0] in PACKAGES and module_file(m) is not None}
+
+
+def code_version(entries: tuple[str, ...] = ROBOT_CODE) -> str:
+    """Hash of the project code that the `entries` modules run (their imports, followed through the project), so
+    a cached result never outlives the code that made it and an edit elsewhere (the fleet, a benchmark) keeps it."""
+    seen, todo = set(), list(entries)
+    while todo:
+        m = todo.pop()
+        if m not in seen and module_file(m) is not None:
+            seen.add(m)
+            todo.extend(imported_modules(m))
     h = hashlib.sha256()
-    for pkg in packages:
-        for f in sorted((Path(__file__).resolve().parents[1] / pkg).glob("*.py")):
-            h.update(f.name.encode() + f.read_bytes())
+    for f in sorted({module_file(m) for m in seen}):
+        h.update(str(f.relative_to(ROOT)).encode() + f.read_bytes())
     return h.hexdigest()[:12]
 
 
@@ -286,7 +339,7 @@ def exchange_bytes(snaps: list[Snapshot], method: str) -> int:
 
     Descriptor-based methods need the topic descriptor and the local map; ID matching needs only the map (its
     message is measured with a one-word placeholder descriptor)."""
-    if parse_method(method)[0] == "id":
+    if get(method).kind == "id":
         snaps = [replace(s, descriptor=TopicDescriptor(np.zeros((s.descriptor.num_topics, 1), np.float32),
                                                        s.descriptor.topic_weights)) for s in snaps]
     sizes = [len(encode_snapshot(s, "eval", "eval", 0, CompressionConfig())) for s in snaps]

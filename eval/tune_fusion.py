@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import log
-from eval.fusion import RECOMMENDED, FusionConfig
+from eval.methods import RECOMMENDED, FusionConfig
 from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, train_dataset
 

@@ -5,8 +5,8 @@ import scipy.sparse as sp
 import torch
 
 import clear
-import clear.sparse
-from clear.multiway import greedy_assign
+import clear.steps_sparse
+from clear.steps import greedy_assign
 
 
 def same_partition(a: clear.Matching, b: clear.Matching) -> bool:
@@ -80,7 +80,7 @@ def test_float32_agrees_with_float64():
 def test_sparse_path_agrees_with_dense(monkeypatch):
     a, sizes, _ = clear.permutation_problem(12, 10, obs_prob=0.7, flip=0.15, seed=5)
     dense = clear.match(a, sizes, method="dense")
-    monkeypatch.setattr(clear.sparse, "DENSE_BLOCK_MAX", 20)  # force the iterative solver on this small graph
+    monkeypatch.setattr(clear.steps_sparse, "DENSE_BLOCK_MAX", 20)  # force the iterative solver on this small graph
     for inp in (a, sp.csr_matrix(a), torch.tensor(a).to_sparse()):
         for assignment in ("greedy", "hungarian"):
             s = clear.match(inp, sizes, method="sparse", assignment=assignment)

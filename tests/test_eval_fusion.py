@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from eval.fusion import FusedMap, fuse_snapshots, merge_own_topics, parse_method
+from eval.fusion import FusedMap, fuse_snapshots, merge_own_topics
+from eval.methods import get
 from eval.metrics import CellGroundTruth, score_map
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 
@@ -70,7 +71,7 @@ def test_fusion_refuses_mismatched_vocabulary_and_unknown_methods():
     b = _robot("b", cells, gt.classes, np.arange(CLASSES), vocab="other")
     with pytest.raises(ValueError, match="vocabulary mismatch"):
         fuse_snapshots([a, b], "clear-cos-0.75")
-    with pytest.raises(ValueError, match="unknown matching method"):
-        parse_method("clear-xx-0.3")
+    with pytest.raises(ValueError, match="unknown method"):
+        get("clear-xx-0.3")
     with pytest.raises(ValueError, match="no snapshots"):
         fuse_snapshots([], "id")

@@ -31,8 +31,8 @@ class FleetConfig:
     compression: CompressionConfig = field(default_factory=CompressionConfig)
     vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
-    fusion_method: str = "clear-corr-0.5"    # eval.fusion.RECOMMENDED (train/ cannot import eval/)
-    fusion: dict = field(default_factory=dict)  # eval.fusion.FusionConfig fields; the node refuses unknown ones
+    fusion_method: str = "clear-corr-0.5"    # eval.methods.RECOMMENDED (train/ cannot import eval/)
+    fusion: dict = field(default_factory=dict)  # eval.methods.FusionConfig fields; the node refuses unknown ones
     takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
                                               # has been silent this long (then it is a restart and takes over)
     ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
@@ -49,7 +49,7 @@ class FleetConfig:
         d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
         d["auth"] = AuthConfig.from_dict(d.get("auth", {}))
         if not isinstance(d.get("fusion", {}), dict):
-            raise ValueError("fusion must be an object of eval.fusion.FusionConfig settings")
+            raise ValueError("fusion must be an object of eval.methods.FusionConfig settings")
         return cls(**d)
 
     def __post_init__(self):

@@ -1,0 +1,164 @@
+"""One registry of the methods a fused map can come from: name → how it matches topics and how Table I names it.
+
+Fusion, the protocol, the report and every CLI read `REGISTRY`. Adding a method is one entry there; CLEAR on
+any similarity of `clear.METRICS` at any τ (`clear-<metric>-<τ|auto>`) and Hungarian on any of its distances
+need not even that: `get` builds them from the name.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+import clear
+from data.config_dicts import known_fields
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults chosen on training worlds (README).
+
+    merge_own: a robot's own duplicate topics may merge (CLEAR without per-view distinctness).
+    weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so
+    words every terrain shares (colour casts, blur) stop making unrelated topics look alike; or "none".
+    tau_step, tau_upper: the grid of the stable-τ search (clear.stable_threshold) for -auto.
+    """
+    merge_own: bool = True
+    weighting: str = "lift"
+    tau_step: float = 0.02
+    tau_upper: float = 0.85
+    hungarian_max_distance: float | None = None
+
+    def __post_init__(self):
+        if self.weighting not in ("lift", "none"):
+            raise ValueError(f"fusion weighting must be lift or none, got {self.weighting!r}")
+        if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
+            raise ValueError(f"fusion tau_step must be in (0, 1) and tau_upper in (0, 1], got {self.tau_step}, "
+                             f"{self.tau_upper}")
+        if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
+            raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FusionConfig":
+        return cls(**known_fields(cls, d, "fusion"))
+
+
+# --- how each kind matches: (K_r × V expected-count descriptors per robot, cfg, method) → global labels ---------
+def distributions(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(x.sum(axis=1, keepdims=True), 1e-12)
+
+
+def reweight(p: np.ndarray, weighting: str) -> np.ndarray:
+    if weighting == "none":
+        return p
+    if weighting == "lift":
+        return p / (p.mean(axis=0, keepdims=True) + 1e-6)
+    raise ValueError(f"unknown descriptor weighting {weighting!r} (none | lift)")
+
+
+def similarity_matrix(p: np.ndarray, metric: str) -> np.ndarray:
+    sim = clear.similarity(p, metric=metric)
+    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+
+
+def choose_tau(sim: np.ndarray, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
+    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold), each topic
+    weighted by its word mass. Too few topics to judge (< 3) → every topic apart (τ above any similarity)."""
+    if len(sim) < 3:
+        return float(np.max(sim)) + 1.0
+    return clear.stable_threshold(sim, sizes, weights=weights, step=cfg.tau_step, upper=cfg.tau_upper,
+                                  distinct=distinct).tau
+
+
+def match_with_hungarian(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
+    dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[method.metric]
+    return clear.match_hungarian(distributions(x), sizes, metric=dist,
+                                 max_distance=cfg.hungarian_max_distance).labels.cpu().numpy()
+
+
+def match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
+    return clear.match_spectral(similarity_matrix(distributions(x), method.metric), sizes).labels.cpu().numpy()
+
+
+def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
+    """The paper's CLEAR on raw distributions (one topic per robot each), or shoal's variant (`corr`: lifted
+    descriptors, own-topic merge per cfg); τ fixed or chosen per mission."""
+    ours = method.metric == "corr"
+    p = distributions(x)
+    sim = similarity_matrix(reweight(p, cfg.weighting) if ours else p, method.metric)
+    distinct = not (ours and cfg.merge_own)
+    tau = choose_tau(sim, sizes, x.sum(axis=1), distinct, cfg) if method.tau == "auto" else float(method.tau)
+    return clear.match(clear.association_graph(sim, tau), sizes, distinct=distinct).labels.cpu().numpy()
+
+
+# --- the registry ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Method:
+    """kind: "topics" = a matching of descriptors (`match` set), "id" = topic indices as labels, "flowback" /
+    "lda" = shoal's team rows (eval/protocol.py builds them), "single" = one robot's map, scored once.
+    row, measure: Table I's row name and its similarity / distance column."""
+    name: str
+    kind: str
+    row: str
+    measure: str = "—"
+    metric: str | None = None
+    tau: float | str | None = None
+    match: Callable | None = None
+
+    @property
+    def in_trials(self) -> bool:
+        return self.kind != "single"
+
+
+LIFTED = "correlation of lifted descriptors"
+REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoal's
+    Method("id", "id", "ID-based matching"),
+    Method("hungarian-l1", "topics", "Hungarian matching", "L1 distance", "l1", match=match_with_hungarian),
+    Method("hungarian-l2", "topics", "Hungarian matching", "L2 distance", "l2", match=match_with_hungarian),
+    Method("hungarian-cos", "topics", "Hungarian matching", "cosine distance", "cos", match=match_with_hungarian),
+    Method("spectral", "topics", "Spectral (Pachauri 2013)", "cosine similarity", "cos", match=match_with_spectral),
+    Method("clear-to-0.75", "topics", "CLEAR, τ = 0.75", "topic overlap", "to", 0.75, match_with_clear),
+    Method("clear-cos-0.75", "topics", "CLEAR, τ = 0.75 (paper)", "cosine similarity", "cos", 0.75, match_with_clear),
+    Method("clear-corr-auto", "topics", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", LIFTED,
+           "corr", "auto", match_with_clear),
+    Method("clear-corr-0.5", "topics", "CLEAR, shoal's matching: τ = 0.5 ({variant})", LIFTED, "corr", 0.5,
+           match_with_clear),
+    Method("flowback", "flowback", "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED),
+    Method("lda", "lda", "scikit-learn LDA per robot, fused by shoal's matching", LIFTED),
+    Method("single", "single", "Single robot"),
+    Method("single-merged", "single", "Single robot, own topics merged", LIFTED),
+    Method("lda-single", "single", "scikit-learn LDA, single robot"),
+)
+# The recommended matching (flowback builds on it): τ = 0.5, the best fixed τ on the training worlds of both kinds;
+# the label-free stable τ (clear-corr-auto) is up to 0.06 below it there (README), so it is not the default yet.
+RECOMMENDED = "clear-corr-0.5"
+FLOWBACK = "flowback"
+LDA = "lda"
+PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials)
+_BY_NAME = {m.name: m for m in REGISTRY}
+
+
+def get(name: str) -> Method:
+    """The registered method, or one built from a pattern name (clear-<metric>-<τ|auto>, hungarian-<l1|l2|cos>)."""
+    if name in _BY_NAME:
+        return _BY_NAME[name]
+    parts = name.split("-")
+    if len(parts) == 3 and parts[0] == "clear" and parts[1] in clear.METRICS:
+        try:
+            tau = "auto" if parts[2] == "auto" else float(parts[2])
+        except ValueError:
+            tau = None
+        if tau is not None:
+            return Method(name, "topics", f"CLEAR, τ = {parts[2]}", parts[1], parts[1], tau, match_with_clear)
+    raise ValueError(f"unknown method {name!r}; known: {', '.join(_BY_NAME)} "
+                     f"(or clear-<{'|'.join(clear.METRICS)}>-<tau|auto>)")
+
+
+def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
+    """Global label of every (robot, used topic) row, in robot order; descriptors are (K_r, V) expected counts."""
+    m = get(method)
+    if m.match is None:
+        raise ValueError(f"{method!r} is not a matching of topic descriptors ({m.kind}); see eval/protocol.py")
+    sizes = [int(d.shape[0]) for d in descriptors]
+    return m.match(np.concatenate(descriptors, axis=0).astype(np.float64), sizes, cfg, m)
