@@ -2,15 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from data.paths import team_plan  # noqa: E402
-from data.render import Renderer  # noqa: E402
-from data.world import WorldConfig, make_world  # noqa: E402
+from data.paths import team_plan
+from data.render import Renderer
+from data.world import WorldConfig, make_world
 
 
 def main() -> None:

@@ -1,5 +1,11 @@
-"""Config dataclasses from JSON objects: one strict rule for every stage (a typo in a config is an error)."""
+"""Config dataclasses from JSON objects and from command-line overrides: one strict rule for every stage (a typo
+in a config is an error), used by every CLI (`--set model.num_topics=8`)."""
 from __future__ import annotations
+
+import json
+from dataclasses import asdict, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Sequence
 
 
 def known_fields(cls, d, what: str) -> dict:
@@ -10,3 +16,64 @@ def known_fields(cls, d, what: str) -> dict:
     if unknown:
         raise ValueError(f"unknown {what} keys {sorted(unknown)}")
     return dict(d)
+
+
+def parse_value(text: str):
+    """A JSON literal (8, 0.5, true, null, [1, 2], {"a": 1}); anything else is the plain string."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def coerce(current, value, key: str):
+    """`value` in the type of the setting it replaces (a nested config from an object, its fields checked)."""
+    if is_dataclass(current):
+        if not isinstance(value, dict):
+            raise ValueError(f"{key}: expected an object of {type(current).__name__} settings, got {value!r}")
+        out = current
+        for k, v in value.items():
+            out = set_path(out, [k], v, f"{key}.{k}")
+        return out
+    if current is None or value is None:
+        return value
+    if isinstance(current, bool) or isinstance(value, bool):
+        if not (isinstance(current, bool) and isinstance(value, bool)):
+            raise ValueError(f"{key}: expected {type(current).__name__}, got {value!r}")
+        return value
+    if isinstance(current, float) and isinstance(value, int):
+        return float(value)
+    if isinstance(current, Path):
+        return Path(value)
+    if isinstance(current, tuple) and isinstance(value, list):
+        return tuple(value)
+    if not isinstance(value, type(current)):
+        raise ValueError(f"{key}: expected {type(current).__name__}, got {value!r}")
+    return value
+
+
+def set_path(cfg, path: Sequence[str], value, key: str):
+    """cfg with the setting at `path` replaced (nested configs rebuilt, never mutated; their checks run again)."""
+    if not is_dataclass(cfg):
+        raise ValueError(f"{key}: {type(cfg).__name__} has no settings")
+    names = [f.name for f in fields(cfg)]
+    if path[0] not in names:
+        raise ValueError(f"unknown setting {key!r}: {type(cfg).__name__} has {', '.join(names)}")
+    current = getattr(cfg, path[0])
+    new = set_path(current, path[1:], value, key) if len(path) > 1 else coerce(current, value, key)
+    return replace(cfg, **{path[0]: new})
+
+
+def apply_overrides(cfg, assignments: Sequence[str]):
+    """cfg with every 'a.b.c=value' applied in order (value parsed by `parse_value`)."""
+    for a in assignments:
+        key, sep, text = a.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {a!r} is not key=value (e.g. model.num_topics=8)")
+        cfg = set_path(cfg, key.strip().split("."), parse_value(text.strip()), key.strip())
+    return cfg
+
+
+def config_json(cfg) -> str:
+    """The full config as JSON (what a CLI writes beside its output)."""
+    return json.dumps(asdict(cfg), indent=1, sort_keys=True, default=str)

@@ -23,16 +23,14 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from the repo root
-
-from data.dataset import (DatasetInfo, check_depth, quaternion_to_rotation, require_new_output,  # noqa: E402
+from data.dataset import (DatasetInfo, check_depth, quaternion_to_rotation, require_new_output,
                           write_dataset)
-from data.types import Camera, Frame  # noqa: E402
+from data.types import Camera, Frame
 
 log = logging.getLogger("shoal.data")
 
 
-@dataclass
+@dataclass(frozen=True)
 class BagImportConfig:
     rgb: str
     depth: str

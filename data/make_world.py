@@ -5,16 +5,14 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from the repo root
-
-from data.dataset import DatasetInfo, write_dataset  # noqa: E402
-from data.paths import DEFAULT_FRAMES  # noqa: E402
-from data.simulate import simulate_streams  # noqa: E402
-from data.world import WorldConfig  # noqa: E402
+from data.config_dicts import apply_overrides
+from data.dataset import DatasetInfo, write_dataset
+from data.paths import DEFAULT_FRAMES
+from data.simulate import simulate_streams
+from data.world import WorldConfig
 
 
 def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | None = None,
@@ -52,12 +50,17 @@ def main(argv=None) -> None:
     ap.add_argument("--robots", type=int, default=12, help="multiple of 4 (4 quadrants × parts)")
     ap.add_argument("--frames", type=int, default=None, help="frames per robot (default: paper 250, small 70)")
     ap.add_argument("--single-robot", action="store_true", help="baseline: one robot over all 12 parts")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a WorldConfig setting, repeatable (e.g. size_m=120)")
     a = ap.parse_args(argv)
     if (a.out / "dataset.json").exists():
         ap.error(f"{a.out} already holds a dataset; choose another --out or delete it")
     print(f"building env {a.env}, {a.imagery} imagery, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
-    make_dataset(WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.out, a.robots,
-                 a.frames, a.single_robot)
+    try:
+        cfg = apply_overrides(WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.set)
+    except ValueError as e:
+        ap.error(str(e))
+    make_dataset(cfg, a.out, a.robots, a.frames, a.single_robot)
 
 
 if __name__ == "__main__":

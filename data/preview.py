@@ -5,16 +5,13 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from the repo root
-
-from data.paths import team_plan  # noqa: E402
-from data.render import Renderer  # noqa: E402
-from data.world import WorldConfig, make_world  # noqa: E402
+from data.paths import team_plan
+from data.render import Renderer
+from data.world import WorldConfig, make_world
 
 PALETTE = np.array([[230, 215, 170], [190, 180, 150], [105, 100, 95], [200, 200, 205], [60, 150, 60],
                     [140, 120, 40], [220, 160, 60], [200, 90, 80], [150, 100, 170], [240, 130, 170]], np.float32) / 255

@@ -17,7 +17,7 @@ from data.types import UNLABELLED, Camera
 from data.world import World
 
 
-@dataclass
+@dataclass(frozen=True)
 class RenderConfig:
     width: int = 320
     height: int = 240

@@ -58,7 +58,7 @@ def terrain_for(cfg: "WorldConfig") -> Terrain:
     return SIM_TERRAIN if cfg.imagery == "sim" else photo_terrain(cfg.seed)
 
 
-@dataclass
+@dataclass(frozen=True)
 class WorldConfig:
     env: int = 1
     preset: str = "paper"
@@ -81,7 +81,7 @@ class WorldConfig:
         if self.imagery not in IMAGERY:
             raise ValueError(f"WorldConfig.imagery must be one of {IMAGERY}, got {self.imagery!r}")
         if self.size_m is None:
-            self.size_m = PRESETS[self.preset]
+            object.__setattr__(self, "size_m", PRESETS[self.preset])  # frozen: fill the preset's once
         if self.size_m <= 0 or self.resolution_m <= 0:
             raise ValueError("WorldConfig.size_m and resolution_m must be positive")
 

@@ -24,18 +24,17 @@ from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from eval.fuse import FusionNode, run_node  # noqa: E402
-from eval.fleet_demo import demo_config, free_port  # noqa: E402
-from models.cells import pack_cells, unpack_cells  # noqa: E402
-from train.auth import AuthConfig, Keyring, sign, write_keys  # noqa: E402
-from train.fleet import FleetConfig  # noqa: E402
-from train.messages import Encoder  # noqa: E402
-from train.snapshot import LocalMap, Snapshot, TopicDescriptor  # noqa: E402
-from train.transport import TransportConfig, open_session, snapshot_key  # noqa: E402
+from eval.fuse import FusionNode, run_node
+from eval.fleet_demo import demo_config, free_port
+from models.cells import pack_cells, unpack_cells
+from train.auth import AuthConfig, Keyring, sign, write_keys
+from train.fleet import FleetConfig
+from train.messages import Encoder
+from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+from train.transport import TransportConfig, open_session, snapshot_key
 
 
 def peak_rss_mb() -> float:
@@ -122,9 +121,8 @@ def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10
     write_keys(tmp / "keys", robots)
     cfg_path = cfg.save(tmp / "fleet.json")
     ready = tmp / "node.ready"
-    node = subprocess.Popen([sys.executable, "-c", "import sys; sys.path.insert(0, %r); from eval.bench_fleet "
-                             "import _node_main; _node_main(%r, %r, %r)" % (str(ROOT), str(cfg_path), str(tmp / "node"),
-                                                                           str(ready))], cwd=ROOT)
+    node = subprocess.Popen([sys.executable, "-c", "from eval.bench_fleet import _node_main; _node_main(%r, %r, %r)"
+                             % (str(cfg_path), str(tmp / "node"), str(ready))], cwd=ROOT)
     t_end = time.monotonic() + 60
     while not ready.exists() and time.monotonic() < t_end:
         time.sleep(0.2)

@@ -10,23 +10,20 @@ from __future__ import annotations
 import argparse
 import hashlib
 import pickle
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from eval.metrics import cell_ground_truth, score_map  # noqa: E402
-from models.cell_counts import CellConfig, CellMap  # noqa: E402
-from models.vocabulary import VocabConfig  # noqa: E402
-from models.words import WordExtractor, WordsConfig  # noqa: E402
-from train.config import RobotConfig, TrainConfig  # noqa: E402
-from train.online import train_on_payloads  # noqa: E402
-from train.stream import RobotStream  # noqa: E402
-from train.vocab import training_vocabulary  # noqa: E402
+from eval.metrics import cell_ground_truth, score_map
+from models.cell_counts import CellConfig, CellMap
+from models.vocabulary import VocabConfig
+from models.words import WordExtractor, WordsConfig
+from train.config import RobotConfig, TrainConfig
+from train.online import train_on_payloads
+from train.stream import RobotStream
+from train.vocab import training_vocabulary
 
 
 def single_robot_frames(env: int, preset: str, seed: int):

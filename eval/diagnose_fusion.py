@@ -17,13 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from eval.fusion import fuse_snapshots  # noqa: E402
-from eval.methods import RECOMMENDED, FusionConfig  # noqa: E402
-from eval.metrics import CellGroundTruth, score_map  # noqa: E402
-from eval.runs import RunConfig, ground_truth_for, train_dataset  # noqa: E402
-from train.snapshot import Snapshot  # noqa: E402
+from eval.fusion import fuse_snapshots
+from eval.methods import RECOMMENDED, FusionConfig
+from eval.metrics import CellGroundTruth, score_map
+from eval.runs import RunConfig, ground_truth_for, train_dataset
+from train.snapshot import Snapshot
 
 
 def robot_topic_cells(snaps: list[Snapshot]) -> tuple[np.ndarray, np.ndarray]:

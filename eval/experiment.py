@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from data.atomic_files import atomic_write
+from data.config_dicts import apply_overrides, config_json
 from eval.fusion import FusedMap, team_topics
 from eval.methods import FLOWBACK, LDA, PROTOCOL_METHODS, RECOMMENDED, get
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
@@ -32,7 +33,7 @@ from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchan
 from train.teamtopics import encode_team
 
 
-@dataclass
+@dataclass(frozen=True)
 class ExperimentConfig:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     runs: RunConfig = field(default_factory=RunConfig)
@@ -187,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an ExperimentConfig setting, dotted, repeatable (e.g. runs.robot.model.num_topics=8, "
+                         "protocol.fusion.merge_own=false); the full config is written to OUT/config.json")
     a = ap.parse_args(argv)
     for m in a.methods:  # refuse a typo before hours of training, not after
         try:
@@ -196,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
                            RunConfig(run_root=a.runs, max_frames=a.max_frames))
+    try:
+        cfg = apply_overrides(cfg, a.set)
+    except ValueError as e:
+        ap.error(str(e))
+    a.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(a.out / "config.json", lambda p: p.write_text(config_json(cfg)))
     results = {"recommended": FLOWBACK, "datasets": {}}
     t0 = time.time()
     for d in a.dataset:

@@ -6,13 +6,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy.optimize import linear_sum_assignment  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from scipy.optimize import linear_sum_assignment
 
-from eval.fusion import FusedMap  # noqa: E402
-from eval.metrics import CellGroundTruth  # noqa: E402
-from models.cells import cell_centres  # noqa: E402
+from eval.fusion import FusedMap
+from eval.metrics import CellGroundTruth
+from models.cells import cell_centres
 
 
 def plot_ami_vs_robots(summary: dict, single: dict, title: str, path: Path) -> Path:

@@ -20,12 +20,11 @@ from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from train.auth import AuthConfig, write_keys  # noqa: E402
-from train.fleet import FleetConfig  # noqa: E402
-from train.messages import CompressionConfig  # noqa: E402
-from train.transport import TransportConfig  # noqa: E402
+from train.auth import AuthConfig, write_keys
+from train.fleet import FleetConfig
+from train.messages import CompressionConfig
+from train.transport import TransportConfig
 
 
 def free_port() -> int:

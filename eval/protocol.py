@@ -23,7 +23,7 @@ class TeamInputs:
     lda_single: Snapshot | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class ProtocolConfig:
     trials: int = 10
     methods: tuple[str, ...] = PROTOCOL_METHODS

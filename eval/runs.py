@@ -38,7 +38,7 @@ from train.vocab import vocabulary_for_dataset
 SINGLE = "single"
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunConfig:
     run_root: Path = Path("runs")
     max_frames: int | None = None     # first N frames of each stream (quick runs); None = all

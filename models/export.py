@@ -6,6 +6,7 @@ encoder) with no project import at load time, so a robot needs only torch to run
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Tuple
 
@@ -18,6 +19,7 @@ from models.topic_model import TopicModel, encoder_input, refine_theta
 from models.vocabulary import Vocabulary
 from models.words import WordExtractor, WordsConfig, frame_words_tensor
 
+SCHEMA, META_FILE = "shoal-onboard/1", "shoal.json"   # metadata stored inside the TorchScript archive
 _B1, _B2 = 1 << _BITS, 1 << (2 * _BITS)   # models.cells packing as multipliers (ids = k0·B2 + k1·B1 + k2)
 
 
@@ -116,8 +118,36 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) 
     mod = torch.jit.script(onboard)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    mod.save(str(path))
+    meta = onboard_metadata(model, vocab, cfg, onboard.backbone)
+    mod.save(str(path), _extra_files={META_FILE: json.dumps(meta)})
     return path
+
+
+def onboard_metadata(model: TopicModel, vocab: Vocabulary, cfg, backbone) -> dict:
+    """What a user of the exported file must match: the vocabulary (its hash, as every descriptor carries), K, the
+    cell grid and the backbone's input transform."""
+    c = cfg.cells
+    return {"schema": SCHEMA, "vocab_hash": vocab.hash, "vocab_size": vocab.size, "num_topics": model.cfg.num_topics,
+            "cell_size": c.cell_size, "neighbour_radius": c.neighbour_radius, "min_depth": c.min_depth,
+            "max_depth": c.max_depth, "border_px": cfg.words.border_px,
+            "backbone": {"cut": vocab.cfg.backbone_cut, "stride": backbone.stride,
+                         "mean": (backbone.mean / 255).flatten().tolist(), "std": (backbone.std / 255).flatten().tolist()},
+            "inputs": "rgb (H, W, 3) uint8, depth (H, W) metres, pose (4, 4) camera-to-world, camera (fx, fy, cx, cy)",
+            "outputs": "packed cell ids (models.cells), theta (cells, K)"}
+
+
+def load_onboard(path: str | Path, expect_vocab_hash: str | None = None):
+    """(scripted module, metadata) of an exported file; refuses a file of another schema or vocabulary."""
+    extra = {META_FILE: ""}
+    mod = torch.jit.load(str(path), _extra_files=extra)
+    if not extra[META_FILE]:
+        raise ValueError(f"{path}: no {META_FILE} inside — not a shoal onboard export (or one older than {SCHEMA})")
+    meta = json.loads(extra[META_FILE])
+    if meta.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: schema {meta.get('schema')!r}, this shoal reads {SCHEMA!r}")
+    if expect_vocab_hash is not None and meta["vocab_hash"] != expect_vocab_hash:
+        raise ValueError(f"{path}: vocabulary {meta['vocab_hash']}, expected {expect_vocab_hash}")
+    return mod, meta
 
 
 @torch.no_grad()

@@ -8,15 +8,12 @@ re-running on the same OUT_DIR resumes from its checkpoint (the model engineer's
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from models.vocabulary import Vocabulary  # noqa: E402
-from train.config import RobotConfig  # noqa: E402
-from train.fleet import fleet_hook  # noqa: E402
-from train.online import run_robot  # noqa: E402
-from synthetic_frames import synthetic_frames  # noqa: E402
+from models.vocabulary import Vocabulary
+from train.config import RobotConfig
+from train.fleet import fleet_hook
+from train.online import run_robot
+from synthetic_frames import synthetic_frames
 
 
 def main():

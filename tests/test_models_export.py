@@ -3,10 +3,11 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from models.backbone import load_backbone
-from models.export import export_onboard, frame_topics_eager
+from models.export import SCHEMA, export_onboard, frame_topics_eager, load_onboard
 from models.topic_model import TopicModel, TopicModelConfig
 from models.vocabulary import VocabConfig, build_vocabulary
 from train.config import RobotConfig
@@ -49,3 +50,9 @@ def test_torchscript_export_equals_eager_in_a_fresh_process(tmp_path):
     assert np.array_equal(out["ids"], ids[order])
     assert np.allclose(out["theta"], theta[order], atol=1e-5)
     assert np.allclose(out["theta"].sum(axis=1), 1.0, atol=1e-5)
+    _, meta = load_onboard(path, expect_vocab_hash=voc.hash)   # what a user of the file must match travels in it
+    assert meta["schema"] == SCHEMA and meta["num_topics"] == 5 and meta["vocab_size"] == voc.size
+    assert meta["cell_size"] == cfg.cells.cell_size and meta["backbone"]["cut"] == voc.cfg.backbone_cut
+    assert np.allclose(meta["backbone"]["mean"], [0.485, 0.456, 0.406])
+    with pytest.raises(ValueError, match="vocabulary"):
+        load_onboard(path, expect_vocab_hash="0" * 16)

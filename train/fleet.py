@@ -18,7 +18,7 @@ from train.transport import BudgetedPublisher, TransportConfig, open_session, sn
 log = logging.getLogger("shoal.fleet")
 
 
-@dataclass
+@dataclass(frozen=True)
 class FleetConfig:
     mission: str = "shoal"
     transport: TransportConfig = field(default_factory=TransportConfig)
@@ -79,7 +79,7 @@ class FleetConfig:
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
         if cfg.auth.key_dir is not None and not Path(cfg.auth.key_dir).is_absolute():   # beside the config
-            cfg.auth = replace(cfg.auth, key_dir=str(path.parent / cfg.auth.key_dir))
+            cfg = replace(cfg, auth=replace(cfg.auth, key_dir=str(path.parent / cfg.auth.key_dir)))
         return cfg
 
     def to_dict(self) -> dict:

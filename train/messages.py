@@ -55,7 +55,7 @@ class MessageError(ValueError):
         self.reason = reason
 
 
-@dataclass
+@dataclass(frozen=True)
 class CompressionConfig:
     """Defaults = uncompressed (float32 everything, dense descriptor, full θ, every message a keyframe)."""
     dtype: str = "float32"            # float32 | float16 for descriptor / θ / word totals

@@ -19,7 +19,7 @@ from data.config_dicts import known_fields
 log = logging.getLogger("shoal.transport")
 
 
-@dataclass
+@dataclass(frozen=True)
 class TransportConfig:
     """`listen` endpoints are opened by the fusion node, robots `connect` to them (default: the same list)."""
     mode: str = "peer"
