@@ -26,15 +26,20 @@ def parse_value(text: str):
         return text
 
 
+def config_from_dict(cls, d, what: str):
+    """A config dataclass from a JSON object: its defaults with the object's settings, nested objects into nested
+    configs, every value checked against the type of the default it replaces, unknown keys refused."""
+    return coerce(cls(), known_fields(cls, d, what), what)
+
+
 def coerce(current, value, key: str):
     """`value` in the type of the setting it replaces (a nested config from an object, its fields checked)."""
     if is_dataclass(current):
         if not isinstance(value, dict):
             raise ValueError(f"{key}: expected an object of {type(current).__name__} settings, got {value!r}")
-        out = current
-        for k, v in value.items():
-            out = set_path(out, [k], v, f"{key}.{k}")
-        return out
+        known_fields(type(current), value, key.rsplit(".", 1)[-1])
+        # one replace for the whole object: its checks see the final combination, not each step
+        return replace(current, **{k: coerce(getattr(current, k), v, f"{key}.{k}") for k, v in value.items()})
     if current is None or value is None:
         return value
     if isinstance(current, bool) or isinstance(value, bool):

@@ -1,4 +1,4 @@
-"""Pinhole geometry shared by the renderer, the cell binning and the ground truth."""
+"""Pinhole geometry and rotations shared by the renderer, the cell binning, the ground truth and the pose readers."""
 from __future__ import annotations
 
 import numpy as np
@@ -39,3 +39,30 @@ def pixel_grid(camera: Camera, stride: int = 1) -> np.ndarray:
     vs = np.arange(camera.height // stride) * stride + off
     uu, vv = np.meshgrid(us, vs)
     return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
+    """(qw, qx, qy, qz) with qw ≥ 0 of a rotation matrix (Shepperd's method, numerically safe branch)."""
+    m = np.asarray(r, np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k, k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q)
+    return q if q[0] >= 0 else -q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])

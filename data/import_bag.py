@@ -23,8 +23,8 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from data.dataset import (DatasetInfo, check_depth, quaternion_to_rotation, require_new_output,
-                          write_dataset)
+from data.dataset import DatasetInfo, check_depth, require_new_output, write_dataset
+from data.geometry import quaternion_to_rotation
 from data.types import Camera, Frame
 
 log = logging.getLogger("shoal.data")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.fuse import fuse_map
+from eval.fusion import fuse_snapshots
 from eval.methods import RECOMMENDED
 from eval.metrics import load_ground_truth
 from train.auth import TAG_BYTES, sign, verify
@@ -129,7 +129,7 @@ def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
             s, snap = transmit(series[robot], cfg)
             sizes += s
             last.append(snap)
-        fused = fuse_map(last, method)
+        fused = fuse_snapshots(last, method)
         if reference is None:
             reference = fused
         rows.append({"setting": name, "bytes_per_exchange": float(np.mean(sizes)),

@@ -21,6 +21,7 @@ from models.cell_counts import CellConfig, CellMap
 from models.vocabulary import VocabConfig
 from models.words import WordExtractor, WordsConfig
 from train.config import RobotConfig, TrainConfig
+from train.module import sample_replay
 from train.online import train_on_payloads
 from train.stream import RobotStream
 from train.vocab import training_vocabulary
@@ -34,7 +35,7 @@ def single_robot_frames(env: int, preset: str, seed: int):
 
 def stream_payloads(env: int, preset: str, seed: int, vocab, cells: CellConfig, cache: Path):
     """Per-frame cell counts and the per-cell ground truth of one stream (cached: rendering dominates)."""
-    key = hashlib.sha256(f"{env}-{preset}-{seed}-{vocab.hash}-{cells}".encode()).hexdigest()[:16]
+    key = hashlib.sha256(f"{env}-{preset}-{seed}-{vocab.hash}-{cells}-FramePayload".encode()).hexdigest()[:16]
     path = cache / f"payloads-{key}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
@@ -57,21 +58,18 @@ def run_lda(payloads, K: int, V: int, tcfg: TrainConfig, cell_size: float):
     """sklearn online LDA fed exactly the replay batches the neural model sees (same rng, same schedule)."""
     from sklearn.decomposition import LatentDirichletAllocation
     t0 = time.perf_counter()
-    n_cells = len({int(i) for p in payloads if p["counts"] is not None for i in p["counts"].cell_ids})
+    n_cells = len({int(i) for p in payloads if p.counts is not None for i in p.counts.cell_ids})
     lda = LatentDirichletAllocation(n_components=K, total_samples=n_cells, random_state=tcfg.seed)
     cmap, rng, seen = CellMap(V, cell_size), np.random.default_rng(tcfg.seed), 0
     for p in payloads:
         seen += 1
-        if p["counts"] is None:
+        if p.counts is None:
             continue
-        rows = cmap.add(p["counts"])
+        rows = cmap.add(p.counts)
         if len(cmap) < tcfg.min_cells:
             continue
         for _ in range(tcfg.steps_per_frame):
-            n_new = int(round(tcfg.batch_cells * tcfg.newest_fraction))
-            b = np.concatenate([rng.choice(rows, n_new, replace=len(rows) < n_new),
-                                rng.integers(0, len(cmap), tcfg.batch_cells - n_new)])
-            lda.partial_fit(cmap.dense(b))
+            lda.partial_fit(cmap.dense(sample_replay(rng, rows, len(cmap), tcfg)))
     theta = lda.transform(cmap.csr())
     return cmap.ids, theta.argmax(axis=1), time.perf_counter() - t0
 

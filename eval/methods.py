@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 import clear
-from data.config_dicts import known_fields
+from data.config_dicts import config_from_dict
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class FusionConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FusionConfig":
-        return cls(**known_fields(cls, d, "fusion"))
+        return config_from_dict(cls, d, "fusion")
 
 
 # --- how each kind matches: (K_r × V expected-count descriptors per robot, cfg, method) → global labels ---------

@@ -150,3 +150,43 @@ def test_bad_input_raises_value_error(affinity, sizes, message):
 def test_bad_options_raise_value_error(kwargs, message):
     with pytest.raises(ValueError, match=message):
         clear.match(np.eye(4), [2, 2], **kwargs)
+
+
+def test_golden_case_worked_by_hand_step_by_step():
+    """Two views of two items with crossed links a0–b1, a1–b0 (weight w), every step checked against the numbers
+    worked out by hand: degree w, (D+I)^-½ L (D+I)^-½ = [[w, −w], [−w, w]] / (1 + w) per pair, eigenvalues
+    {0, 0, 2w/(1+w), 2w/(1+w)}, m = 2, embedding rows e1, e2, e2, e1, pivots a0 then a1, labels 0 1 1 0."""
+    from clear.dense import spectral_embedding
+    from clear.steps import (block_eigendecomposition, build_laplacian, normalise_laplacian, pick_pivots,
+                             symmetrise_and_force_distinct)
+    w = 0.5
+    a = torch.zeros(4, 4, dtype=torch.float64)
+    a[0, 3] = a[3, 0] = a[1, 2] = a[2, 1] = w
+    a[0, 1] = 0.9   # inside view a: step 1 must drop it (and the diagonal becomes 1)
+    p = symmetrise_and_force_distinct(a, [2, 2])
+    assert torch.equal(p[:2, :2], torch.eye(2, dtype=torch.float64)) and p[0, 3] == w
+    lap, adj, deg = build_laplacian(p)
+    assert torch.equal(deg, torch.full((4,), w, dtype=torch.float64)) and torch.equal(adj.diagonal(), torch.zeros(4,
+                                                                                                      dtype=torch.float64))
+    nrm = normalise_laplacian(lap, deg)
+    expected = torch.tensor([[w, 0, 0, -w], [0, w, -w, 0], [0, -w, w, 0], [-w, 0, 0, w]], dtype=torch.float64) / (1 + w)
+    assert torch.allclose(nrm, expected, atol=1e-15)
+    values = torch.cat([b.values.reshape(-1) for b in block_eigendecomposition(nrm, adj, 4, None)])
+    assert torch.allclose(values.sort().values, torch.tensor([0, 0, 2 * w / (1 + w), 2 * w / (1 + w)],
+                                                             dtype=torch.float64), atol=1e-12)
+    u = spectral_embedding(a, [2, 2], None, 0.5, True)
+    assert u.shape == (4, 2)
+    assert torch.allclose((u @ u.T).abs(), torch.tensor([[1, 0, 0, 1], [0, 1, 1, 0], [0, 1, 1, 0], [1, 0, 0, 1]],
+                                                        dtype=torch.float64), atol=1e-12)
+    assert pick_pivots(u, 2).tolist() == [0, 1]
+    r = clear.match(a, [2, 2])
+    assert r.num_objects == 2 and r.labels.tolist() == [0, 1, 1, 0]
+
+
+def test_partial_and_full_eigensolvers_give_the_same_subspace(monkeypatch):
+    import clear.steps
+    a, sizes, _ = clear.permutation_problem(30, 12, obs_prob=0.8, flip=0.2, seed=9)
+    full = clear.match(a, sizes, method="dense")
+    monkeypatch.setattr(clear.steps, "PARTIAL_EIGH_MIN", 10)   # force the partial solver on this small graph
+    part = clear.match(a, sizes, method="dense")
+    assert part.num_objects == full.num_objects and same_partition(part, full)

@@ -75,3 +75,16 @@ def test_fusion_refuses_mismatched_vocabulary_and_unknown_methods():
         get("clear-xx-0.3")
     with pytest.raises(ValueError, match="no snapshots"):
         fuse_snapshots([], "id")
+
+
+def test_the_registry_builds_pattern_methods_and_the_table_lists_them():
+    from eval.methods import REGISTRY, get, match_topics
+    from eval.report import table1
+    assert [m.name for m in REGISTRY][:3] == ["id", "hungarian-l1", "hungarian-l2"]
+    m = get("clear-hellinger-0.6")
+    assert (m.kind, m.metric, m.tau) == ("topics", "hellinger", 0.6)
+    d = np.array([[5.0, 1, 0, 0], [0, 0, 1, 5]])
+    labels = match_topics([d, d[::-1].copy()], "clear-hellinger-0.6")
+    assert labels[0] == labels[3] and labels[1] == labels[2] and labels[0] != labels[1]
+    res = {"datasets": {"w": {"ami": {"clear-hellinger-0.6": {"2": {"mean": 0.5, "std": 0.0}}}}}}
+    assert "| CLEAR, τ = 0.6 | hellinger | 0.500 (0.000) |" in table1(res)

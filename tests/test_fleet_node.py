@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from eval.fuse import FusionNode, fuse_map
+from eval.fuse import FusionNode
+from eval.fusion import fuse_snapshots
 from fleet_helpers import make_snapshot, simple_fuse
 from train.fleet import FleetConfig
 from train.messages import CompressionConfig, Encoder, encode_snapshot, pack_message, unpack_message
@@ -94,7 +95,7 @@ def test_config_vocab_hash_fixes_vocabulary(tmp_path):
 
 
 def test_node_restart_recovers_cache_and_same_fused_map(tmp_path):
-    node = node_for(tmp_path, fuse_fn=fuse_map)  # the real CLEAR fusion
+    node = node_for(tmp_path, fuse_fn=fuse_snapshots)  # the real CLEAR fusion
     encs = {}
     for r in range(3):
         enc = encs[r] = Encoder("m", CompressionConfig(dtype="float16", top_words=30))
@@ -104,7 +105,7 @@ def test_node_restart_recovers_cache_and_same_fused_map(tmp_path):
     before = np.load(tmp_path / "node" / "fused.npz")
     ids, labels = before["cell_ids"].copy(), before["labels"].copy()
     del node  # the node dies; a new one starts on the same folder
-    node2 = node_for(tmp_path, fuse_fn=fuse_map)
+    node2 = node_for(tmp_path, fuse_fn=fuse_snapshots)
     assert {r: s.frame_index for r, s in node2.latest.items()} == {"r00": 2, "r01": 2, "r02": 2}
     second = node2.fuse()
     after = np.load(tmp_path / "node" / "fused.npz")
@@ -131,7 +132,7 @@ def test_bytes_per_robot_per_exchange_is_reported(tmp_path):
 
 
 def test_snapshots_that_cannot_be_fused_are_rejected_and_fleet_goes_on(tmp_path, caplog):
-    node = node_for(tmp_path, fuse_fn=fuse_map)  # the real fusion: one misfit would make it raise every time
+    node = node_for(tmp_path, fuse_fn=fuse_snapshots)  # the real fusion: one misfit would make it raise every time
     assert node.receive(key("r00"), Encoder("m").encode(make_snapshot("r00"))).accepted  # fixes 0.8 m, V=200
     other_cell = make_snapshot("r01", seed=1)
     other_cell.cell_size = 0.5
@@ -147,7 +148,7 @@ def test_snapshots_that_cannot_be_fused_are_rejected_and_fleet_goes_on(tmp_path,
     assert sorted(node.latest) == ["r00", "r04"]
     assert node.fuse()["robots"] == 2 and node.counters["fusion_errors"] == 0
     node2 = node_for(tmp_path)  # the mission's cell size and V survive a node restart
-    assert (node2.cell_size, node2.vocab_size) == (0.8, 200)
+    assert (node2.mission.cell_size, node2.mission.vocab_size) == (0.8, 200)
     assert node2.receive(key("r05"), Encoder("m").encode(make_snapshot("r05", V=150))).reason == "wrong_vocab_size"
 
 

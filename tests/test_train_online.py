@@ -124,7 +124,7 @@ def test_depthless_frames_and_non_finite_steps_are_counted(vocab, tmp_path):
     frames = list(synthetic_frames(10))
     frames[3].depth[:] = 0
     payloads = list(RobotStream(frames, WordExtractor(vocab, WordsConfig(cache_dir="")), CellConfig()))
-    cc = payloads[7]["counts"]
+    cc = payloads[7].counts
     cc.counts = cc.counts.astype(np.float32)
     cc.counts.data[:] = np.inf    # poisoned counts: the loss is non-finite, the step must be rolled back
     cfg = cfg_for(tmp_path)
@@ -174,7 +174,7 @@ def test_non_finite_step_keeps_the_state_of_the_last_good_step(vocab, tmp_path, 
             return loss
     monkeypatch.setattr(online, "OnlineTopicModule", Recording)
     payloads = fresh_payloads(vocab)
-    cc = payloads[-1]["counts"]   # the last frame is poisoned: every one of its steps sees non-finite counts
+    cc = payloads[-1].counts   # the last frame is poisoned: every one of its steps sees non-finite counts
     cc.counts = cc.counts.astype(np.float32)
     cc.counts.data[:] = np.inf
     m = train_on_payloads(payloads, cfg_for(tmp_path), vocab.size, vocab.hash)

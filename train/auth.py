@@ -30,7 +30,7 @@ from pathlib import Path
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from data.config_dicts import known_fields
+from data.config_dicts import config_from_dict
 from train.messages import FLAG_SIGNED, MAGIC, PREFIX, MessageError
 
 TAG_BYTES = 32        # HMAC-SHA256 (uplink)
@@ -46,7 +46,7 @@ class AuthConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "AuthConfig":
-        return cls(**known_fields(cls, d, "auth"))
+        return config_from_dict(cls, d, "auth")
 
     @property
     def enabled(self) -> bool:

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from data.atomic_files import atomic_write
-from data.config_dicts import known_fields
+from data.config_dicts import config_from_dict
 from train.auth import SIG_BYTES, AuthConfig, Keyring, drop_tag, sign, verify
 from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
 from train.snapshot import Snapshot
@@ -44,13 +44,7 @@ class FleetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FleetConfig":
-        d = known_fields(cls, d, "fleet config")
-        d["transport"] = TransportConfig.from_dict(d.get("transport", {}))
-        d["compression"] = CompressionConfig.from_dict(d.get("compression", {}))
-        d["auth"] = AuthConfig.from_dict(d.get("auth", {}))
-        if not isinstance(d.get("fusion", {}), dict):
-            raise ValueError("fusion must be an object of eval.methods.FusionConfig settings")
-        return cls(**d)
+        return config_from_dict(cls, d, "fleet config")   # nested transport/compression/auth objects too
 
     def __post_init__(self):
         if self.budget_policy not in ("drop", "delay", "latest"):

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from data.config_dicts import known_fields
+from data.config_dicts import config_from_dict
 from models.cells import cell_centres, pack_cells, unpack_cells
 from train.snapshot import SCHEMA as SNAPSHOT_SCHEMA, LocalMap, Snapshot, TopicDescriptor
 
@@ -96,7 +96,7 @@ class CompressionConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CompressionConfig":
-        return cls(**known_fields(cls, d, "compression"))
+        return config_from_dict(cls, d, "compression")
 
 
 # --- framing -----------------------------------------------------------------------------------------------

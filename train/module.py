@@ -12,7 +12,7 @@ import torch
 
 from models.cell_counts import CellMap
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
-from train.config import RobotConfig
+from train.config import RobotConfig, TrainConfig
 from train.mapstore import MapJournal
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, reinfer_with_team
@@ -22,6 +22,14 @@ warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` i
 
 log = logging.getLogger(__name__)
 MAP_DIR = "map"   # the incremental cell-map files, beside the checkpoint
+
+
+def sample_replay(rng: np.random.Generator, newest_rows: np.ndarray, num_cells: int, t: TrainConfig) -> np.ndarray:
+    """A replay batch: rows mixing the newest frame's cells with uniformly drawn older cells."""
+    n_new = min(int(round(t.batch_cells * t.newest_fraction)), t.batch_cells)
+    new = rng.choice(newest_rows, n_new, replace=len(newest_rows) < n_new)
+    old = rng.integers(0, num_cells, t.batch_cells - n_new)
+    return np.concatenate([new, old])
 
 
 class OnlineTopicModule(L.LightningModule):
@@ -54,18 +62,18 @@ class OnlineTopicModule(L.LightningModule):
 
     # --- one frame ---------------------------------------------------------------------------------------
     def training_step(self, batch: dict, batch_idx: int):
-        if batch["position"] < self.frames_seen:  # replayed by a resumed loader: already in the map
+        if batch.position < self.frames_seen:  # replayed by a resumed loader: already in the map
             self.stats["resume_skipped"] += 1
             return None
-        self.frames_seen = batch["position"] + 1
-        self.last_index, self.last_t = batch["index"], batch["t"]
-        self.stats["nan_feature_locations"] += int(batch["nan_skipped"])
-        if batch["counts"] is None:
-            self.stats["no_depth_frames" if batch["skip"] == "no_depth" else "bad_frames"] += 1
+        self.frames_seen = batch.position + 1
+        self.last_index, self.last_t = batch.index, batch.t
+        self.stats["nan_feature_locations"] += int(batch.nan_skipped)
+        if batch.counts is None:
+            self.stats["no_depth_frames" if batch.skip == "no_depth" else "bad_frames"] += 1
             return None
-        rows = self.cell_map.add(batch["counts"])
+        rows = self.cell_map.add(batch.counts)
         if self.journal is not None:
-            self.journal.record(batch["counts"])
+            self.journal.record(batch.counts)
         self._touched.append(rows)
         if len(self.cell_map) < self.cfg.train.min_cells:
             return None
@@ -78,12 +86,7 @@ class OnlineTopicModule(L.LightningModule):
         return None
 
     def sample_replay_batch(self, newest_rows: np.ndarray) -> np.ndarray:
-        """Rows mixing the newest frame's cells with uniformly drawn older cells."""
-        t = self.cfg.train
-        n_new = min(int(round(t.batch_cells * t.newest_fraction)), t.batch_cells)
-        new = self.rng.choice(newest_rows, n_new, replace=len(newest_rows) < n_new)
-        old = self.rng.integers(0, len(self.cell_map), t.batch_cells - n_new)
-        return np.concatenate([new, old])
+        return sample_replay(self.rng, newest_rows, len(self.cell_map), self.cfg.train)
 
     def batch_tensors(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.from_numpy(self.cell_map.dense(rows))

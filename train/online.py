@@ -47,12 +47,17 @@ def resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabul
     return Vocabulary.load(cfg.vocab_path)
 
 
+def lightning_trainer(progress: bool, callbacks=(), root: Path | None = None) -> L.Trainer:
+    """One pass over the stream on the CPU: no logger, validation or Lightning checkpoints (ours are incremental)."""
+    return L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, callbacks=list(callbacks),
+                     enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
+                     num_sanity_val_steps=0, limit_val_batches=0, log_every_n_steps=1,
+                     default_root_dir=str(root) if root is not None else None)
+
+
 def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback) -> L.Trainer:
     ckpt = ResumeCheckpoint(cfg.train.checkpoint_every, checkpoint_path(out))
-    return L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, callbacks=[snap_cb, ckpt], enable_checkpointing=False,
-                     enable_progress_bar=cfg.train.progress, enable_model_summary=False,
-                     num_sanity_val_steps=0, limit_val_batches=0, log_every_n_steps=1,
-                     default_root_dir=str(out))
+    return lightning_trainer(cfg.train.progress, [snap_cb, ckpt], out)
 
 
 def reader_stats(frames: FrameSource) -> dict:
@@ -115,9 +120,7 @@ def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_h
     module = OnlineTopicModule(vocab_size, vocab_hash, cfg)
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    trainer = L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        limit_val_batches=0)
+    trainer = lightning_trainer(progress=False)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")
         trainer.fit(module, train_dataloaders=DataLoader(payloads, batch_size=None, collate_fn=_identity))

@@ -14,7 +14,7 @@ from typing import Callable
 
 import zenoh
 
-from data.config_dicts import known_fields
+from data.config_dicts import config_from_dict
 
 log = logging.getLogger("shoal.transport")
 
@@ -31,12 +31,13 @@ class TransportConfig:
     #  "transport/link/tls/connect_certificate": "robot.pem", "transport/link/tls/connect_private_key": "robot.key"}
     zenoh: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"transport mode must be peer, client or router, got {self.mode!r}")
+
     @classmethod
     def from_dict(cls, d: dict) -> "TransportConfig":
-        cfg = cls(**known_fields(cls, d, "transport"))
-        if cfg.mode not in ("peer", "client", "router"):
-            raise ValueError(f"transport mode must be peer, client or router, got {cfg.mode!r}")
-        return cfg
+        return config_from_dict(cls, d, "transport")
 
 
 def zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
