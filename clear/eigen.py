@@ -105,7 +105,7 @@ def subspace_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol:
     separates from the rest of the spectrum (L_nrm's spectrum lies in [0, 2)) in a few rounds."""
     s = block.shape[0]
     rng = np.random.default_rng(0)  # fixed start: reproducible answers
-    guard, estimated = 16, False
+    guard, growths = 16, 0
     k = min(s, max(need, 16) + guard)
     x = rng.standard_normal((s, k))
     theta, v, res = rayleigh_ritz(block, x)
@@ -113,12 +113,14 @@ def subspace_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol:
         below = int((theta < threshold).sum()) if threshold is not None else 0
         want = min(s, max(need, below))
         if want + guard > k and k < s:  # the block must hold every wanted pair plus a margin
-            if not estimated and threshold is not None:  # the first time it is too small, ask the spectrum
-                # how big it must be, counted a little below τ (the damped step leaks the bulk above τ in),
-                # and jump there if one step would not reach it
-                estimated, est = True, int(np.ceil(count_below(block, threshold - 0.05, rng)))
-                want = est if est > want + k // 2 else want
-            extra = min(s, want + guard + k // 2) - k
+            growths += 1
+            target = want + guard + min(k // 2, 2 * guard)
+            if growths == 1 and threshold is not None:  # the first time it is too small, ask the spectrum how
+                # big it must be (counted a little below τ: the damped step leaks the bulk above τ in) and jump
+                # there when one step would not reach it
+                est = int(np.ceil(1.1 * count_below(block, threshold - 0.05, rng))) + guard
+                target = max(target, est)
+            extra = min(s, target) - k
             x, k = np.hstack([v, rng.standard_normal((s, extra))]), k + extra
             theta, v, res = rayleigh_ritz(block, x)
             continue

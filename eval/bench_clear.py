@@ -6,7 +6,8 @@
 REF/CLEAR_Python: the reference's port (mit-acl/clear, branch `python`; GPL-3, never copied here), e.g.
 `git -C clear show python:CLEAR_Python/CLEAR.py > REF/CLEAR_Python/CLEAR.py` and the same for util.py.
 OLD: the root of another shoal checkout (e.g. `git worktree add OLD <rev>`), timed with the same problems.
-Every timing runs in a fresh subprocess (best of `--repeats`) so its peak RSS and imports are its own.
+Every timing runs in a fresh subprocess (one warm-up call, then best of `--repeats`) so its peak RSS and imports are
+its own.
 """
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def time_one(spec: dict, solver: str, repeats: int) -> dict:
     else:
         inp = a.toarray() if solver == "dense" and hasattr(a, "toarray") else a
         call = lambda: clear.match(inp, sizes, method=solver).labels
-    seconds, labels = float("inf"), None
+    labels = call()   # warm-up: first-call costs (lazy imports, allocator) are not the solver's
+    seconds = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
         labels = call()

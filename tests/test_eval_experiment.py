@@ -8,6 +8,8 @@ from data.world import WorldConfig
 from eval import experiment
 from eval.protocol import PROTOCOL_METHODS
 
+pytestmark = pytest.mark.slow   # end to end: `pytest -m 'not slow'` skips it while iterating
+
 
 @pytest.fixture(scope="module")
 def tiny_report(tmp_path_factory):

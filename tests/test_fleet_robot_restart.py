@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from eval.fuse import run_node
 from fleet_helpers import free_port, simple_fuse
@@ -20,6 +21,8 @@ from models.vocabulary import VocabConfig, Vocabulary
 from train.fleet import FleetConfig
 from train.snapshot import Snapshot
 from train.transport import TransportConfig
+
+pytestmark = pytest.mark.slow   # a real robot process killed mid-stream: `pytest -m 'not slow'` skips it
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 24

@@ -13,6 +13,8 @@ from train.fleet import FleetConfig, FleetPublisher
 from train.messages import CompressionConfig
 from train.transport import BudgetedPublisher, TokenBucket, TransportConfig, fleet_key, open_session
 
+pytestmark = pytest.mark.slow   # end to end: `pytest -m 'not slow'` skips it while iterating
+
 
 def loopback_cfg(**kw) -> FleetConfig:
     port = free_port()
