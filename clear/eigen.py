@@ -115,9 +115,9 @@ def subspace_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol:
         if want + guard > k and k < s:  # the block must hold every wanted pair plus a margin
             growths += 1
             target = want + guard + min(k // 2, 2 * guard)
-            if growths == 1 and threshold is not None:  # the first time it is too small, ask the spectrum how
-                # big it must be (counted a little below τ: the damped step leaks the bulk above τ in) and jump
-                # there when one step would not reach it
+            if growths == 2 and threshold is not None:  # too small twice: ask the spectrum how big it must be
+                # (counted a little below τ: the damped step leaks the bulk above τ in) and jump there; one
+                # growth, the common case, costs no estimate
                 est = int(np.ceil(1.1 * count_below(block, threshold - 0.05, rng))) + guard
                 target = max(target, est)
             extra = min(s, target) - k

@@ -6,8 +6,8 @@
 REF/CLEAR_Python: the reference's port (mit-acl/clear, branch `python`; GPL-3, never copied here), e.g.
 `git -C clear show python:CLEAR_Python/CLEAR.py > REF/CLEAR_Python/CLEAR.py` and the same for util.py.
 OLD: the root of another shoal checkout (e.g. `git worktree add OLD <rev>`), timed with the same problems.
-Every timing runs in a fresh subprocess (one warm-up call, then best of `--repeats`) so its peak RSS and imports are
-its own.
+Every timing runs in a fresh subprocess (one warm-up call, then the best of `--repeats` runs, more for a solve
+under a second) so its peak RSS and imports are its own.
 """
 from __future__ import annotations
 
@@ -50,11 +50,12 @@ def time_one(spec: dict, solver: str, repeats: int) -> dict:
         inp = a.toarray() if solver == "dense" and hasattr(a, "toarray") else a
         call = lambda: clear.match(inp, sizes, method=solver).labels
     labels = call()   # warm-up: first-call costs (lazy imports, allocator) are not the solver's
-    seconds = float("inf")
-    for _ in range(repeats):
+    seconds, spent, runs = float("inf"), 0.0, 0
+    while runs < repeats or (spent < 1.0 and runs < 200):   # millisecond solves: enough runs for a stable best
         start = time.perf_counter()
         labels = call()
-        seconds = min(seconds, time.perf_counter() - start)
+        took = time.perf_counter() - start
+        seconds, spent, runs = min(seconds, took), spent + took, runs + 1
     return {"seconds": seconds, "f1": clear.pairwise_scores(labels, truth)["f1"], "m": int(len(set(labels.tolist()))),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
