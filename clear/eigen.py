@@ -4,7 +4,7 @@
 - `partial_dense_eigh`: LAPACK's MRRR driver (syevr) on one dense CPU block, only the pairs below a value or
   up to an index — the tridiagonal reduction is shared, the O(s²k) back-transform replaces O(s³);
 - `subspace_eigh`: Chebyshev-filtered subspace iteration on one sparse block.
-Every solver returns the pairs a component must hand on (`count_to_keep`), ascending.
+Every solver returns, ascending, the pairs a component must hand on: the `need` smallest and all below `threshold`.
 """
 from __future__ import annotations
 
@@ -24,20 +24,16 @@ class EigenBlocks:
     vectors: torch.Tensor  # (B, s, k)
 
 
-def count_to_keep(values: np.ndarray, need: int, threshold: float | None) -> int:
-    """Pairs a component must hand on: `need` smallest, and (if thresholded) all below the threshold."""
-    below = int((values < threshold).sum()) if threshold is not None else 0
-    return min(values.shape[-1], max(need, below))
-
-
 def batched_eigh(blocks: torch.Tensor, nodes: torch.Tensor, need: int | None = None,
                  threshold: float | None = None) -> EigenBlocks:
     """torch.linalg.eigh of a (B, s, s) stack of symmetric blocks; with `need`, keep only the pairs any
     block of the stack must hand on."""
     values, vectors = torch.linalg.eigh(blocks)
     if need is not None:
-        keep = max(count_to_keep(v, need, threshold) for v in values.cpu().numpy())
-        values, vectors = values[:, :keep], vectors[:, :, :keep]
+        below = int((values < threshold).sum(dim=1).max()) if threshold is not None else 0
+        keep = min(values.shape[1], max(need, below))   # what the block that needs the most must hand on
+        if keep < values.shape[1]:
+            values, vectors = values[:, :keep], vectors[:, :, :keep]
     return EigenBlocks(nodes=nodes, values=values, vectors=vectors)
 
 
