@@ -8,7 +8,8 @@ import argparse
 import time
 from pathlib import Path
 
-from data.config_dicts import apply_overrides
+from data.atomic_files import atomic_write
+from data.config_dicts import apply_overrides, config_json
 from data.dataset import DatasetInfo, write_dataset
 from data.paths import DEFAULT_FRAMES
 from data.simulate import simulate_streams
@@ -34,6 +35,7 @@ def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | 
     imagery = "" if cfg.imagery == "sim" else f"{cfg.imagery}-"
     name = f"env{cfg.env}-{imagery}{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
     info = write_dataset(out, streams, name=name, classes=list(world.class_names), progress=progress)
+    atomic_write(out / "world_config.json", lambda p: p.write_text(config_json(cfg)))   # how it was made
     if not quiet:
         print(f"wrote {out}: {len(info.streams)} streams × {frames} frames in {time.perf_counter() - start:.1f} s")
     return info

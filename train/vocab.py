@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from data.config_dicts import apply_overrides
+from data.config_dicts import apply_overrides, config_json
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from models.backbone import BackboneConfig, load_backbone
@@ -127,6 +127,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     voc.save(a.out)
+    Path(a.out).with_suffix(".config.json").write_text(config_json(cfg))   # which frames and codebook made it
     print(f"wrote {a.out}: {voc.size} words ({voc.num_visual} visual), hash {voc.hash}")
     return 0
 
