@@ -7,9 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
-import clear
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
-                          match_with_clear)
+                          match_with_clear, similarity_matrix)
 from train.snapshot import Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team
 
@@ -113,13 +112,8 @@ def nearest_topics(old: np.ndarray, new: np.ndarray, cfg: FusionConfig = FusionC
     descriptors lifted by the mean of `new`, as the matching compares topics)."""
     mean = new.mean(axis=0, keepdims=True) + 1e-6
     lift = (lambda p: p / mean) if cfg.weighting == "lift" else (lambda p: p)  # noqa: E731
-    return _similarity_between(lift(distributions(old.astype(np.float64))),
-                               lift(distributions(new.astype(np.float64)))).argmax(axis=1)
-
-
-def _similarity_between(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    sim = clear.similarity(x, y, metric="corr")
-    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+    return similarity_matrix(lift(distributions(old.astype(np.float64))), "corr",
+                             lift(distributions(new.astype(np.float64)))).argmax(axis=1)
 
 
 def fuse_with_reported_team_labels(snaps: Sequence[Snapshot], teams: dict[int, TeamTopics], round_: int,

@@ -57,8 +57,9 @@ def reweight(p: np.ndarray, weighting: str) -> np.ndarray:
     raise ValueError(f"unknown descriptor weighting {weighting!r} (none | lift)")
 
 
-def similarity_matrix(p: np.ndarray, metric: str) -> np.ndarray:
-    sim = clear.similarity(p, metric=metric)
+def similarity_matrix(p: np.ndarray, metric: str, q: np.ndarray | None = None) -> np.ndarray:
+    """clear.similarity of the rows of p with themselves (or with the rows of q), as numpy."""
+    sim = clear.similarity(p, q, metric=metric)
     return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
 
 

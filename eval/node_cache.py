@@ -23,7 +23,7 @@ log = logging.getLogger("shoal.fuse")
 
 @dataclass
 class Recovered:
-    mission: Mission = field(default_factory=Mission)
+    """What a previous node run accepted (the mission's settings are restored into the Mission passed in)."""
     robots: dict[str, RobotState] = field(default_factory=dict)
     latest: dict[str, Snapshot] = field(default_factory=dict)
     teams: dict[int, TeamTopics] = field(default_factory=dict)
@@ -54,7 +54,7 @@ class NodeCache:
 
     def recover(self, mission: Mission, now: float) -> Recovered:
         """Everything a previous node run accepted (empty when there is no readable state.json)."""
-        out = Recovered(mission)
+        out = Recovered()
         p = self.dir / "state.json"
         if not p.exists():
             return out

@@ -144,14 +144,17 @@ def module_level_imports(tree: ast.Module):
                         [s for h in getattr(node, "handlers", []) for s in h.body])
 
 
-def imported_modules(name: str) -> set[str]:
-    """Project modules that module `name` imports when it loads."""
+def imported_modules(name: str, at_load: bool = True) -> set[str]:
+    """Project modules that module `name` imports when it loads (at_load) or anywhere in its file."""
     f = module_file(name)
     if f is None:
         return set()
     pkg = name.split(".") if f.name == "__init__.py" else name.split(".")[:-1]
+    tree = ast.parse(f.read_text())
+    nodes = module_level_imports(tree) if at_load else (n for n in ast.walk(tree) if isinstance(n, (ast.Import,
+                                                                                                  ast.ImportFrom)))
     out = set()
-    for node in module_level_imports(ast.parse(f.read_text())):
+    for node in nodes:
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
             continue

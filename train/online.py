@@ -114,8 +114,6 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
 
 def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_hash: str) -> OnlineTopicModule:
     """Benchmark path: the same module and Trainer on precomputed per-frame payloads (no snapshots/checkpoints)."""
-    from torch.utils.data import DataLoader
-    from train.stream import _identity
     torch.set_num_threads(cfg.train.threads)
     module = OnlineTopicModule(vocab_size, vocab_hash, cfg)
     for name in ("lightning.pytorch", "lightning.fabric"):
@@ -123,7 +121,7 @@ def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_h
     trainer = lightning_trainer(progress=False)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")
-        trainer.fit(module, train_dataloaders=DataLoader(payloads, batch_size=None, collate_fn=_identity))
+        trainer.fit(module, train_dataloaders=stream_loader(payloads))
     return module
 
 

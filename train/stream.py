@@ -59,6 +59,6 @@ def _identity(batch):
     return batch
 
 
-def stream_loader(stream: RobotStream) -> DataLoader:
-    """One frame per 'batch', no collation (payloads hold sparse matrices), no worker processes (2 cores)."""
+def stream_loader(stream: Iterable[FramePayload]) -> DataLoader:
+    """A RobotStream (or precomputed payloads) as Lightning's loader: one frame per 'batch', no collation (payloads hold sparse matrices), no worker processes (2 cores)."""
     return DataLoader(stream, batch_size=None, collate_fn=_identity, num_workers=0)
