@@ -19,7 +19,7 @@ import numpy as np
 
 from data.atomic_files import atomic_write
 from data.config_dicts import apply_overrides, config_json
-from eval.fusion import FusedMap, team_topics
+from eval.fusion import FusedMap, merge_own_topics, team_topics
 from eval.methods import FLOWBACK, LDA, PROTOCOL_METHODS, RECOMMENDED, get
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
@@ -30,7 +30,7 @@ from data.dataset import read_info
 from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
                        lda_task, load_runs, robot_documents, robot_tasks, run_ground_truth, run_tasks,
                        worker_count)
-from train.teamtopics import encode_team
+from train.teamtopics import encode_team, reinfer_with_team
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,9 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         "robots": sorted(runs.final),
         "cells_per_robot": float(np.mean([len(s.local_map.cell_ids) for s in runs.final.values()])),
         "viewing_leak": leak_summary(runs.final.values(), gt),
+        # after each robot's own duplicate topics merge (as single-merged does): a terrain split by viewing folds back
+        "viewing_leak_merged": leak_summary([merge_own_topics(s, cfg.protocol.fusion)
+                                             for s in runs.final.values() if len(s.local_map.cell_ids)], gt),
     }
     if LDA in cfg.protocol.methods:
         lda_single = team.lda_single
@@ -73,7 +76,11 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
                                "std": 0.0}
         entry["viewing_leak_lda"] = leak_summary(team.lda.values(), gt)
     if FLOWBACK in cfg.protocol.methods:   # downlink: the team topics of a fusion of every robot, per robot
-        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(team_topics(list(runs.final.values())), runs.name))}
+        everyone = team_topics(list(runs.final.values()), RECOMMENDED, cfg.protocol.fusion)
+        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(everyone, runs.name))}
+        # each robot's map once the team topics flow back (its cells re-inferred with them)
+        entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
+            reinfer_with_team(team.docs[r], everyone).argmax(axis=1) for r in runs.final])
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 
@@ -141,9 +148,12 @@ def method_bytes(team: TeamInputs, method: str) -> int:
     return exchange_bytes(list(team.final.values()), RECOMMENDED if method == FLOWBACK else method)
 
 
-def leak_summary(snaps, gt: CellGroundTruth) -> dict:
-    """Mean over robots of AMI(topic, word-total octile) and AMI(class, word-total octile)."""
-    pairs = [viewing_leak(s.local_map.cell_ids, s.local_map.labels(), s.local_map.word_totals, gt) for s in snaps]
+def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:
+    """Mean over robots of AMI(topic, word-total octile) and AMI(class, word-total octile); `labels` (one array per
+    snapshot) replaces the robots' own topics."""
+    snaps = list(snaps)
+    labels = [s.local_map.labels() for s in snaps] if labels is None else labels
+    pairs = [viewing_leak(s.local_map.cell_ids, lab, s.local_map.word_totals, gt) for s, lab in zip(snaps, labels)]
     return {"topic": float(np.mean([p[0] for p in pairs])), "class": float(np.mean([p[1] for p in pairs]))}
 
 

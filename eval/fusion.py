@@ -7,6 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
+from eval.interleave import interleave_table
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
                           match_with_clear, similarity_matrix)
 from train.snapshot import Snapshot, TopicDescriptor
@@ -71,7 +72,28 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
     for t, u in zip(tables, used):
         t[u] = labels[start:start + len(u)]
         start += len(u)
+    if get(method).metric == "corr" and cfg.interleave_threshold > 0:
+        tables = merge_interleaved_labels(snaps, tables, cfg)
     return tables
+
+
+def merge_interleaved_labels(snaps: Sequence[Snapshot], tables: list[np.ndarray], cfg: FusionConfig
+                             ) -> list[np.ndarray]:
+    """The tables with global labels that interleave in the fused map merged (eval/interleave.py), compacted."""
+    fused = _fused_from_labels(snaps, [t[s.local_map.labels()] for t, s in zip(tables, snaps)], "")
+    num = max((int(t.max()) + 1 for t in tables if len(t)), default=0)
+    merged = interleave_table(fused, cfg.interleave_threshold, cfg.interleave_min_share, num)
+    return compact_tables([np.where(t >= 0, merged[np.maximum(t, 0)], -1) for t in tables])
+
+
+def compact_tables(tables: list[np.ndarray]) -> list[np.ndarray]:
+    """Global labels renumbered 0..m-1 in order (−1 kept): team topics are one row per label in use."""
+    used = np.unique(np.concatenate([t[t >= 0] for t in tables])) if tables else np.zeros(0, np.int64)
+    if len(used) == 0:
+        return tables
+    new = np.full(int(used.max()) + 1, -1, np.int64)
+    new[used] = np.arange(len(used))
+    return [np.where(t >= 0, new[np.maximum(t, 0)], -1) for t in tables]
 
 
 def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig()) -> FusedMap:
@@ -133,7 +155,7 @@ def fuse_with_reported_team_labels(snaps: Sequence[Snapshot], teams: dict[int, T
             ok = (tl >= 0) & (tl < old.num_topics)
             lab = np.where(ok, nearest_topics(old.topic_word, team.topic_word, cfg)[np.where(ok, tl, 0)], lab)
         labels.append(lab)
-    return _fused_from_labels(snaps, labels, method), team
+    return merged_interleaved_map(_fused_from_labels(snaps, labels, method), method, cfg), team
 
 
 def _fused_from_labels(snaps: Sequence[Snapshot], labels: Sequence[np.ndarray], method: str) -> FusedMap:
@@ -157,22 +179,32 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
         if d.shape[0] != len(s.local_map.cell_ids):
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
     team = team_topics(snaps, method, cfg)
-    return _fused_from_labels(snaps, [reinfer_with_team(d, team).argmax(axis=1) for d in docs], FLOWBACK), team
+    fused = _fused_from_labels(snaps, [reinfer_with_team(d, team).argmax(axis=1) for d in docs], FLOWBACK)
+    return merged_interleaved_map(fused, method, cfg), team
+
+
+def merged_interleaved_map(fused: FusedMap, method: str, cfg: FusionConfig) -> FusedMap:
+    """A flow-back map with the team labels that interleave in it merged, as the matching merges robot topics:
+    re-inference can split one terrain over two team topics that the robots' own labels kept apart."""
+    if get(method).metric != "corr" or cfg.interleave_threshold <= 0 or len(fused.labels) == 0:
+        return fused
+    num = int(fused.labels.max()) + 1
+    return replace(fused, labels=interleave_table(fused, cfg.interleave_threshold, cfg.interleave_min_share, num)
+                   [fused.labels])
 
 
 def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig(), method: str = RECOMMENDED) -> Snapshot:
     """'single-merged': one robot's duplicate topics merged by the same CLEAR step as `method` (a clear-corr
-    method: same weighting and τ rule, distinct=False, one view) — the fair single-robot comparison."""
+    method: same weighting and τ rule, distinct=False, one view, interleaved labels merged as in fusion) — the
+    fair single-robot comparison."""
     m = get(method)
     if m.match is not match_with_clear or m.metric != "corr":
         raise ValueError(f"merging a robot's own topics needs a clear-corr method, got {method!r}")
     used = snap.descriptor.used_topics(snap.local_map)
     if len(used) == 0:
         raise ValueError(f"robot {snap.robot}: an empty map has no topics to merge")
-    labels = match_topics([snap.descriptor.topic_word[used]], method, cfg)
-    table = np.zeros(snap.descriptor.num_topics, dtype=np.int64)
-    table[used] = labels
-    K = int(labels.max()) + 1
+    table = topic_tables([snap], method, cfg)[0]
+    K = int(table[used].max()) + 1
     theta = np.zeros((len(snap.local_map.cell_ids), K), dtype=np.float32)
     np.add.at(theta.T, table[used], snap.local_map.theta[:, used].T)
     tw = np.zeros((K, snap.descriptor.topic_word.shape[1]), np.float32)

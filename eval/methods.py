@@ -23,12 +23,17 @@ class FusionConfig:
     weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so
     words every terrain shares (colour casts, blur) stop making unrelated topics look alike; or "none".
     tau_step, tau_upper: the grid of the stable-τ search (clear.stable_threshold) for -auto.
+    interleave_threshold, interleave_min_share: after the matching, global labels that each hold at least that
+    share of the map's cells and interleave cell by cell by at least the threshold are one terrain and merge
+    (eval/interleave.py; 0 = off). clear-corr methods only, and so flowback, lda and single-merged.
     """
     merge_own: bool = True
     weighting: str = "lift"
     tau_step: float = 0.02
     tau_upper: float = 0.85
     hungarian_max_distance: float | None = None
+    interleave_threshold: float = 0.35
+    interleave_min_share: float = 0.02
 
     def __post_init__(self):
         if self.weighting not in ("lift", "none"):
@@ -36,6 +41,9 @@ class FusionConfig:
         if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
             raise ValueError(f"fusion tau_step must be in (0, 1) and tau_upper in (0, 1], got {self.tau_step}, "
                              f"{self.tau_upper}")
+        if not (0 <= self.interleave_threshold <= 1 and 0 <= self.interleave_min_share < 1):
+            raise ValueError(f"interleave_threshold must be in [0, 1] and interleave_min_share in [0, 1), got "
+                             f"{self.interleave_threshold}, {self.interleave_min_share}")
         if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
             raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
 

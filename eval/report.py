@@ -33,7 +33,8 @@ def table1(results: dict) -> str:
 
 
 def describe_variant(c: FusionConfig) -> str:
-    parts = ([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + (["own-topic merge"] if c.merge_own else [])
+    parts = (([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + (["own-topic merge"] if c.merge_own else [])
+             + (["interleaved labels merged"] if c.interleave_threshold > 0 else []))
     return ", ".join(parts) or "plain descriptors"
 
 

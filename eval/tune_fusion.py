@@ -3,6 +3,8 @@
     python eval/tune_fusion.py --dataset datasets/train-env1 datasets/train-env2 [--trials 3]
     python eval/tune_fusion.py --dataset datasets/train-env1-paper datasets/train-env2-paper --K 8 12 16 24 \
         --taus 0.75 0.8 0.85 --only-default-kind          # the K table: topics per robot, judged by the fused map
+    python eval/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
+        --interleave 0:0 0.3:0.02 0.35:0.02 0.4:0.02     # the interleave table, judged by the flow-back map
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
 weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
@@ -19,25 +21,39 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import log
+from eval.fusion import fuse_with_team_topics
 from eval.methods import RECOMMENDED, FusionConfig
+from eval.metrics import score_map
 from eval.protocol import robot_subset, score_fusion, single_scores
-from eval.runs import RunConfig, ground_truth_for, train_dataset
+from eval.runs import RunConfig, ground_truth_for, robot_documents, train_dataset
 
 
 TAUS = (None, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 
 
-def candidates(taus=TAUS, only_default_kind: bool = False) -> list[tuple[str, FusionConfig]]:
-    """Every τ × own-topic merge × weighting; `only_default_kind` keeps the default's merge and weighting."""
+def candidates(taus=TAUS, only_default_kind: bool = False, interleaves=None) -> list[tuple[str, FusionConfig]]:
+    """Every τ × own-topic merge × weighting × interleave (threshold, min share); `only_default_kind` keeps the
+    default's merge and weighting, `interleaves` None the default's interleave."""
     d = FusionConfig()
     merges, weightings = ((d.merge_own,), (d.weighting,)) if only_default_kind else ((False, True), ("none", "lift"))
-    return [("clear-corr-auto" if t is None else f"clear-corr-{t:g}", FusionConfig(merge_own=m, weighting=w))
-            for t, m, w in itertools.product(taus, merges, weightings)]
+    interleaves = interleaves or [(d.interleave_threshold, d.interleave_min_share)]
+    return [("clear-corr-auto" if t is None else f"clear-corr-{t:g}",
+             FusionConfig(merge_own=m, weighting=w, interleave_threshold=it, interleave_min_share=ish))
+            for t, m, w, (it, ish) in itertools.product(taus, merges, weightings, interleaves)]
 
 
 def describe(c: tuple[str, FusionConfig]) -> str:
     method, cfg = c
-    return f"{method:16s} merge_own={str(cfg.merge_own):5s} weighting={cfg.weighting}"
+    return (f"{method:16s} merge_own={str(cfg.merge_own):5s} weighting={cfg.weighting} "
+            f"interleave={cfg.interleave_threshold:g}:{cfg.interleave_min_share:g}")
+
+
+def interleave_pair(text: str) -> tuple[float, float]:
+    try:
+        t, s = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--interleave wants THRESHOLD:MIN_SHARE, got {text!r}") from None
+    return t, s
 
 
 def main(argv=None) -> int:
@@ -52,8 +68,12 @@ def main(argv=None) -> int:
     ap.add_argument("--taus", type=float, nargs="+", default=None,
                     help="fixed τ values (default: 0.3 … 0.8); the stable τ (auto) is always a candidate")
     ap.add_argument("--only-default-kind", action="store_true", help="keep the default merge and weighting")
+    ap.add_argument("--interleave", type=interleave_pair, nargs="+", default=None,
+                    help="interleave merge settings THRESHOLD:MIN_SHARE to cross with the τ candidates (0:0 = off)")
+    ap.add_argument("--flowback", action="store_true",
+                    help="score each candidate's flow-back map (team topics re-infer the cells) instead of its fusion")
     a = ap.parse_args(argv)
-    per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind)
+    per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind, a.interleave)
     cands = [(K, c) for K in a.K for c in per_k]
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
@@ -78,12 +98,18 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
     runs = train_dataset(ds, cfg, progress=log, with_single=a.single)
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     streams = sorted(runs.final)
+    docs = {s: robot_documents(runs.root / s, runs.final[s], cfg)[0] for s in streams} if a.flowback else None
     for r, n in enumerate(a.robots):
         n = min(n, len(streams))
         for t in range(a.trials):
-            snaps = [runs.final[s] for s in robot_subset(streams, n, t, seed=12345)]
+            chosen = robot_subset(streams, n, t, seed=12345)
+            snaps = [runs.final[s] for s in chosen]
             for i, (method, c) in cands:
-                scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
+                if docs is None:
+                    scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
+                else:
+                    fused = fuse_with_team_topics(snaps, [docs[s] for s in chosen], method, c)[0]
+                    scores[i, r] += score_map(fused.cell_ids, fused.labels, gt).ami / a.trials
     for m in ("clear-cos-0.75", "hungarian-l2"):
         log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "
             f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")

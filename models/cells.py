@@ -47,3 +47,18 @@ def neighbour_ids(ids: np.ndarray, radius: int = 1) -> np.ndarray:
                 o[axis] = s * d
                 offs.append(o)
     return np.stack([pack_cells(keys + o) for o in offs], axis=1)
+
+
+def offset_ids(ids: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(M, len(offsets)) ids of the cells at each offset (rows of 3 ints) from each cell; -1 where that cell lies
+    outside the packable range. Packing is linear in the indices, so a shift is one addition."""
+    ids = np.asarray(ids, np.int64).reshape(-1)
+    offsets = np.asarray(offsets, np.int64).reshape(-1, 3)
+    delta = (offsets[:, 0] << (2 * _BITS)) + (offsets[:, 1] << _BITS) + offsets[:, 2]
+    out = ids[:, None] + delta[None, :]
+    keys, reach = unpack_cells(ids), np.abs(offsets).max(initial=0)
+    edge = np.flatnonzero(np.abs(keys).max(axis=1, initial=0) >= _OFF - reach)  # only near the range's end
+    if len(edge):
+        shifted = keys[edge, None, :] + offsets[None, :, :]
+        out[edge] = np.where((np.abs(shifted) < _OFF).all(axis=2), out[edge], -1)
+    return out

@@ -35,7 +35,7 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
     assert d["bytes_per_exchange"]["id"] < d["bytes_per_exchange"]["clear-cos-0.75"]  # no descriptor needed
     assert d["downlink_bytes_per_robot"]["flowback"] > 0
     assert {"single", "single-merged", "lda-single"} <= set(d)
-    for leak in (d["viewing_leak"], d["viewing_leak_lda"]):
+    for leak in (d["viewing_leak"], d["viewing_leak_lda"], d["viewing_leak_merged"], d["viewing_leak_flowback"]):
         assert set(leak) == {"topic", "class"} and all(-1 <= v <= 1 for v in leak.values())
     table = (out / "table1.md").read_text()
     for row in ("CLEAR, τ = 0.75 (paper)", "Single robot", "team topics flow back", "scikit-learn LDA per robot",
