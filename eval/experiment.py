@@ -30,7 +30,7 @@ from data.dataset import read_info
 from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
                        lda_task, load_runs, robot_documents, robot_tasks, run_ground_truth, run_tasks,
                        worker_count)
-from train.teamtopics import encode_team, reinfer_with_team
+from train.teamtopics import as_received, encode_team, reinfer_with_team
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[s
         entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(everyone, runs.name))}
         # each robot's map once the team topics flow back (its cells re-inferred with them)
         entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
-            reinfer_with_team(team.docs[r], everyone).argmax(axis=1) for r in runs.final])
+            reinfer_with_team(team.docs[r], as_received(everyone)).argmax(axis=1) for r in runs.final])
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 

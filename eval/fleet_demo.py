@@ -117,6 +117,9 @@ def main(argv=None) -> int:
     ap.add_argument("--burst", type=int, default=64_000, help="token-bucket depth in bytes")
     ap.add_argument("--policy", choices=("drop", "delay", "latest"), default="drop",
                     help="what a robot does with a snapshot the budget cannot send now (latest: send the newest later)")
+    ap.add_argument("--downlink-budget", type=float, default=None,
+                    help="bytes/s of the node's team-topics broadcast (default unlimited; 125 = 1 kbit/s)")
+    ap.add_argument("--downlink-burst", type=int, default=64_000, help="the downlink's token-bucket depth in bytes")
     a = ap.parse_args(argv)
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
@@ -130,6 +133,7 @@ def main(argv=None) -> int:
         write_keys(out / "keys", [f"r{i:02d}" for i in range(12)])
     cfg = demo_config(free_port(), None if a.unsigned else "keys")
     cfg = replace(cfg, budget_bytes_per_s=a.budget, burst_bytes=a.burst, budget_policy=a.policy,
+                  downlink_bytes_per_s=a.downlink_budget, downlink_burst_bytes=a.downlink_burst,
                   max_delay_s=max(cfg.max_delay_s, 4 * a.burst / a.budget) if a.policy == "latest" else cfg.max_delay_s,
                   compression=replace(cfg.compression, keyframe_every=1) if a.policy == "latest" else cfg.compression)
     cfg_path = cfg.save(out / "fleet.json")
@@ -186,8 +190,11 @@ def main(argv=None) -> int:
         print(f"bytes per robot per exchange: mean {mean:.0f} over {len(per)} robots; counters {rep.get('counters')}")
     team = rep.get("team_topics", {})
     if team.get("rounds_sent"):
+        budget = (f"; under the downlink budget {team['delivered']} delivered, {team['dropped']} replaced or dropped"
+                  if "delivered" in team else "")
         print(f"team topics sent back: {team['rounds_sent']} rounds, {team['bytes_per_round']:.0f} bytes each "
-              f"(downlink, per robot); robots labelling with team topics at the end: {team['robots_on_team_labels']}")
+              f"(downlink, per robot){budget}; robots labelling with team topics at the end: "
+              f"{team['robots_on_team_labels']}")
     print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
           f"took {time.monotonic() - t0:.0f} s")
     return 0 if rep.get("last_fusion") else 1

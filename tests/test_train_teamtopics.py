@@ -6,7 +6,8 @@ from eval.fusion import fuse_with_reported_team_labels, fuse_with_team_topics, t
 from eval.metrics import CellGroundTruth, score_map
 from train.messages import MessageError, pack_message
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
-from train.teamtopics import (TeamTopics, decode_team, encode_team, pooled_team_topics, reinfer_with_team)
+from train.teamtopics import (TEAM_SCHEMA, TeamTopics, as_received, decode_team, encode_team, pooled_team_topics,
+                              reinfer_with_team, team_codes)
 
 V, CLASSES = 40, 3
 PHI = np.random.default_rng(0).dirichlet(np.full(V, 0.1), size=CLASSES)
@@ -67,7 +68,11 @@ def test_team_message_round_trip_and_rejections():
     t = TeamTopics(12, "vh", PHI.astype(np.float32))
     data = encode_team(t, "m")
     back = decode_team(data, "m")
-    assert back.round == 12 and back.vocab_hash == "vh" and np.allclose(back.topic_word, t.topic_word, atol=1e-6)
+    assert back.round == 12 and back.vocab_hash == "vh"
+    assert np.array_equal(back.topic_word, as_received(t).topic_word)   # the experiment re-infers with the same
+    assert np.allclose(back.topic_word.sum(1), 1.0, atol=1e-5)
+    big = t.topic_word > 1e-3 * t.topic_word.max(axis=1, keepdims=True)
+    assert (np.abs(back.topic_word / t.topic_word - 1)[big] < 0.04).all()   # log8: ±3.2 % (+ renormalising)
     with pytest.raises(MessageError) as e:
         decode_team(data, "other")
     assert e.value.reason == "wrong_mission"
@@ -76,11 +81,27 @@ def test_team_message_round_trip_and_rejections():
     with pytest.raises(MessageError) as e:
         decode_team(bytes(bad), "m")
     assert e.value.reason == "checksum"
-    nan = pack_message({"schema": "shoal-team/1", "mission": "m", "round": 1, "vocab_hash": "vh"},
-                       {"topic_word": np.full((2, 3), np.nan, np.float32)})
+    header = {"schema": TEAM_SCHEMA, "mission": "m", "round": 1, "vocab_hash": "vh"}
+    codes = team_codes(t)
+    for arrays in ({"topic_word": PHI.astype(np.float32)},                                  # the float layout of /1
+                   {**codes, "tw_scale": np.full(CLASSES, np.nan, np.float32)},
+                   {**codes, "tw_scale": -codes["tw_scale"]},
+                   {**codes, "tw_log8_t": np.zeros_like(codes["tw_log8_t"])},              # empty topics
+                   {**codes, "tw_log8_t": codes["tw_log8_t"].astype(np.float32)}):
+        with pytest.raises(MessageError) as e:
+            decode_team(pack_message(header, arrays), "m")
+        assert e.value.reason == "malformed"
+    old = pack_message({**header, "schema": "shoal-team/1"}, {"topic_word": PHI.astype(np.float32)})
     with pytest.raises(MessageError) as e:
-        decode_team(nan, "m")
-    assert e.value.reason == "malformed"
+        decode_team(old, "m")
+    assert e.value.reason == "wrong_schema"
+
+
+def test_team_message_is_a_quarter_of_float32_and_fits_an_acoustic_bucket():
+    rng = np.random.default_rng(5)
+    t = TeamTopics(1, "vh", rng.dirichlet(np.full(277, 0.3), size=16).astype(np.float32))
+    size = len(encode_team(t, "mission"))
+    assert size < 0.3 * t.topic_word.nbytes and size < 8000
 
 
 def test_node_translates_team_labels_of_an_earlier_round():
