@@ -194,7 +194,7 @@ def main(argv=None) -> int:
                   if "delivered" in team else "")
         print(f"team topics sent back: {team['rounds_sent']} rounds, {team['bytes_per_round']:.0f} bytes each "
               f"(downlink, per robot){budget}; robots labelling with team topics at the end: "
-              f"{team['robots_on_team_labels']}")
+              f"{team['robots_on_team_labels']} ({team.get('robots_on_known_rounds', 0)} on a round the node still holds)")
     print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
           f"took {time.monotonic() - t0:.0f} s")
     return 0 if rep.get("last_fusion") else 1

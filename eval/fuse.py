@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from pathlib import Path
 from typing import Callable
 
@@ -42,7 +42,7 @@ class FusionNode:
     """Admission (eval/node_admission.py) → newest snapshot per robot, cached (eval/node_cache.py) → fusion every
     `fuse_every_s` → outputs (eval/node_outputs.py)."""
     KEEP_KEYFRAMES = 2  # per robot: a delta that arrives after the next keyframe can still be decoded
-    KEEP_TEAM_ROUNDS = 8  # team topics of this many past fusions: robots' team labels refer to one of them
+    KEEP_TEAM_ROUNDS = 8  # team topics of this many past delivered rounds: robots' team labels refer to one of them
 
     def __init__(self, cfg: FleetConfig, out_dir: str | Path, clock: Callable[[], float] = time.monotonic,
                  fuse_fn: Callable | None = None, ground_truth=None, publish_team: Callable[[bytes], None] | None = None):
@@ -66,6 +66,12 @@ class FusionNode:
         self.last_result: dict | None = None
         rec = self.cache.recover(self.mission, clock())
         self.admission.robots, self.latest, self.teams = rec.robots, rec.latest, rec.teams
+        # Rounds that really went out. Under a downlink budget most rounds are replaced before they leave, so
+        # keeping the last rounds *made* would evict the older ones that robots actually hold (seen in the fleet
+        # demo at 1 kbit/s: every robot's team labels fell back to its own topics).
+        self.delivered: deque[int] = deque(sorted(rec.teams)[-self.KEEP_TEAM_ROUNDS:], maxlen=self.KEEP_TEAM_ROUNDS)
+        self._waiting: dict[bytes, int] = {}   # message → round, until the downlink puts it on the wire
+        self._team_lock = threading.Lock()
         self.dirty = bool(self.latest)
 
     @property
@@ -135,16 +141,42 @@ class FusionNode:
         round_ = max([int(time.time() * 1000), *(r + 1 for r in self.teams)])  # increasing, also over restarts
         fused, team = fuse_with_reported_team_labels(snaps, self.teams, round_, self.cfg.fusion_method, self.fusion)
         self.teams[round_] = team
-        for r in sorted(self.teams)[:-self.KEEP_TEAM_ROUNDS]:
-            del self.teams[r]
-            self.cache.drop_team(r)
         self.cache.save_team(team)
         if self.publish_team is not None:
             data = encode_team(team, self.cfg.mission)
             data = sign(data, self.node_key) if self.node_key is not None else data
+            if self.downlink is None:
+                self.delivered.append(round_)   # an unbudgeted publisher sends at once
+            else:
+                with self._team_lock:
+                    self._waiting = {d: r for d, r in list(self._waiting.items())[-3:]}  # older ones were replaced
+                    self._waiting[data] = round_
             self.publish_team(data)
             self.bytes_out.append(len(data))
+        self.prune_team_rounds(snaps)
         return fused
+
+    def attach_downlink(self, put: Callable[[bytes], None], rate: float | None, burst: float,
+                        max_delay_s: float = 2.0) -> None:
+        """Send team topics through a budgeted 'latest' sender that tells the node which rounds went out."""
+        def put_and_record(data: bytes) -> None:
+            put(data)
+            with self._team_lock:
+                r = self._waiting.pop(data, None)
+                if r is not None:
+                    self.delivered.append(r)
+        self.downlink = BudgetedPublisher(put_and_record, rate, burst, "latest", max_delay_s=max_delay_s)
+        self.publish_team = self.downlink.publish
+
+    def prune_team_rounds(self, snaps: list[Snapshot]) -> None:
+        """Keep the rounds a robot can still name: the newest, the last KEEP_TEAM_ROUNDS delivered, and every round
+        a robot's latest snapshot is labelled with (at most one per robot, so memory stays bounded)."""
+        named = {s.local_map.team_round for s in snaps if s.local_map.team_labels is not None}
+        with self._team_lock:
+            keep = set(self.delivered) | named | {max(self.teams)}
+        for r in [r for r in self.teams if r not in keep]:
+            del self.teams[r]
+            self.cache.drop_team(r)
 
     def _fuse(self, snaps: list[Snapshot]) -> dict:
         fused = self.fuse_fn(snaps, self.cfg.fusion_method) if self.fuse_fn is not None else self._default_fuse(snaps)
@@ -170,7 +202,10 @@ class FusionNode:
                                 **({"delivered": self.downlink.stats.sent, "dropped": self.downlink.stats.dropped}
                                    if self.downlink is not None else {}),
                                 "robots_on_team_labels": sum(s.local_map.team_labels is not None
-                                                             for s in self.latest.values())},
+                                                             for s in self.latest.values()),
+                                "robots_on_known_rounds": sum(s.local_map.team_labels is not None
+                                                              and s.local_map.team_round in self.teams
+                                                              for s in self.latest.values())},
                 "last_fusion": self.last_result}
 
 
@@ -213,9 +248,7 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
         sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
         if cfg.team_topics:
             team_pub = session.declare_publisher(team_key(cfg.mission))
-            node.downlink = BudgetedPublisher(team_pub.put, cfg.downlink_bytes_per_s, cfg.downlink_burst_bytes,
-                                              "latest", max_delay_s=2.0)
-            node.publish_team = node.downlink.publish
+            node.attach_downlink(team_pub.put, cfg.downlink_bytes_per_s, cfg.downlink_burst_bytes)
         if ready_file:
             Path(ready_file).write_text("ready\n")
         t_end = None if duration_s is None else time.monotonic() + duration_s

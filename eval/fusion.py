@@ -172,9 +172,9 @@ def _fused_from_labels(snaps: Sequence[Snapshot], labels: Sequence[np.ndarray], 
 
 def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray], method: str = RECOMMENDED,
                           cfg: FusionConfig = FusionConfig()) -> tuple[FusedMap, TeamTopics]:
-    """The flow-back row: fuse, send the team topics back (as the downlink codes them), and let every robot label its
-    cells by re-inferring them with the team topics (docs[r]: robot r's cell documents, in its local map's cell order). The robots then name
-    every terrain by one global topic id, so the fused map needs no further matching."""
+    """The flow-back row: fuse, send the team topics back (as the downlink codes them), and let every robot label
+    its cells by re-inferring them with the team topics (docs[r]: robot r's cell documents, in its local map's cell
+    order). The robots then name every terrain by one global topic id, so the fused map needs no further matching."""
     for s, d in zip(snaps, docs):
         if d.shape[0] != len(s.local_map.cell_ids):
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")

@@ -1,5 +1,6 @@
 """Fusion-node logic fed raw bytes (no transport): ordering faults, bad messages, restart from cache."""
 import json
+import time
 
 import numpy as np
 import pytest
@@ -191,11 +192,9 @@ def test_deltas_after_a_node_restart_decode_against_the_cached_keyframe(tmp_path
 
 
 def test_the_downlink_budget_sends_the_newest_team_topics_it_can_afford(tmp_path):
-    from train.transport import BudgetedPublisher
     sent = []
     node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
-    node.downlink = BudgetedPublisher(sent.append, rate=1.0, burst=1, policy="latest", max_delay_s=0.5)
-    node.publish_team = node.downlink.publish
+    node.attach_downlink(sent.append, rate=1.0, burst=1, max_delay_s=0.5)
     enc = [Encoder("m") for _ in range(2)]
     for f in (10, 20, 30):   # three fusions, three rounds of team topics
         for i, e in enumerate(enc):
@@ -204,3 +203,33 @@ def test_the_downlink_budget_sends_the_newest_team_topics_it_can_afford(tmp_path
     node.downlink.close()
     team = node.report()["team_topics"]
     assert team["rounds_sent"] == 3 and len(sent) == 1 == team["delivered"] and team["dropped"] == 2
+
+
+def test_rounds_robots_hold_outlive_the_rounds_the_downlink_never_delivered(tmp_path):
+    """At an acoustic rate most rounds are replaced before they leave; the one a robot received must stay known
+    however many rounds were made since, or its team labels are lost."""
+    from dataclasses import replace
+    from train.teamtopics import decode_team
+    sent = []
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
+    node.attach_downlink(sent.append, rate=1e-6, burst=4000, max_delay_s=0.1)   # one ~2.5 kB round, then none
+    enc = [Encoder("m") for _ in range(2)]
+    held = None
+    for f in range(10, 10 + 3 * node.KEEP_TEAM_ROUNDS):
+        for i, e in enumerate(enc):
+            s = make_snapshot(f"r0{i}", frame_index=f, seed=i)
+            if held is not None:   # robots label their cells with the one round that reached them
+                s = replace(s, local_map=replace(s.local_map, team_labels=np.zeros(len(s.local_map.cell_ids),
+                                                                                  np.uint16), team_round=held))
+            node.receive(key(f"r0{i}"), e.encode(s))
+        assert node.fuse() is not None
+        for _ in range(200):   # the sender thread puts the first round on the wire
+            if sent or held is not None:
+                break
+            time.sleep(0.01)
+        if sent and held is None:
+            held = decode_team(sent[0], "m").round
+    node.downlink.close()
+    assert len(sent) == 1 and held in node.teams
+    assert node.report()["team_topics"]["robots_on_known_rounds"] == 2
+    assert len(node.teams) <= 2   # the delivered round and the newest: undelivered ones are not kept
