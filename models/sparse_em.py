@@ -9,16 +9,25 @@ import numpy as np
 import scipy.sparse as sp
 
 
-def stored_mixture(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarray, block: int = 4096) -> np.ndarray:
-    """Σ_k θ_dk φ_kw at each stored (d, w) of `x` (φ given transposed, (V, K)), plus eps. A block of rows' dense
-    θ φ (BLAS) then a gather by flat index: 3.7× faster than a per-entry dot product at 20 % fill (and the flat
-    np.take 1.3–1.8× faster than 2-D fancy indexing), memory bounded by `block`."""
-    out = np.empty(x.nnz, np.result_type(theta, phi_t))
-    v = x.shape[1]
+def gather_plan(x: sp.csr_matrix, block: int = 4096) -> list[tuple[int, int, int, int, np.ndarray]]:
+    """Per block of rows (s, e, lo, hi, flat): where each stored entry of rows s..e sits in the block's dense
+    (e - s, V) mixture. It depends only on x's pattern, so an EM loop computes it once."""
+    v, plan = x.shape[1], []
     for s in range(0, x.shape[0], block):
         e = min(s + block, x.shape[0])
         lo, hi = x.indptr[s], x.indptr[e]
-        flat = np.repeat(np.arange(0, (e - s) * v, v), np.diff(x.indptr[s: e + 1])) + x.indices[lo:hi]
+        plan.append((s, e, lo, hi, np.repeat(np.arange(0, (e - s) * v, v), np.diff(x.indptr[s: e + 1]))
+                     + x.indices[lo:hi]))
+    return plan
+
+
+def stored_mixture(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarray, block: int = 4096,
+                   plan: list | None = None) -> np.ndarray:
+    """Σ_k θ_dk φ_kw at each stored (d, w) of `x` (φ given transposed, (V, K)), plus eps. A block of rows' dense
+    θ φ (BLAS) then a gather by flat index: 3.7× faster than a per-entry dot product at 20 % fill (and the flat
+    np.take 1.3–1.8× faster than 2-D fancy indexing), memory bounded by `block`; `plan`: gather_plan(x, block)."""
+    out = np.empty(x.nnz, np.result_type(theta, phi_t))
+    for s, e, lo, hi, flat in plan if plan is not None else gather_plan(x, block):
         np.take((theta[s:e] @ phi_t.T).ravel(), flat, out=out[lo:hi])
     return out + np.finfo(x.dtype).eps
 
@@ -43,8 +52,11 @@ def refine_theta_sparse(phi: np.ndarray, docs: sp.csr_matrix, theta: np.ndarray,
         x, th = docs[rows], theta[rows]
         has = np.diff(x.indptr) > 0
         x, t = x[has], th[has]
+        plan = gather_plan(x)   # the pattern is fixed over the iterations: only the ratios change
+        ratio = sp.csr_matrix((x.data.copy(), x.indices, x.indptr), shape=x.shape)
         for _ in range(iters):
-            new = t * (responsibility_weights(x, t, phi_t) @ phi_t)
+            np.divide(x.data, stored_mixture(x, t, phi_t, plan=plan), out=ratio.data)
+            new = t * (ratio @ phi_t)
             t = new / np.maximum(new.sum(axis=1, keepdims=True), 1e-12)
         th[has] = t
     return theta

@@ -88,3 +88,13 @@ def test_the_registry_builds_pattern_methods_and_the_table_lists_them():
     assert labels[0] == labels[3] and labels[1] == labels[2] and labels[0] != labels[1]
     res = {"datasets": {"w": {"ami": {"clear-hellinger-0.6": {"2": {"mean": 0.5, "std": 0.0}}}}}}
     assert "| CLEAR, τ = 0.6 | hellinger | 0.500 (0.000) |" in table1(res)
+
+
+def test_unique_pairs_is_numpy_unique_of_stacked_rows():
+    from eval.fusion import unique_pairs
+    rng = np.random.default_rng(5)
+    for n in (1, 7, 5000):
+        a, b = rng.integers(-3, 400, n), rng.integers(0, 9, n)
+        pairs, inv = np.unique(np.stack([a, b], 1), axis=0, return_inverse=True)
+        got, got_inv = unique_pairs(a, b)
+        assert np.array_equal(got, pairs) and np.array_equal(got_inv, inv.ravel())
