@@ -84,7 +84,7 @@ def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.c
 
 
 def lda_path(run_dir: Path, cfg: RunConfig) -> Path:
-    return run_dir / f"lda-{hashlib.sha256(repr(cfg.lda).encode()).hexdigest()[:8]}.npz"
+    return run_dir / f"lda-{hashlib.sha256(repr((cfg.lda, code_version(LDA_CODE))).encode()).hexdigest()[:8]}.npz"
 
 
 def lda_snapshot(run_dir: Path, cfg: RunConfig) -> Snapshot:
@@ -120,6 +120,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("data", "models", "train", "clear", "eval")
 ROBOT_CODE = ("train.online", "train.vocab", "data.dataset")   # what a robot run's result depends on
 TRIAL_CODE = ("eval.protocol",)                                 # what a trial's AMI depends on
+LDA_CODE = ("models.lda",)                                      # what the LDA peer's fit depends on, beyond the run
 
 
 def module_file(name: str) -> Path | None:

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import digamma
 
-from models.sparse_em import expected_counts_sparse, responsibility_weights
+from models.sparse_em import expected_counts_sparse, gather_plan, responsibility_weights, stored_mixture
 
 INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
 DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
@@ -39,13 +39,19 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     """E-step: (γ, exp E[log θ]) iterated from `gamma`; a document stops once its mean |Δγ| < DOC_TOL."""
     gamma, beta_t = gamma.copy(), np.ascontiguousarray(exp_beta.T)     # (V, K): word rows gather fast
     exp_theta = dirichlet_expectation(gamma)
-    active = np.arange(x.shape[0])
+    active, xa, plan = np.arange(x.shape[0]), x, gather_plan(x)
     for _ in range(DOC_ITERS):
-        new = exp_theta[active] * (responsibility_weights(x[active], exp_theta[active], beta_t) @ exp_beta.T) + alpha
+        et = exp_theta[active]
+        ratio = sp.csr_matrix((xa.data / stored_mixture(xa, et, beta_t, plan=plan), xa.indices, xa.indptr),
+                              shape=xa.shape)
+        new = et * (ratio @ exp_beta.T) + alpha
         change = np.abs(new - gamma[active]).mean(axis=1)
         gamma[active] = new
         exp_theta[active] = dirichlet_expectation(new)
-        active = active[change >= DOC_TOL]
+        going = change >= DOC_TOL
+        if not going.all():   # the active documents' rows and gather plan change only when some converge
+            active, xa = active[going], xa[going]
+            plan = gather_plan(xa)
         if len(active) == 0:
             break
     return gamma, exp_theta
