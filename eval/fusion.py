@@ -84,9 +84,19 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
     for t, u in zip(tables, used):
         t[u] = labels[start:start + len(u)]
         start += len(u)
-    if get(method).metric == "corr" and cfg.interleave_threshold > 0:
+    if interleave_applies(method, cfg):
         tables = merge_interleaved_labels(snaps, tables, cfg)
     return tables
+
+
+def interleave_applies(method: str, cfg: FusionConfig) -> bool:
+    """The interleave merge runs for clear-corr matchings (and so flowback, lda, single-merged) when it is on."""
+    return get(method).metric == "corr" and cfg.interleave_threshold > 0
+
+
+def relabelled(tables: list[np.ndarray], mapping: np.ndarray) -> list[np.ndarray]:
+    """Each table's global labels through `mapping` (−1, no label, kept)."""
+    return [np.where(t >= 0, mapping[np.maximum(t, 0)], -1) for t in tables]
 
 
 def merge_interleaved_labels(snaps: Sequence[Snapshot], tables: list[np.ndarray], cfg: FusionConfig
@@ -95,7 +105,7 @@ def merge_interleaved_labels(snaps: Sequence[Snapshot], tables: list[np.ndarray]
     fused = _fused_from_labels(snaps, [t[s.local_map.labels()] for t, s in zip(tables, snaps)], "")
     num = max((int(t.max()) + 1 for t in tables if len(t)), default=0)
     merged = interleave_table(fused, cfg.interleave_threshold, cfg.interleave_min_share, num)
-    return compact_tables([np.where(t >= 0, merged[np.maximum(t, 0)], -1) for t in tables])
+    return compact_tables(relabelled(tables, merged))
 
 
 def compact_tables(tables: list[np.ndarray]) -> list[np.ndarray]:
@@ -105,7 +115,7 @@ def compact_tables(tables: list[np.ndarray]) -> list[np.ndarray]:
         return tables
     new = np.full(int(used.max()) + 1, -1, np.int64)
     new[used] = np.arange(len(used))
-    return [np.where(t >= 0, new[np.maximum(t, 0)], -1) for t in tables]
+    return relabelled(tables, new)
 
 
 def fuse_snapshots(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig()) -> FusedMap:
@@ -199,7 +209,7 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
 def merged_interleaved_map(fused: FusedMap, method: str, cfg: FusionConfig) -> FusedMap:
     """A flow-back map with the team labels that interleave in it merged, as the matching merges robot topics:
     re-inference can split one terrain over two team topics that the robots' own labels kept apart."""
-    if get(method).metric != "corr" or cfg.interleave_threshold <= 0 or len(fused.labels) == 0:
+    if not interleave_applies(method, cfg) or len(fused.labels) == 0:
         return fused
     num = int(fused.labels.max()) + 1
     return replace(fused, labels=interleave_table(fused, cfg.interleave_threshold, cfg.interleave_min_share, num)

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import digamma
 
-from models.sparse_em import expected_counts_sparse, gather_plan, responsibility_weights, stored_mixture
+from models.sparse_em import expected_counts_sparse, gather_plan, responsibility_weights
 
 INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
 DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
@@ -42,9 +42,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     active, xa, plan = np.arange(x.shape[0]), x, gather_plan(x)
     for _ in range(DOC_ITERS):
         et = exp_theta[active]
-        ratio = sp.csr_matrix((xa.data / stored_mixture(xa, et, beta_t, plan=plan), xa.indices, xa.indptr),
-                              shape=xa.shape)
-        new = et * (ratio @ exp_beta.T) + alpha
+        new = et * (responsibility_weights(xa, et, beta_t, plan) @ exp_beta.T) + alpha
         change = np.abs(new - gamma[active]).mean(axis=1)
         gamma[active] = new
         exp_theta[active] = dirichlet_expectation(new)

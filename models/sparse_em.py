@@ -32,9 +32,10 @@ def stored_mixture(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarray, block
     return out + np.finfo(x.dtype).eps
 
 
-def responsibility_weights(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarray) -> sp.csr_matrix:
-    """x_dw / p(w | θ_d) at the stored entries, as a CSR of x's pattern."""
-    return sp.csr_matrix((x.data / stored_mixture(x, theta, phi_t), x.indices, x.indptr), shape=x.shape)
+def responsibility_weights(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarray, plan: list | None = None
+                           ) -> sp.csr_matrix:
+    """x_dw / p(w | θ_d) at the stored entries, as a CSR of x's pattern (`plan`: gather_plan(x), for loops)."""
+    return sp.csr_matrix((x.data / stored_mixture(x, theta, phi_t, plan=plan), x.indices, x.indptr), shape=x.shape)
 
 
 def row_blocks(n: int, block: int = 8192):
@@ -53,10 +54,8 @@ def refine_theta_sparse(phi: np.ndarray, docs: sp.csr_matrix, theta: np.ndarray,
         has = np.diff(x.indptr) > 0
         x, t = x[has], th[has]
         plan = gather_plan(x)   # the pattern is fixed over the iterations: only the ratios change
-        ratio = sp.csr_matrix((x.data.copy(), x.indices, x.indptr), shape=x.shape)
         for _ in range(iters):
-            np.divide(x.data, stored_mixture(x, t, phi_t, plan=plan), out=ratio.data)
-            new = t * (ratio @ phi_t)
+            new = t * (responsibility_weights(x, t, phi_t, plan) @ phi_t)
             t = new / np.maximum(new.sum(axis=1, keepdims=True), 1e-12)
         th[has] = t
     return theta
