@@ -71,6 +71,30 @@ SETTINGS: dict[str, CompressionConfig] = {
                                      keyframe_every=5, **SORTED),
     "sorted, log8, top1, delta/5": C(top_words=1, map_coding="sorted", descriptor_coding="log8", codec="lzma",
                                      keyframe_every=5, **SORTED),
+    # below 4 kB: the descriptor in 4-bit codes, deltas that carry only the cells the keyframe lacks (the receiver
+    # keeps the keyframe's labels for the rest), descriptor rows resent only when they moved by more than delta_tol
+    "sorted, log4, delta/5": C(map_coding="sorted", descriptor_coding="log4", codec="lzma", keyframe_every=5,
+                               **SORTED),
+    "sorted, log8, delta/5 new cells": C(map_coding="sorted", descriptor_coding="log8", codec="lzma",
+                                         keyframe_every=5, delta_cells="new", **SORTED),
+    "sorted, log4, delta/5 new cells": C(map_coding="sorted", descriptor_coding="log4", codec="lzma",
+                                         keyframe_every=5, delta_cells="new", **SORTED),
+    "sorted, log4, delta/5 new cells, tol .25": C(map_coding="sorted", descriptor_coding="log4", codec="lzma",
+                                                  keyframe_every=5, delta_cells="new", delta_tol=0.25, **SORTED),
+    # coarser maps: one label per 2 × 2 / 4 × 4 column block (every cell still arrives, via the block's mask)
+    "sorted/2, log4, delta/5": C(map_coding="sorted", map_stride=2, descriptor_coding="log4", codec="lzma",
+                                 keyframe_every=5, **SORTED),
+    "sorted/4, log4, delta/5": C(map_coding="sorted", map_stride=4, descriptor_coding="log4", codec="lzma",
+                                 keyframe_every=5, **SORTED),
+    "sorted/4, log4, delta/5 new cells": C(map_coding="sorted", map_stride=4, descriptor_coding="log4",
+                                           codec="lzma", keyframe_every=5, delta_cells="new", **SORTED),
+    # descriptor rows only in keyframes (delta_tol 2: an L1 change never exceeds it), keyframe every 2nd message
+    "sorted/4, log4, desc. in keyframes/2, new cells": C(map_coding="sorted", map_stride=4,
+                                                         descriptor_coding="log4", codec="lzma", keyframe_every=2,
+                                                         delta_cells="new", delta_tol=2.0, **SORTED),
+    "sorted/4, log4, desc. in keyframes/5, new cells": C(map_coding="sorted", map_stride=4,
+                                                         descriptor_coding="log4", codec="lzma", keyframe_every=5,
+                                                         delta_cells="new", delta_tol=2.0, **SORTED),
 }
 
 
@@ -120,9 +144,12 @@ def agreement(fused, reference) -> float:
     return float(adjusted_mutual_info_score(reference.labels[b], fused.labels[a], average_method="max"))
 
 
-def sweep(series: dict[str, list[Snapshot]], gt, method: str) -> list[dict]:
+def sweep(series: dict[str, list[Snapshot]], gt, method: str, only: list[str] | None = None) -> list[dict]:
+    """Every setting (or those whose name contains one of `only`; the uncompressed reference always first)."""
     rows, reference = [], None
-    for name, cfg in SETTINGS.items():
+    names = [n for i, n in enumerate(SETTINGS) if i == 0 or not only or any(o in n for o in only)]
+    for name in names:
+        cfg = SETTINGS[name]
         t0 = time.perf_counter()
         sizes, last = [], []
         for robot in sorted(series):
@@ -187,6 +214,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes)")
     ap.add_argument("--dataset", default=None, help="dataset folder: ground truth from its labelled frames")
     ap.add_argument("--method", default=RECOMMENDED)
+    ap.add_argument("--only", nargs="+", default=None, metavar="TEXT",
+                    help="run only the settings whose name contains one of these (and the uncompressed reference)")
     ap.add_argument("--robots", default="r[0-9]*", help="glob of the robot folders inside --run")
     ap.add_argument("--out", type=Path, default=Path("reports/bandwidth"))
     a = ap.parse_args(argv)
@@ -198,7 +227,7 @@ def main(argv=None) -> int:
         return 2
     print(f"{len(series)} robots, {sum(len(s) for s in series.values())} snapshots; AMI "
           f"{'vs ground truth' if gt is not None else 'vs the uncompressed fused map'}")
-    rows = sweep(series, gt, a.method)
+    rows = sweep(series, gt, a.method, a.only)
     best, by_score = smallest_within(rows), smallest_within(rows, need_agreement=False)
     ref = rows[0]
     for what, r in (("AMI within 2% and same map (agreement >= 0.98)", best), ("AMI within 2% only", by_score)):

@@ -263,3 +263,92 @@ def _plain_header(data, header):
     hb = json.dumps(header).encode()
     body = data[PREFIX.size + hlen:]
     return PREFIX.pack(b"SHOL", v, flags, len(hb), blen, zlib.crc32(hb + body)) + hb + body
+
+
+def test_log4_descriptor_sends_two_codes_a_byte_within_one_level():
+    s = make_snapshot(M=100, V=301)                      # an odd V × K: the last byte holds one code and padding
+    cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log4")
+    h, a = unpack_message(Encoder("m", cfg).encode(s))
+    assert a["tw_log4_t"].size == (301 * 6 + 1) // 2
+    tw = decode_snapshot(h, a).descriptor.topic_word
+    tw0 = s.descriptor.topic_word
+    big = tw0 >= 1e-4 * tw0.max(axis=1, keepdims=True)
+    half_step = np.exp(np.log(1e4) / 28)                 # 15 levels over 4 decades: rounding moves ≤ half a level
+    assert np.all(np.abs(np.log(tw[big] / tw0[big])) <= np.log(half_step) + 1e-6)
+    assert np.all(tw[~big] <= 1e-4 * half_step * tw0.max(axis=1, keepdims=True).repeat(301, 1)[~big])
+    for bad in (a["tw_log4_t"][:-1], a["tw_log4_t"].astype(np.uint16)):
+        with pytest.raises(MessageError, match="malformed"):
+            decode_snapshot(h, {**a, "tw_log4_t": bad})
+    with pytest.raises(ValueError, match="dense rows only"):
+        CompressionConfig(descriptor_coding="log4", top_words=8)
+
+
+def _patch(team=False):
+    """A 2-D patch of cells (negative keys too, some cells missing), labels varying cell by cell."""
+    from models.cells import cell_centres, pack_cells
+    from train.snapshot import LocalMap, Snapshot
+    rng = np.random.default_rng(3)
+    keys = np.array([(x, y, z) for x in range(-5, 4) for y in range(-3, 6) for z in (0, 1) if rng.random() < 0.7])
+    ids = pack_cells(keys)
+    K = 5
+    theta = rng.dirichlet(np.full(K, 0.3), len(ids)).astype(np.float32)
+    totals = rng.uniform(1, 60, len(ids)).astype(np.float32)
+    labels = rng.integers(0, 3, len(ids)) if team else None
+    lm = LocalMap(ids, cell_centres(ids, 0.8).astype(np.float32), totals, theta, labels, 2 if team else -1)
+    base = make_snapshot(K=K)
+    return Snapshot("r00", 10, 10.0, "vocab-A", 0.8, base.descriptor, lm), keys
+
+
+@pytest.mark.parametrize("stride", [2, 3, 4])
+def test_coarse_map_keeps_every_cell_and_labels_each_block_by_its_weighted_majority(stride):
+    s, keys = _patch(team=True)
+    cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log4",
+                            codec="lzma", map_stride=stride)
+    full = Encoder("m", replace(cfg, map_stride=1)).encode(s)
+    data = Encoder("m", cfg).encode(s)
+    assert len(data) < len(full)
+    d = decode_snapshot(*unpack_message(data))
+    ids, labels, wt = _by_id(d.local_map)
+    order = np.argsort(s.local_map.cell_ids)
+    np.testing.assert_array_equal(ids, s.local_map.cell_ids[order])       # every cell arrives, none invented
+    k = keys[order]
+    block = [tuple(v) for v in np.stack([k[:, 0] // stride, k[:, 1] // stride, k[:, 2]], 1)]
+    own, w = s.local_map.labels()[order], s.local_map.word_totals[order].astype(np.float64)
+    team = s.local_map.team_labels[order]
+    team_d = d.local_map.team_labels[np.argsort(d.local_map.cell_ids)]
+    for b in set(block):
+        idx = [i for i, v in enumerate(block) if v == b]
+        votes = np.bincount(own[idx], w[idx], minlength=5)
+        assert set(labels[idx]) == {int(np.argmax(votes))}
+        assert len(set(wt[idx])) == 1 and abs(np.log2(wt[idx[0]]) - np.log2(w[idx].sum())) <= 1 + 1e-9
+        assert set(team_d[idx]) == {team[idx[int(np.argmax(w[idx]))]]}   # the block's cell with most words
+
+
+def test_coarse_map_rejects_masks_that_do_not_fit_the_blocks():
+    s, _ = _patch()
+    cfg = CompressionConfig(theta_top=1, map_coding="sorted", map_stride=2)
+    h, a = unpack_message(Encoder("m", cfg).encode(s))
+    for bad in ({**a, "block_masks": np.zeros_like(a["block_masks"])},          # a block with no cell
+                {**a, "block_masks": np.full_like(a["block_masks"], 16)},       # a cell outside a 2 × 2 block
+                {**a, "block_masks": a["block_masks"][:-1]}):                  # one mask short
+        with pytest.raises(MessageError, match="malformed"):
+            decode_snapshot(h, bad)
+    with pytest.raises(ValueError, match="map_stride"):
+        CompressionConfig(theta_top=1, map_stride=2)                          # coarse maps are sorted maps
+
+
+def test_new_cells_deltas_keep_the_keyframes_labels_of_old_cells():
+    cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log8",
+                            keyframe_every=4, delta_cells="new")
+    enc = Encoder("m", cfg)
+    first, later = make_snapshot(frame_index=1), make_snapshot(frame_index=2, grow=40, seed=0)
+    later.local_map.theta[:60] = np.roll(later.local_map.theta[:60], 1, axis=1)   # every old cell relabelled
+    key = decode_snapshot(*unpack_message(enc.encode(first)))
+    h, a = unpack_message(enc.encode(later))
+    assert h["kind"] == "delta" and a["cell_steps"].shape[1] + 1 == 40
+    ids, labels, _ = _by_id(decode_snapshot(h, a, key).local_map)
+    ids0, labels0, _ = _by_id(later.local_map)
+    _, labels_key, _ = _by_id(first.local_map)
+    np.testing.assert_array_equal(ids, ids0)
+    np.testing.assert_array_equal(labels[:60], labels_key)     # old cells: the keyframe's labels
+    np.testing.assert_array_equal(labels[60:], labels0[60:])   # new cells: their own

@@ -45,6 +45,7 @@ FLAG_SIGNED = 2            # a tag follows the body: HMAC up, Ed25519 down (trai
 DEFAULT_MAX_BYTES = 4 << 20
 INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
 LOG8_RANGE = np.log(1e7)   # log8 descriptors: values below 1e-7 × their row's largest are sent as 0
+LOG4_RANGE = np.log(1e4)   # log4 (15 levels, ±33 %): a coarser code over fewer decades, two codes per byte
 
 
 class MessageError(ValueError):
@@ -67,6 +68,9 @@ class CompressionConfig:
     send_coords: bool = True          # False: receiver derives coords from cell ids (cell centres)
     keyframe_every: int = 1           # 1 = no deltas; N = a keyframe every N messages, deltas in between
     delta_tol: float = 0.02           # a topic row / cell is resent when its L1 change exceeds this
+    # "changed": a delta resends new cells and cells whose label changed; "new": only cells the keyframe lacks
+    # (the receiver keeps the keyframe's labels for the rest until the next keyframe)
+    delta_cells: str = "changed"
     deflate: bool = False             # zlib the body
     codec: str = "zlib"               # with deflate: "zlib" (the body as one stream) or "lzma" (header zlib'd,
                                       # each array its own LZMA2 stream: ~15 % smaller on a compact map)
@@ -74,7 +78,11 @@ class CompressionConfig:
     # with keys as per-axis steps (int16 planes), only each cell's most likely topic (needs theta_top = 1), word
     # totals as base-4 log bins, coords never sent. "cells": each array as above.
     map_coding: str = "cells"
-    descriptor_coding: str = "linear"  # "log8": ln(value / row scale) in 8 bits over LOG8_RANGE (dense rows)
+    # sorted map only: one label per s × s column block of cells (word-weighted majority) and an s²-bit mask of
+    # the block's cells, so the receiver still gets every cell; 1 = a label per cell
+    map_stride: int = 1
+    descriptor_coding: str = "linear"  # "log8": ln(value / row scale) in 8 bits over LOG8_RANGE (dense rows);
+                                       # "log4": 4 bits over LOG4_RANGE, packed two per byte
     send_extra: bool = True           # the robot's counters ride in the header (~300 bytes)
 
     def __post_init__(self):
@@ -89,10 +97,16 @@ class CompressionConfig:
         if self.map_coding not in ("cells", "sorted") or (self.map_coding == "sorted" and self.theta_top != 1):
             raise ValueError(f"map_coding must be cells or sorted (sorted needs theta_top = 1), got "
                              f"{self.map_coding!r} with theta_top={self.theta_top}")
+        if not 1 <= self.map_stride <= 4 or (self.map_stride > 1 and self.map_coding != "sorted"):
+            raise ValueError(f"map_stride must be 1..4 (above 1 only with map_coding sorted), got {self.map_stride}")
         if self.codec not in ("zlib", "lzma"):
             raise ValueError(f"codec must be zlib or lzma, got {self.codec!r}")
-        if self.descriptor_coding not in ("linear", "log8"):
-            raise ValueError(f"descriptor_coding must be linear or log8, got {self.descriptor_coding!r}")
+        if self.descriptor_coding not in ("linear", "log8", "log4"):
+            raise ValueError(f"descriptor_coding must be linear, log8 or log4, got {self.descriptor_coding!r}")
+        if self.descriptor_coding == "log4" and (self.top_words or self.word_mass < 1.0):
+            raise ValueError("descriptor_coding log4 codes dense rows only (top_words 0, word_mass 1)")
+        if self.delta_cells not in ("changed", "new"):
+            raise ValueError(f"delta_cells must be changed or new, got {self.delta_cells!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "CompressionConfig":
@@ -214,6 +228,9 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     scale = np.maximum(sub.max(axis=1, initial=0.0), 1e-30)
     out = {"tw_rows": rows.astype(np.uint16), "tw_scale": scale.astype(np.float32)}
     code = log8_encode if cfg.descriptor_coding == "log8" else (lambda v: v.astype(cfg.dtype))
+    if cfg.descriptor_coding == "log4":   # word-major like log8, then two codes per byte
+        out["tw_log4_t"] = log4_pack(np.ascontiguousarray(log4_encode(sub / scale[:, None]).T))
+        return out
     if cfg.top_words == 0 and cfg.word_mass >= 1.0:
         if cfg.descriptor_coding == "log8":   # word-major: one word's codes across topics sit together (~7 % smaller)
             out["tw_log8_t"] = np.ascontiguousarray(code(sub / scale[:, None]).T)
@@ -241,6 +258,33 @@ def log8_decode(q: np.ndarray) -> np.ndarray:
     return np.where(q > 0, np.exp((q - 1) / 254 * LOG8_RANGE - LOG8_RANGE), 0.0)
 
 
+def log4_encode(v: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] → codes 0..15: 0 below e^-LOG4_RANGE, else 1..15 evenly in ln v."""
+    ln = np.log(np.maximum(v, 1e-300))
+    q = np.round(1 + 14 * (ln + LOG4_RANGE) / LOG4_RANGE)
+    return np.where(ln < -LOG4_RANGE, 0, np.clip(q, 1, 15)).astype(np.uint8)
+
+
+def log4_decode(q: np.ndarray) -> np.ndarray:
+    q = q.astype(np.float64)
+    return np.where(q > 0, np.exp((q - 1) / 14 * LOG4_RANGE - LOG4_RANGE), 0.0)
+
+
+def log4_pack(codes: np.ndarray) -> np.ndarray:
+    """(V, n) codes 0..15 → flat uint8, two per byte (high nibble first, a zero nibble pads an odd count)."""
+    flat = codes.ravel()
+    flat = np.concatenate([flat, np.zeros(len(flat) % 2, np.uint8)])
+    return ((flat[0::2] << 4) | flat[1::2]).astype(np.uint8)
+
+
+def log4_unpack(packed: np.ndarray, V: int, n: int) -> np.ndarray:
+    """Inverse of log4_pack for a (V, n) code plane; a packed array of the wrong length is an error."""
+    if packed.dtype != np.uint8 or packed.size != (V * n + 1) // 2:
+        raise ValueError(f"log4 descriptor holds {packed.size} bytes, {V}×{n} codes need {(V * n + 1) // 2}")
+    flat = np.stack([packed >> 4, packed & 15], axis=1).ravel()[:V * n]
+    return flat.reshape(V, n)
+
+
 def row_values(a: np.ndarray) -> np.ndarray:
     """Descriptor values of a message array: log8 codes (uint8) or floats."""
     return log8_decode(a) if a.dtype == np.uint8 else a.astype(np.float64)
@@ -251,6 +295,9 @@ def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
     rows, scale = a["tw_rows"].astype(np.int64), a["tw_scale"].astype(np.float64)
     if rows.size and rows.max() >= tw.shape[0]:
         raise ValueError(f"topic row {rows.max()} out of range K={tw.shape[0]}")
+    if "tw_log4_t" in a:
+        tw[rows] = log4_decode(log4_unpack(a["tw_log4_t"], tw.shape[1], len(rows))).T * scale[:, None]
+        return
     if "tw_dense" in a or "tw_log8_t" in a:
         dense = row_values(a["tw_dense"]) if "tw_dense" in a else log8_decode(a["tw_log8_t"]).T
         tw[rows] = dense * scale[:, None]
@@ -275,6 +322,8 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
         sel, ids = sel[order], ids[order]
     meta, out = {}, {}
     keys = unpack_cells(ids)
+    if sorted_map and cfg.map_stride > 1:
+        return encode_blocks(m, sel, keys, cfg.map_stride)
     steps = np.diff(keys, axis=0)
     lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
     if sorted_map and len(keys) and np.abs(steps).max(initial=0) < 32768:
@@ -310,6 +359,45 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
     return meta, out
 
 
+def encode_blocks(m: LocalMap, sel: np.ndarray, keys: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
+    """A sorted map coarsened to s × s column blocks: block keys as steps, each block's word-weighted majority
+    label and its summed word-total bin, and a mask of which of its s² cells exist (bit (x mod s)·s + y mod s)."""
+    block = np.stack([keys[:, 0] // stride, keys[:, 1] // stride, keys[:, 2]], axis=1)
+    bit = (keys[:, 0] % stride) * stride + keys[:, 1] % stride
+    bids, inv = np.unique(pack_cells(block), return_inverse=True)
+    wt = m.word_totals[sel].astype(np.float64)
+    votes = np.zeros((len(bids), m.theta.shape[1]))
+    np.add.at(votes, (inv, m.labels()[sel]), np.maximum(wt, 1e-6))
+    mask = np.zeros(len(bids), np.int64)
+    np.bitwise_or.at(mask, inv, 1 << bit)
+    bkeys = unpack_cells(bids)
+    meta = {"map_stride": stride, "blocks": len(bids), "key_first": [int(v) for v in bkeys[0]] if len(bkeys) else [0, 0, 0]}
+    steps = np.diff(bkeys, axis=0)
+    if np.abs(steps).max(initial=0) >= 32768:
+        raise ValueError("map blocks too far apart for int16 steps")
+    out = {"cell_steps": np.ascontiguousarray(steps.T).astype(np.int16),
+           "block_masks": mask.astype(np.uint8 if stride * stride <= 8 else np.uint16),
+           "wt_log4": wt_log4(np.bincount(inv, wt, len(bids))),
+           "theta_idx": votes.argmax(axis=1)[:, None].astype(np.uint8 if m.theta.shape[1] <= 256 else np.uint16)}
+    if m.team_labels is not None:   # a block's team label: the one its cell with the most words holds
+        best = np.zeros(len(bids), np.int64)
+        order = np.lexsort((wt, inv))            # within each block, most words last
+        best[inv[order]] = order
+        out["team_labels"] = np.where(m.team_labels[sel][best] >= 0, m.team_labels[sel][best], 65535).astype(np.uint16)
+        meta["team_round"] = int(m.team_round)
+    return meta, out
+
+
+def expand_blocks(bkeys: np.ndarray, masks: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Block keys + cell masks → (cell keys, index of each cell's block)."""
+    if masks.size and (masks.min() < 1 or masks.max() >= 1 << stride * stride):
+        raise ValueError(f"block masks must be 1..{(1 << stride * stride) - 1}")
+    bits = (masks[:, None].astype(np.int64) >> np.arange(stride * stride)) & 1
+    blk, b = np.nonzero(bits)
+    keys = np.stack([bkeys[blk, 0] * stride + b // stride, bkeys[blk, 1] * stride + b % stride, bkeys[blk, 2]], axis=1)
+    return keys, blk
+
+
 def wt_log4(wt: np.ndarray) -> np.ndarray:
     """Word totals as base-4 log bins: all the fused map uses them for is which duplicate cell holds more words."""
     return np.clip(np.round(np.log2(np.maximum(wt, 1.0)) / 2), 0, 255).astype(np.uint8)
@@ -321,7 +409,16 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
         if steps.ndim != 2 or steps.shape[0] != 3:
             raise ValueError(f"cell_steps must be 3 planes, got shape {steps.shape}")
         first = np.asarray(h["key_first"], np.int64).reshape(1, 3)
-        ids = pack_cells(np.concatenate([first, first + np.cumsum(steps.T, axis=0)]))
+        keys = np.concatenate([first, first + np.cumsum(steps.T, axis=0)])
+        if "block_masks" in a:   # a coarsened map: every cell of a block takes the block's label and evidence
+            stride = int(h["map_stride"])
+            if int(h["blocks"]) == 0:   # an empty map: key_first is a placeholder
+                keys = keys[:0]
+            if not 1 < stride <= 4 or not len(a["block_masks"]) == len(keys) == int(h["blocks"]):
+                raise ValueError(f"{len(a['block_masks'])} block masks for {len(keys)} blocks of stride {stride}")
+            keys, blk = expand_blocks(keys, a["block_masks"], stride)
+            a = {k: (v[blk] if k in ("wt_log4", "theta_idx", "team_labels") else v) for k, v in a.items()}
+        ids = pack_cells(keys)
     elif "cell_keys" in a:
         ids = pack_cells(a["cell_keys"].astype(np.int64) + np.asarray(h["key_origin"], np.int64))
     else:
@@ -392,13 +489,16 @@ def changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
 
 def changed_cells(base: Snapshot, snap: Snapshot, cfg: CompressionConfig) -> np.ndarray:
     """Indices into snap's cells that are new, or whose argmax or team label changed, or whose θ (L1) or word
-    total moved by more than delta_tol (a sorted map: whose word-total bin changed — all it sends)."""
+    total moved by more than delta_tol (a sorted map: whose word-total bin changed — all it sends); with
+    delta_cells "new", only the new ones."""
     m, b = snap.local_map, base.local_map
     if len(b.cell_ids) == 0:
         return np.arange(len(m.cell_ids))
     order = np.argsort(b.cell_ids)
     j = order[np.clip(np.searchsorted(b.cell_ids[order], m.cell_ids), 0, len(order) - 1)]
     known = b.cell_ids[j] == m.cell_ids
+    if cfg.delta_cells == "new":
+        return np.flatnonzero(~known)
     moved = m.labels() != b.labels()[j]
     if cfg.map_coding == "sorted":
         moved |= wt_log4(m.word_totals) != wt_log4(b.word_totals[j])
