@@ -246,28 +246,34 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     return out
 
 
-def log8_encode(v: np.ndarray) -> np.ndarray:
-    """Values in [0, 1] → uint8: 0 below e^-LOG8_RANGE, else 1..255 evenly in ln v (±3.2 % relative error)."""
+def log_encode(v: np.ndarray, top: int, span: float) -> np.ndarray:
+    """Values in [0, 1] → uint8 codes: 0 below e^-span, else 1..top evenly in ln v."""
     ln = np.log(np.maximum(v, 1e-300))
-    q = np.round(1 + 254 * (ln + LOG8_RANGE) / LOG8_RANGE)
-    return np.where(ln < -LOG8_RANGE, 0, np.clip(q, 1, 255)).astype(np.uint8)
+    q = np.round(1 + (top - 1) * (ln + span) / span)
+    return np.where(ln < -span, 0, np.clip(q, 1, top)).astype(np.uint8)
+
+
+def log_decode(q: np.ndarray, top: int, span: float) -> np.ndarray:
+    q = q.astype(np.float64)
+    return np.where(q > 0, np.exp((q - 1) / (top - 1) * span - span), 0.0)
+
+
+def log8_encode(v: np.ndarray) -> np.ndarray:
+    """8-bit codes over LOG8_RANGE (±3.2 % relative error)."""
+    return log_encode(v, 255, LOG8_RANGE)
 
 
 def log8_decode(q: np.ndarray) -> np.ndarray:
-    q = q.astype(np.float64)
-    return np.where(q > 0, np.exp((q - 1) / 254 * LOG8_RANGE - LOG8_RANGE), 0.0)
+    return log_decode(q, 255, LOG8_RANGE)
 
 
 def log4_encode(v: np.ndarray) -> np.ndarray:
-    """Values in [0, 1] → codes 0..15: 0 below e^-LOG4_RANGE, else 1..15 evenly in ln v."""
-    ln = np.log(np.maximum(v, 1e-300))
-    q = np.round(1 + 14 * (ln + LOG4_RANGE) / LOG4_RANGE)
-    return np.where(ln < -LOG4_RANGE, 0, np.clip(q, 1, 15)).astype(np.uint8)
+    """4-bit codes (0..15) over LOG4_RANGE (±33 %)."""
+    return log_encode(v, 15, LOG4_RANGE)
 
 
 def log4_decode(q: np.ndarray) -> np.ndarray:
-    q = q.astype(np.float64)
-    return np.where(q > 0, np.exp((q - 1) / 14 * LOG4_RANGE - LOG4_RANGE), 0.0)
+    return log_decode(q, 15, LOG4_RANGE)
 
 
 def log4_pack(codes: np.ndarray) -> np.ndarray:
