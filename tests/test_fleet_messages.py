@@ -266,17 +266,18 @@ def _plain_header(data, header):
 
 
 def test_log4_descriptor_sends_two_codes_a_byte_within_one_level():
-    s = make_snapshot(M=100, V=301)                      # an odd V × K: the last byte holds one code and padding
+    s = make_snapshot(M=100, V=301, K=5)                 # an odd V × K: the last byte holds one code and padding
     cfg = CompressionConfig(theta_top=1, deflate=True, map_coding="sorted", descriptor_coding="log4")
     h, a = unpack_message(Encoder("m", cfg).encode(s))
-    assert a["tw_log4_t"].size == (301 * 6 + 1) // 2
+    assert a["tw_log4_t"].size == (301 * 5 + 1) // 2
     tw = decode_snapshot(h, a).descriptor.topic_word
     tw0 = s.descriptor.topic_word
     big = tw0 >= 1e-4 * tw0.max(axis=1, keepdims=True)
     half_step = np.exp(np.log(1e4) / 28)                 # 15 levels over 4 decades: rounding moves ≤ half a level
     assert np.all(np.abs(np.log(tw[big] / tw0[big])) <= np.log(half_step) + 1e-6)
     assert np.all(tw[~big] <= 1e-4 * half_step * tw0.max(axis=1, keepdims=True).repeat(301, 1)[~big])
-    for bad in (a["tw_log4_t"][:-1], a["tw_log4_t"].astype(np.uint16)):
+    assert a["tw_log4_t"][-1] & 15 == 0                  # the padding nibble
+    for bad in (a["tw_log4_t"][:-1], a["tw_log4_t"].astype(np.uint16), a["tw_log4_t"][:-1].reshape(2, -1)):
         with pytest.raises(MessageError, match="malformed"):
             decode_snapshot(h, {**a, "tw_log4_t": bad})
     with pytest.raises(ValueError, match="dense rows only"):
@@ -293,7 +294,7 @@ def _patch(team=False):
     K = 5
     theta = rng.dirichlet(np.full(K, 0.3), len(ids)).astype(np.float32)
     totals = rng.uniform(1, 60, len(ids)).astype(np.float32)
-    labels = rng.integers(0, 3, len(ids)) if team else None
+    labels = rng.integers(-1, 3, len(ids)) if team else None   # -1: a cell with no team topic
     lm = LocalMap(ids, cell_centres(ids, 0.8).astype(np.float32), totals, theta, labels, 2 if team else -1)
     base = make_snapshot(K=K)
     return Snapshot("r00", 10, 10.0, "vocab-A", 0.8, base.descriptor, lm), keys
@@ -320,7 +321,7 @@ def test_coarse_map_keeps_every_cell_and_labels_each_block_by_its_weighted_major
         idx = [i for i, v in enumerate(block) if v == b]
         votes = np.bincount(own[idx], w[idx], minlength=5)
         assert set(labels[idx]) == {int(np.argmax(votes))}
-        assert len(set(wt[idx])) == 1 and abs(np.log2(wt[idx[0]]) - np.log2(w[idx].sum())) <= 1 + 1e-9
+        assert len(set(wt[idx])) == 1 and abs(np.log2(wt[idx[0]]) - np.log2(w[idx].mean())) <= 1 + 1e-9
         assert set(team_d[idx]) == {team[idx[int(np.argmax(w[idx]))]]}   # the block's cell with most words
 
 
@@ -333,8 +334,49 @@ def test_coarse_map_rejects_masks_that_do_not_fit_the_blocks():
                 {**a, "block_masks": a["block_masks"][:-1]}):                  # one mask short
         with pytest.raises(MessageError, match="malformed"):
             decode_snapshot(h, bad)
+    n = h["blocks"]
+    for bad_h, bad_a in (({**h, "blocks": n + 1}, a),                            # header and arrays disagree
+                         (h, {**a, "theta_idx": np.concatenate([a["theta_idx"], a["theta_idx"][:1]])}),
+                         (h, {**a, "block_masks": a["block_masks"].astype(np.float32)}),
+                         (h, {**a, "wt_log4": np.full_like(a["wt_log4"], 200)}),   # 4^200 words: not a count
+                         ({**h, "blocks": 0}, a)):
+        with pytest.raises(MessageError, match="malformed"):
+            decode_snapshot(bad_h, bad_a)
     with pytest.raises(ValueError, match="map_stride"):
         CompressionConfig(theta_top=1, map_stride=2)                          # coarse maps are sorted maps
+
+
+def test_coarse_map_masks_cannot_stand_for_millions_of_cells():
+    s, _ = _patch()
+    h, a = unpack_message(Encoder("m", CompressionConfig(theta_top=1, map_coding="sorted", map_stride=4)).encode(s))
+    n = 300_000                                                              # 4.8M cells from 300k masks
+    bomb = {**a, "cell_steps": np.tile(np.array([[1], [0], [0]], np.int16), (1, n - 1)),
+            "block_masks": np.full(n, 0xFFFF, np.uint16), "wt_log4": np.ones(n, np.uint8),
+            "theta_idx": np.zeros((n, 1), np.uint8)}
+    with pytest.raises(MessageError, match="oversized"):
+        decode_snapshot({**h, "blocks": n}, bomb)
+
+
+def test_coarse_map_deltas_resend_whole_blocks_that_changed_and_nothing_else():
+    s, _ = _patch(team=True)
+    cfg = CompressionConfig(theta_top=1, map_coding="sorted", map_stride=2, keyframe_every=4)
+    enc = Encoder("m", cfg)
+    key = decode_snapshot(*unpack_message(enc.encode(s)))
+    h, a = unpack_message(enc.encode(s))
+    assert h["kind"] == "delta" and h["blocks"] == 0                   # nothing changed: no cell travels
+    np.testing.assert_array_equal(_by_id(decode_snapshot(h, a, key).local_map)[1], _by_id(key.local_map)[1])
+    # one cell relabelled and given most of its block's words: that block's label changes, no other block's
+    later = replace(s, local_map=replace(s.local_map, theta=s.local_map.theta.copy(),
+                                         word_totals=s.local_map.word_totals.copy()))
+    later.local_map.theta[0] = np.eye(5)[(s.local_map.labels()[0] + 1) % 5]
+    later.local_map.word_totals[0] = 1e4
+    h, a = unpack_message(enc.encode(later))
+    assert h["blocks"] == 1
+    full = decode_snapshot(*unpack_message(Encoder("m", replace(cfg, keyframe_every=1)).encode(later)))
+    d = decode_snapshot(h, a, key)
+    assert (_by_id(full.local_map)[1] != _by_id(key.local_map)[1]).any()
+    np.testing.assert_array_equal(_by_id(d.local_map)[1], _by_id(full.local_map)[1])   # = a keyframe of it
+    np.testing.assert_array_equal(_by_id(d.local_map)[2], _by_id(full.local_map)[2])
 
 
 def test_new_cells_deltas_keep_the_keyframes_labels_of_old_cells():

@@ -45,7 +45,9 @@ FLAG_SIGNED = 2            # a tag follows the body: HMAC up, Ed25519 down (trai
 DEFAULT_MAX_BYTES = 4 << 20
 INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
 LOG8_RANGE = np.log(1e7)   # log8 descriptors: values below 1e-7 × their row's largest are sent as 0
-LOG4_RANGE = np.log(1e4)   # log4 (15 levels, ±33 %): a coarser code over fewer decades, two codes per byte
+LOG4_RANGE = np.log(1e4)   # log4 (15 levels, within a factor 1.39): a coarser code over fewer decades, 2 a byte
+MAX_CELLS = 1 << 22        # cells one decoded map may hold (what the default size bound allows a map of cells)
+WT_LOG4_MAX = 60           # 4^60 still fits float32
 
 
 class MessageError(ValueError):
@@ -268,7 +270,7 @@ def log8_decode(q: np.ndarray) -> np.ndarray:
 
 
 def log4_encode(v: np.ndarray) -> np.ndarray:
-    """4-bit codes (0..15) over LOG4_RANGE (±33 %)."""
+    """4-bit codes (0..15) over LOG4_RANGE (rounding: within a factor exp(LOG4_RANGE / 28) = 1.39)."""
     return log_encode(v, 15, LOG4_RANGE)
 
 
@@ -285,7 +287,7 @@ def log4_pack(codes: np.ndarray) -> np.ndarray:
 
 def log4_unpack(packed: np.ndarray, V: int, n: int) -> np.ndarray:
     """Inverse of log4_pack for a (V, n) code plane; a packed array of the wrong length is an error."""
-    if packed.dtype != np.uint8 or packed.size != (V * n + 1) // 2:
+    if packed.dtype != np.uint8 or packed.ndim != 1 or packed.size != (V * n + 1) // 2:
         raise ValueError(f"log4 descriptor holds {packed.size} bytes, {V}×{n} codes need {(V * n + 1) // 2}")
     flat = np.stack([packed >> 4, packed & 15], axis=1).ravel()[:V * n]
     return flat.reshape(V, n)
@@ -329,7 +331,7 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
     meta, out = {}, {}
     keys = unpack_cells(ids)
     if sorted_map and cfg.map_stride > 1:
-        return encode_blocks(m, sel, keys, cfg.map_stride)
+        return encode_blocks(m, sel, cfg.map_stride)
     steps = np.diff(keys, axis=0)
     lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
     if sorted_map and len(keys) and np.abs(steps).max(initial=0) < 32768:
@@ -365,40 +367,67 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
     return meta, out
 
 
-def encode_blocks(m: LocalMap, sel: np.ndarray, keys: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
-    """A sorted map coarsened to s × s column blocks: block keys as steps, each block's word-weighted majority
-    label and its summed word-total bin, and a mask of which of its s² cells exist (bit (x mod s)·s + y mod s)."""
+@dataclass(frozen=True)
+class Blocks:
+    """A map's cells grouped into s × s column blocks, and what a coarse map sends for each block."""
+    ids: np.ndarray      # (B,) packed block keys, sorted
+    inv: np.ndarray      # (M,) each cell's block
+    mask: np.ndarray     # (B,) bit (x mod s)·s + (y mod s) set for each cell the block holds
+    label: np.ndarray    # (B,) word-weighted majority of its cells' labels
+    total: np.ndarray    # (B,) mean word total of its cells (comparable with an uncoarsened robot's cells)
+    team: np.ndarray | None  # (B,) team label of its cell with the most words (first such cell on ties)
+
+
+def map_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> Blocks:
+    keys = unpack_cells(m.cell_ids[sel])
     block = np.stack([keys[:, 0] // stride, keys[:, 1] // stride, keys[:, 2]], axis=1)
     bit = (keys[:, 0] % stride) * stride + keys[:, 1] % stride
     bids, inv = np.unique(pack_cells(block), return_inverse=True)
+    inv = inv.reshape(-1)
     wt = m.word_totals[sel].astype(np.float64)
     votes = np.zeros((len(bids), m.theta.shape[1]))
     np.add.at(votes, (inv, m.labels()[sel]), np.maximum(wt, 1e-6))
     mask = np.zeros(len(bids), np.int64)
     np.bitwise_or.at(mask, inv, 1 << bit)
-    bkeys = unpack_cells(bids)
-    meta = {"map_stride": stride, "blocks": len(bids), "key_first": [int(v) for v in bkeys[0]] if len(bkeys) else [0, 0, 0]}
+    team = None
+    if m.team_labels is not None and len(sel):
+        order = np.lexsort((-np.arange(len(inv)), wt, inv))   # by block, then words, the first cell of a tie last
+        last = order[np.r_[np.flatnonzero(np.diff(inv[order])), len(order) - 1]]
+        team = m.team_labels[sel][last]
+    elif m.team_labels is not None:
+        team = np.zeros(0, np.int64)
+    return Blocks(bids, inv, mask, votes.argmax(axis=1), np.bincount(inv, wt, len(bids)) / np.bincount(inv, minlength=len(bids)).clip(1), team)
+
+
+def encode_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
+    """A sorted map coarsened to s × s column blocks: block keys as steps, each block's label, word-total bin and
+    team label (Blocks), and a mask of which of its s² cells exist."""
+    b = map_blocks(m, sel, stride)
+    bkeys = unpack_cells(b.ids)
+    meta = {"map_stride": stride, "blocks": len(b.ids),
+            "key_first": [int(v) for v in bkeys[0]] if len(bkeys) else [0, 0, 0]}
     steps = np.diff(bkeys, axis=0)
-    if np.abs(steps).max(initial=0) >= 32768:
-        raise ValueError("map blocks too far apart for int16 steps")
-    out = {"cell_steps": np.ascontiguousarray(steps.T).astype(np.int16),
-           "block_masks": mask.astype(np.uint8 if stride * stride <= 8 else np.uint16),
-           "wt_log4": wt_log4(np.bincount(inv, wt, len(bids))),
-           "theta_idx": votes.argmax(axis=1)[:, None].astype(np.uint8 if m.theta.shape[1] <= 256 else np.uint16)}
-    if m.team_labels is not None:   # a block's team label: the one its cell with the most words holds
-        best = np.zeros(len(bids), np.int64)
-        order = np.lexsort((wt, inv))            # within each block, most words last
-        best[inv[order]] = order
-        out["team_labels"] = np.where(m.team_labels[sel][best] >= 0, m.team_labels[sel][best], 65535).astype(np.uint16)
+    out = {"cell_steps": np.ascontiguousarray(steps.T).astype(np.int16 if np.abs(steps).max(initial=0) < 32768
+                                                               else np.int32),
+           "block_masks": b.mask.astype(np.uint8 if stride * stride <= 8 else np.uint16),
+           "wt_log4": wt_log4(b.total),
+           "theta_idx": b.label[:, None].astype(np.uint8 if m.theta.shape[1] <= 256 else np.uint16)}
+    if b.team is not None:
+        out["team_labels"] = np.where(b.team >= 0, b.team, 65535).astype(np.uint16)
         meta["team_round"] = int(m.team_round)
     return meta, out
 
 
 def expand_blocks(bkeys: np.ndarray, masks: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """Block keys + cell masks → (cell keys, index of each cell's block)."""
+    """Block keys + cell masks → (cell keys, index of each cell's block). A message may not expand to more cells
+    than MAX_CELLS (a few bytes of masks would otherwise stand for millions of cells)."""
+    if masks.ndim != 1 or masks.dtype.kind != "u":
+        raise ValueError(f"block masks must be a 1-D unsigned array, got {masks.dtype} of shape {masks.shape}")
     if masks.size and (masks.min() < 1 or masks.max() >= 1 << stride * stride):
         raise ValueError(f"block masks must be 1..{(1 << stride * stride) - 1}")
     bits = (masks[:, None].astype(np.int64) >> np.arange(stride * stride)) & 1
+    if bits.sum() > MAX_CELLS:
+        raise MessageError("oversized", f"{int(bits.sum())} cells in one map (at most {MAX_CELLS})")
     blk, b = np.nonzero(bits)
     keys = np.stack([bkeys[blk, 0] * stride + b // stride, bkeys[blk, 1] * stride + b % stride, bkeys[blk, 2]], axis=1)
     return keys, blk
@@ -418,10 +447,14 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
         keys = np.concatenate([first, first + np.cumsum(steps.T, axis=0)])
         if "block_masks" in a:   # a coarsened map: every cell of a block takes the block's label and evidence
             stride = int(h["map_stride"])
-            if int(h["blocks"]) == 0:   # an empty map: key_first is a placeholder
-                keys = keys[:0]
-            if not 1 < stride <= 4 or not len(a["block_masks"]) == len(keys) == int(h["blocks"]):
-                raise ValueError(f"{len(a['block_masks'])} block masks for {len(keys)} blocks of stride {stride}")
+            n = int(h["blocks"])
+            if n == 0:   # an empty map: key_first is a placeholder and no step may follow
+                keys = keys[:0] if steps.shape[1] == 0 else keys
+            per_block = [a[k] for k in ("wt_log4", "theta_idx", "team_labels") if k in a]
+            if not 1 < stride <= 4 or not len(a["block_masks"]) == len(keys) == n \
+                    or any(len(v) != n for v in per_block):
+                raise ValueError(f"{len(a['block_masks'])} block masks and {len(keys)} block keys for {n} blocks "
+                                 f"of stride {stride} (and {[len(v) for v in per_block]} block values)")
             keys, blk = expand_blocks(keys, a["block_masks"], stride)
             a = {k: (v[blk] if k in ("wt_log4", "theta_idx", "team_labels") else v) for k, v in a.items()}
         ids = pack_cells(keys)
@@ -430,6 +463,8 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
     else:
         ids = a["cell_ids"].astype(np.int64)
     M = len(ids)
+    if "wt_log4" in a and (a["wt_log4"].dtype != np.uint8 or a["wt_log4"].max(initial=0) > WT_LOG4_MAX):
+        raise ValueError(f"word-total bins must be uint8 ≤ {WT_LOG4_MAX}")
     wt = 4.0 ** a["wt_log4"].astype(np.float64) if "wt_log4" in a else \
         a["word_totals"].astype(np.float64) * float(h["wt_scale"])
     if "theta" in a:
@@ -505,6 +540,14 @@ def changed_cells(base: Snapshot, snap: Snapshot, cfg: CompressionConfig) -> np.
     known = b.cell_ids[j] == m.cell_ids
     if cfg.delta_cells == "new":
         return np.flatnonzero(~known)
+    if cfg.map_stride > 1:   # compare what a keyframe would deliver now; resend whole blocks
+        blk = map_blocks(m, np.arange(len(m.cell_ids)), cfg.map_stride)
+        moved = (blk.label[blk.inv] != b.labels()[j]) | (wt_log4(blk.total)[blk.inv] != wt_log4(b.word_totals[j]))
+        if blk.team is not None and b.team_labels is not None:
+            moved |= blk.team[blk.inv] != b.team_labels[j]
+        resend = np.zeros(len(blk.ids), bool)
+        resend[blk.inv[~known | moved]] = True
+        return np.flatnonzero(resend[blk.inv])
     moved = m.labels() != b.labels()[j]
     if cfg.map_coding == "sorted":
         moved |= wt_log4(m.word_totals) != wt_log4(b.word_totals[j])
