@@ -394,3 +394,17 @@ def test_new_cells_deltas_keep_the_keyframes_labels_of_old_cells():
     np.testing.assert_array_equal(ids, ids0)
     np.testing.assert_array_equal(labels[:60], labels_key)     # old cells: the keyframe's labels
     np.testing.assert_array_equal(labels[60:], labels0[60:])   # new cells: their own
+
+
+def test_coarse_map_of_cells_far_apart_steps_in_int32():
+    from models.cells import cell_centres, pack_cells
+    from train.snapshot import LocalMap, Snapshot
+    ids = pack_cells(np.array([[0, 0, 0], [80_001, 3, 0], [-90_000, -70_000, 1]]))
+    theta = np.eye(6, dtype=np.float32)[[1, 2, 3]]
+    lm = LocalMap(ids, cell_centres(ids, 0.8).astype(np.float32), np.array([5, 6, 7], np.float32), theta)
+    s = Snapshot("r00", 1, 1.0, "vocab-A", 0.8, make_snapshot().descriptor, lm)
+    h, a = unpack_message(Encoder("m", CompressionConfig(theta_top=1, map_coding="sorted", map_stride=2)).encode(s))
+    assert a["cell_steps"].dtype == np.int32
+    ids_d, labels, _ = _by_id(decode_snapshot(h, a).local_map)
+    np.testing.assert_array_equal(ids_d, np.sort(ids))
+    np.testing.assert_array_equal(labels, lm.labels()[np.argsort(ids)])
