@@ -71,16 +71,14 @@ SETTINGS: dict[str, CompressionConfig] = {
                                      keyframe_every=5, **SORTED),
     "sorted, log8, top1, delta/5": C(top_words=1, map_coding="sorted", descriptor_coding="log8", codec="lzma",
                                      keyframe_every=5, **SORTED),
-    # below 4 kB: the descriptor in 4-bit codes, deltas that carry only the cells the keyframe lacks (the receiver
-    # keeps the keyframe's labels for the rest), descriptor rows resent only when they moved by more than delta_tol
+    # below 5 kB: the descriptor in 4-bit codes, deltas that carry only the cells the keyframe lacks (the receiver
+    # keeps the keyframe's labels for the rest)
     "sorted, log4, delta/5": C(map_coding="sorted", descriptor_coding="log4", codec="lzma", keyframe_every=5,
                                **SORTED),
     "sorted, log8, delta/5 new cells": C(map_coding="sorted", descriptor_coding="log8", codec="lzma",
                                          keyframe_every=5, delta_cells="new", **SORTED),
     "sorted, log4, delta/5 new cells": C(map_coding="sorted", descriptor_coding="log4", codec="lzma",
                                          keyframe_every=5, delta_cells="new", **SORTED),
-    "sorted, log4, delta/5 new cells, tol .25": C(map_coding="sorted", descriptor_coding="log4", codec="lzma",
-                                                  keyframe_every=5, delta_cells="new", delta_tol=0.25, **SORTED),
     # coarser maps: one label per 2 × 2 / 4 × 4 column block (every cell still arrives, via the block's mask)
     "sorted/2, log4, delta/5": C(map_coding="sorted", map_stride=2, descriptor_coding="log4", codec="lzma",
                                  keyframe_every=5, **SORTED),

@@ -48,6 +48,7 @@ LOG8_RANGE = np.log(1e7)   # log8 descriptors: values below 1e-7 × their row's 
 LOG4_RANGE = np.log(1e4)   # log4 (15 levels, within a factor 1.39): a coarser code over fewer decades, 2 a byte
 MAX_CELLS = 1 << 22        # cells one decoded map may hold (what the default size bound allows a map of cells)
 WT_LOG4_MAX = 60           # 4^60 still fits float32
+BLOCK_ARRAYS = ("wt_log4", "theta_idx", "team_labels")   # a coarse map's arrays with one row per block
 
 
 class MessageError(ValueError):
@@ -231,7 +232,7 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     out = {"tw_rows": rows.astype(np.uint16), "tw_scale": scale.astype(np.float32)}
     code = log8_encode if cfg.descriptor_coding == "log8" else (lambda v: v.astype(cfg.dtype))
     if cfg.descriptor_coding == "log4":   # word-major like log8, then two codes per byte
-        out["tw_log4_t"] = log4_pack(np.ascontiguousarray(log4_encode(sub / scale[:, None]).T))
+        out["tw_log4_t"] = log4_pack(log4_encode(sub / scale[:, None]).T)
         return out
     if cfg.top_words == 0 and cfg.word_mass >= 1.0:
         if cfg.descriptor_coding == "log8":   # word-major: one word's codes across topics sit together (~7 % smaller)
@@ -396,7 +397,8 @@ def map_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> Blocks:
         team = m.team_labels[sel][last]
     elif m.team_labels is not None:
         team = np.zeros(0, np.int64)
-    return Blocks(bids, inv, mask, votes.argmax(axis=1), np.bincount(inv, wt, len(bids)) / np.bincount(inv, minlength=len(bids)).clip(1), team)
+    mean_total = np.bincount(inv, wt, len(bids)) / np.bincount(inv, minlength=len(bids))   # no block is empty
+    return Blocks(bids, inv, mask, votes.argmax(axis=1), mean_total, team)
 
 
 def encode_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
@@ -450,13 +452,13 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float) ->
             n = int(h["blocks"])
             if n == 0:   # an empty map: key_first is a placeholder and no step may follow
                 keys = keys[:0] if steps.shape[1] == 0 else keys
-            per_block = [a[k] for k in ("wt_log4", "theta_idx", "team_labels") if k in a]
+            per_block = [a[k] for k in BLOCK_ARRAYS if k in a]
             if not 1 < stride <= 4 or not len(a["block_masks"]) == len(keys) == n \
                     or any(len(v) != n for v in per_block):
                 raise ValueError(f"{len(a['block_masks'])} block masks and {len(keys)} block keys for {n} blocks "
                                  f"of stride {stride} (and {[len(v) for v in per_block]} block values)")
             keys, blk = expand_blocks(keys, a["block_masks"], stride)
-            a = {k: (v[blk] if k in ("wt_log4", "theta_idx", "team_labels") else v) for k, v in a.items()}
+            a = {k: (v[blk] if k in BLOCK_ARRAYS else v) for k, v in a.items()}
         ids = pack_cells(keys)
     elif "cell_keys" in a:
         ids = pack_cells(a["cell_keys"].astype(np.int64) + np.asarray(h["key_origin"], np.int64))
