@@ -12,7 +12,7 @@ import hashlib
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ from eval.fusion import FusedMap, merge_own_topics, team_topics
 from eval.methods import FLOWBACK, LDA, PROTOCOL_METHODS, RECOMMENDED, get
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
-from eval.protocol import (ProtocolConfig, TeamInputs, frames_seen, fused_map, run_trial,
+from eval.protocol import (ProtocolConfig, TeamInputs, complete_trials, frames_seen, fused_map, run_trial,
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
 from data.dataset import read_info
@@ -44,19 +44,29 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def evaluate_dataset(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
-    """Everything for one dataset: trained runs → trials → summary dict (the results.json entry)."""
-    root, partial, tasks = dataset_tasks(dataset, out, cfg)
-    t0 = time.time()
-    log(f"{root.name}: {len(tasks)} tasks ({worker_count(cfg.runs)} at a time) under {root}")
-    run_tasks(tasks, worker_count(cfg.runs), log)
-    if any(t.fn is run_trial for t in tasks):
-        log(f"{root.name}: trained, fitted and fused in {time.time() - t0:.1f}s")
+def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict) -> list[Task]:
+    """Every dataset's tasks in one list, each followed by its summary task (results.json entry and figures, into
+    `entries`), so one pool keeps both cores busy across datasets: the next one's robots start while this one's
+    last trials, fit and summary run."""
+    tasks: list[Task] = []
+    for d in datasets:
+        root, partial, own = dataset_tasks(d, out, cfg)
+        base = len(tasks)
+        tasks += [replace(t, after=tuple(i + base for i in t.after)) for t in own]
+        name = read_info(d).name or Path(d).name
+        tasks.append(Task(f"{name}: summary and figures", summarise_dataset, (d, root, partial, out, cfg),
+                          after=tuple(range(base, len(tasks))),
+                          done=lambda result: entries.__setitem__(*result)))
+    return tasks
+
+
+def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
+    """(name, results.json entry) of a dataset whose runs, fits and trials are done; writes its figures."""
     runs = load_runs(dataset, root)
     gt = run_ground_truth(root)
     team = team_inputs(runs, cfg)
     done = load_partial(partial)
-    trials = [done[str(t)] for t in range(cfg.protocol.trials)]
+    trials = complete_trials([done[str(t)] for t in range(cfg.protocol.trials)], runs.final, cfg.protocol)
     single = single_scores(runs.single, gt, cfg.protocol.fusion)
     entry = {
         "ami": summarise_trials(trials),
@@ -216,16 +226,18 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     a.out.mkdir(parents=True, exist_ok=True)
     atomic_write(a.out / "config.json", lambda p: p.write_text(config_json(cfg)))
-    results = {"recommended": FLOWBACK, "datasets": {}}
-    t0 = time.time()
     for d in a.dataset:
         if not (d / "dataset.json").is_file():
             print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)
             return 2
-        name, entry = evaluate_dataset(d, a.out, cfg)
-        results["datasets"][name] = entry
-        write_results(results, a.out)
-    results["seconds"] = round(time.time() - t0, 1)
+    t0 = time.time()
+    entries: dict = {}
+    tasks = experiment_tasks(a.dataset, a.out, cfg, entries)
+    log(f"{len(tasks)} tasks for {len(a.dataset)} dataset(s), {worker_count(cfg.runs)} at a time")
+    run_tasks(tasks, worker_count(cfg.runs), log)
+    names = [read_info(d).name or Path(d).name for d in a.dataset]
+    results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},
+               "seconds": round(time.time() - t0, 1)}
     write_results(results, a.out)
     print((a.out / "table1.md").read_text())
     log(f"wrote {a.out}/results.json, table1.md and figures in {results['seconds']:.0f}s")

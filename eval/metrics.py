@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
-from sklearn.metrics import adjusted_mutual_info_score, normalized_mutual_info_score
 
 from data.geometry import backproject, pixel_grid, pixel_index
 from data.types import Frame
+from eval.ami import adjusted_mutual_info, ami_nmi
 from models.cells import cell_keys, pack_cells
 
 
@@ -103,8 +103,7 @@ def viewing_leak(cell_ids: np.ndarray, labels: np.ndarray, word_totals: np.ndarr
     if keep.sum() < 2:
         return 0.0, 0.0
     octile = word_total_octiles(np.asarray(word_totals, np.float64)[keep])
-    return (float(adjusted_mutual_info_score(octile, np.asarray(labels)[keep], average_method="max")),
-            float(adjusted_mutual_info_score(octile, truth[keep], average_method="max")))
+    return adjusted_mutual_info(octile, np.asarray(labels)[keep]), adjusted_mutual_info(octile, truth[keep])
 
 
 @dataclass
@@ -127,6 +126,5 @@ def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> 
     if keep.sum() < 2:
         return MapScore(0.0, 0.0, int(keep.sum()))
     t, p = truth[keep], labels[keep]
-    ami = adjusted_mutual_info_score(t, p, average_method="max")
-    nmi = normalized_mutual_info_score(t, p, average_method="geometric")
+    ami, nmi = ami_nmi(t, p)   # scikit-learn's scores, 9× faster (eval/ami.py)
     return MapScore(float(np.nan_to_num(ami)), float(np.nan_to_num(nmi)), int(keep.sum()))

@@ -67,15 +67,36 @@ def score_method(team: TeamInputs, chosen: Sequence[str], method: str, gt: CellG
     return score_map(fused.cell_ids, fused.labels, gt).ami
 
 
+def first_draw(streams: Sequence[str], n: int, trial: int, seed: int) -> int:
+    """The first trial that draws the same n robots as `trial` does. A fused map is a function of the chosen robots
+    alone, so that trial's scores are this one's: at n = N every trial draws the whole team."""
+    mine = robot_subset(streams, n, trial, seed)
+    return next(t for t in range(trial + 1) if robot_subset(streams, n, t, seed) == mine)
+
+
 def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolConfig) -> dict:
-    """{method: {n: ami}} for one trial over robot counts 1..N."""
+    """{method: {n: ami}} for one trial over robot counts 1..N, leaving out each n whose robots an earlier trial
+    drew (complete_trials fills those in)."""
     streams = sorted(team.final)
     n_max = min(cfg.max_robots or len(streams), len(streams))
     out: dict[str, dict[str, float]] = {m: {} for m in cfg.methods}
     for n in range(1, n_max + 1):
+        if first_draw(streams, n, trial, cfg.seed) != trial:
+            continue
         chosen = robot_subset(streams, n, trial, cfg.seed)
         for m in cfg.methods:
             out[m][str(n)] = score_method(team, chosen, m, gt, cfg.fusion)
+    return out
+
+
+def complete_trials(partial: Sequence[dict], streams: Sequence[str], cfg: ProtocolConfig) -> list[dict]:
+    """Every trial's {method: {n: ami}}, the robot counts run_trial left out copied from the trial that drew them."""
+    streams = sorted(streams)
+    n_max = min(cfg.max_robots or len(streams), len(streams))
+    out = []
+    for t in range(len(partial)):
+        out.append({m: {str(n): partial[first_draw(streams, n, t, cfg.seed)][m][str(n)] for n in range(1, n_max + 1)}
+                    for m in cfg.methods})
     return out
 
 

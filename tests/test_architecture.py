@@ -5,7 +5,7 @@ from eval.runs import PACKAGES, ROOT, imported_modules
 MAY_IMPORT = {"data": {"data"}, "models": {"data", "models"}, "train": {"data", "models", "train"},
               "clear": {"clear"}, "eval": set(PACKAGES)}
 # eval modules that are commands (a main) or benchmarks: the library never imports them
-EVAL_LIBRARY = {"methods", "fusion", "interleave", "metrics", "protocol", "report", "figures", "runs", "node_admission",
+EVAL_LIBRARY = {"ami", "methods", "fusion", "interleave", "metrics", "protocol", "report", "figures", "runs", "node_admission",
                 "node_cache", "node_outputs"}
 
 

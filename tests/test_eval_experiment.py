@@ -48,7 +48,23 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
 def test_rerun_reuses_runs_and_trials(tiny_report, capsys):
     _, _, argv = tiny_report
     assert experiment.main(argv) == 0
-    assert "fused in" not in capsys.readouterr().out  # every trial came from the partial results
+    out = capsys.readouterr().out
+    assert "robot run" not in out and "trial 0 done" not in out and "summary and figures done" in out
+
+
+def test_trials_score_each_draw_of_robots_once():
+    from eval.protocol import ProtocolConfig, complete_trials, first_draw, robot_subset
+    streams = [f"r{i:02d}" for i in range(5)]
+    cfg = ProtocolConfig(trials=6, methods=("id",))
+    assert all(first_draw(streams, 5, t, cfg.seed) == 0 for t in range(6))   # the whole team: trial 0 scores it
+    partial = []
+    for t in range(6):   # what run_trial keeps: only the draws no earlier trial made, scored by their robots
+        partial.append({"id": {str(n): hash(tuple(robot_subset(streams, n, t, cfg.seed))) for n in range(1, 6)
+                               if first_draw(streams, n, t, cfg.seed) == t}})
+    assert "5" not in partial[1]["id"] and sum(len(p["id"]) for p in partial) < 30
+    full = complete_trials(partial, streams, cfg)
+    for t in range(6):
+        assert full[t]["id"] == {str(n): hash(tuple(robot_subset(streams, n, t, cfg.seed))) for n in range(1, 6)}
 
 
 def test_a_corrupt_partial_file_is_set_aside_not_trusted(tmp_path):

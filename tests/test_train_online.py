@@ -247,3 +247,17 @@ def test_a_checkpoint_of_the_dense_map_era_still_loads():
     m = checkpoint_cell_map({"map_ids": ids, "map_counts": counts, "V": 2, "cell_size": 0.8}, None)
     assert np.array_equal(m.ids, ids.numpy()) and np.array_equal(m.csr().toarray(), counts.numpy())
     assert np.array_equal(m.neighbour_counts(np.arange(3), 1), [[1., 0.], [0., 2.], [0., 0.]])
+
+
+def test_a_step_that_leaves_a_parameter_non_finite_is_rolled_back(vocab, tmp_path, monkeypatch):
+    import train.online as online
+
+    class Poisoning(OnlineTopicModule):   # the third step's update writes a NaN into one weight
+        def parameters_finite(self):
+            if self.stats["steps"] == 2 and not self.stats["nan_steps"]:
+                next(self.model.parameters()).data.view(-1)[0] = float("nan")
+            return super().parameters_finite()
+    monkeypatch.setattr(online, "OnlineTopicModule", Poisoning)
+    m = train_on_payloads(fresh_payloads(vocab), cfg_for(tmp_path), vocab.size, vocab.hash)
+    assert m.stats["nan_steps"] == 1 and m.stats["steps"] > 2
+    assert all(torch.isfinite(p).all() for p in m.model.parameters())

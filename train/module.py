@@ -54,7 +54,7 @@ class OnlineTopicModule(L.LightningModule):
         self.last_index, self.last_t = -1, 0.0
         self.stats = {"steps": 0, "nan_steps": 0, "no_depth_frames": 0, "bad_frames": 0,
                       "nan_feature_locations": 0, "resume_skipped": 0}
-        self._good_state = None
+        self._good_state, self._state_refs = None, []   # last good step's weights and buffers; the live ones
 
     def configure_optimizers(self):
         t = self.cfg.train
@@ -94,15 +94,29 @@ class OnlineTopicModule(L.LightningModule):
         return x, nb
 
     def model_state(self) -> list:
-        """Copies of all weights and buffers (BatchNorm running stats change in a forward pass too)."""
-        return [t.detach().clone() for t in self.model.state_dict().values()]
+        """All weights and buffers, by reference (BatchNorm running stats change in a forward pass too)."""
+        return list(self.model.state_dict().values())
+
+    def keep_good_state(self) -> None:
+        """Copy the weights and buffers into the last-good-step buffers (allocated at the first step)."""
+        if self._good_state is None:
+            self._state_refs = self.model_state()
+            self._good_state = [t.detach().clone() for t in self._state_refs]
+            return
+        for good, t in zip(self._good_state, self._state_refs):
+            good.copy_(t)
+
+    def parameters_finite(self) -> bool:
+        """One check over every parameter (a check per tensor cost ~5 % of a step)."""
+        return bool(torch.isfinite(torch.cat([p.detach().reshape(-1) for p in self.model.parameters()])).all())
 
     def optimisation_step(self, rows: np.ndarray):
         """One Adam step; a non-finite loss or parameter rolls back to the state after the last good step."""
         opt = self.optimizers()
         if self._good_state is None:   # first step (or first after a resume): the current state is the good one
-            self._good_state = self.model_state()
-        self.model.train()
+            self.keep_good_state()
+        if not self.model.training:   # train() walks every submodule: only after a snapshot's eval()
+            self.model.train()
         x, nb = self.batch_tensors(rows)
         if not bool(self.model.decoder_ready):
             self.model.init_decoder(torch.from_numpy(self.cell_map.word_frequency())[None, :])
@@ -113,9 +127,9 @@ class OnlineTopicModule(L.LightningModule):
         self.manual_backward(out["loss"])
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         opt.step()
-        if not all(torch.isfinite(p).all() for p in self.model.parameters()):
+        if not self.parameters_finite():
             return self.rollback("parameters", reset_optimiser=True)   # the bad gradient is in the moments
-        self._good_state = self.model_state()
+        self.keep_good_state()
         self.stats["steps"] += 1
         return out["loss"].detach()
 
@@ -124,7 +138,7 @@ class OnlineTopicModule(L.LightningModule):
         self.stats["nan_steps"] += 1
         log.warning("robot %s: non-finite %s at frame %d; step skipped (%d so far)", self.cfg.robot, what,
                     self.frames_seen, self.stats["nan_steps"])
-        for t, good in zip(self.model.state_dict().values(), self._good_state):
+        for t, good in zip(self.model_state(), self._good_state):
             t.copy_(good)
         if reset_optimiser:
             self.optimizers().optimizer.state.clear()
