@@ -268,7 +268,10 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
     waiting, running = list(range(len(tasks))), {}
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         while waiting or running:
-            for i in [i for i in waiting if finished.issuperset(tasks[i].after)]:
+            # at most `workers` in flight: the pool runs what it is given first come first served, so a task
+            # handed over early (the next dataset's robots) would go ahead of one listed before it that is
+            # ready later (this dataset's LDA fits)
+            for i in [i for i in waiting if finished.issuperset(tasks[i].after)][:workers - len(running)]:
                 waiting.remove(i)
                 running[pool.submit(one_thread, *call(tasks[i]))] = i
             done, _ = wait(running, return_when=FIRST_COMPLETED)

@@ -36,3 +36,13 @@ def test_a_task_after_a_later_one_is_refused(tmp_path):
     with pytest.raises(ValueError, match="after tasks listed before it"):
         run_tasks([Task("x", _mark, (tmp_path / "l", "x", []), after=(1,)), Task("y", _mark, (tmp_path / "l", "y", []))],
                   1, progress=lambda s: None)
+
+
+def test_a_task_listed_first_goes_first_once_ready(tmp_path):
+    """b is ready only when a finishes, but it is listed before d and e: it must start before them although
+    they were ready from the start (a pool given every ready task at once would run them first)."""
+    log = tmp_path / "log"
+    spec = [("a", (), 0.6), ("b", (0,), 0.0), ("c", (), 0.4), ("d", (), 0.4), ("e", (), 0.4)]
+    run_tasks([Task(n, _mark, (log, n, [], pause), after) for n, after, pause in spec], 2, progress=lambda s: None)
+    order = log.read_text().split()
+    assert order.index("b") < order.index("e"), order
