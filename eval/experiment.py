@@ -44,20 +44,23 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict) -> list[Task]:
-    """Every dataset's tasks in one list, each followed by its summary task (results.json entry and figures, into
-    `entries`), so one pool keeps both cores busy across datasets: the next one's robots start while this one's
-    last trials, fit and summary run."""
+def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
+                     ) -> tuple[list[Task], list[str]]:
+    """(every dataset's tasks in one list, the datasets' names). Each dataset's tasks are followed by its summary
+    task (results.json entry and figures, into `entries` by name), so one pool keeps both cores busy across
+    datasets: the next one's robots start while this one's last trials, fit and summary run."""
     tasks: list[Task] = []
+    names: list[str] = []
     for d in datasets:
         root, partial, own = dataset_tasks(d, out, cfg)
         base = len(tasks)
         tasks += [replace(t, after=tuple(i + base for i in t.after)) for t in own]
         name = read_info(d).name or Path(d).name
+        names.append(name)
         tasks.append(Task(f"{name}: summary and figures", summarise_dataset, (d, root, partial, out, cfg),
                           after=tuple(range(base, len(tasks))),
                           done=lambda result: entries.__setitem__(*result)))
-    return tasks
+    return tasks, names
 
 
 def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
@@ -232,10 +235,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     t0 = time.time()
     entries: dict = {}
-    tasks = experiment_tasks(a.dataset, a.out, cfg, entries)
+    tasks, names = experiment_tasks(a.dataset, a.out, cfg, entries)
     log(f"{len(tasks)} tasks for {len(a.dataset)} dataset(s), {worker_count(cfg.runs)} at a time")
     run_tasks(tasks, worker_count(cfg.runs), log)
-    names = [read_info(d).name or Path(d).name for d in a.dataset]
     results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},
                "seconds": round(time.time() - t0, 1)}
     write_results(results, a.out)

@@ -93,14 +93,11 @@ class OnlineTopicModule(L.LightningModule):
         nb = torch.from_numpy(self.cell_map.neighbour_counts(rows, self.cfg.cells.neighbour_radius))
         return x, nb
 
-    def model_state(self) -> list:
-        """All weights and buffers, by reference (BatchNorm running stats change in a forward pass too)."""
-        return list(self.model.state_dict().values())
-
     def keep_good_state(self) -> None:
-        """Copy the weights and buffers into the last-good-step buffers (allocated at the first step)."""
+        """Copy the weights and buffers (BatchNorm running stats change in a forward pass too) into the
+        last-good-step buffers, allocated at the first step."""
         if self._good_state is None:
-            self._state_refs = self.model_state()
+            self._state_refs = list(self.model.state_dict().values())   # the live tensors, by reference
             self._good_state = [t.detach().clone() for t in self._state_refs]
             return
         for good, t in zip(self._good_state, self._state_refs):
@@ -138,7 +135,7 @@ class OnlineTopicModule(L.LightningModule):
         self.stats["nan_steps"] += 1
         log.warning("robot %s: non-finite %s at frame %d; step skipped (%d so far)", self.cfg.robot, what,
                     self.frames_seen, self.stats["nan_steps"])
-        for t, good in zip(self.model_state(), self._good_state):
+        for t, good in zip(self._state_refs, self._good_state):
             t.copy_(good)
         if reset_optimiser:
             self.optimizers().optimizer.state.clear()
