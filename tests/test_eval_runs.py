@@ -38,11 +38,22 @@ def test_a_task_after_a_later_one_is_refused(tmp_path):
                   1, progress=lambda s: None)
 
 
+def _mark_after(log, name, other):
+    """_mark once `other` has logged itself (polling, at most a minute): orders tasks by events, not by how fast
+    the workers started."""
+    for _ in range(600):
+        if log.exists() and other in log.read_text().split():
+            break
+        time.sleep(0.1)
+    return _mark(log, name, [other])
+
+
 def test_a_task_listed_first_goes_first_once_ready(tmp_path):
-    """b is ready only when a finishes, but it is listed before d and e: it must start before them although
-    they were ready from the start (a pool given every ready task at once would run them first)."""
+    """b is ready only when a finishes, but it is listed before d and e: it must start before e although d and e
+    were ready from the start (a pool given every ready task at once would queue them ahead of b)."""
     log = tmp_path / "log"
-    spec = [("a", (), 0.6), ("b", (0,), 0.0), ("c", (), 0.4), ("d", (), 0.4), ("e", (), 0.4)]
-    run_tasks([Task(n, _mark, (log, n, [], pause), after) for n, after, pause in spec], 2, progress=lambda s: None)
+    tasks = [Task("a", _mark, (log, "a", [])), Task("b", _mark, (log, "b", ["a"]), after=(0,)),
+             Task("c", _mark_after, (log, "c", "a")), Task("d", _mark, (log, "d", [])), Task("e", _mark, (log, "e", []))]
+    assert run_tasks(tasks, 2, progress=lambda s: None) == [True] * 5
     order = log.read_text().split()
     assert order.index("b") < order.index("e"), order
