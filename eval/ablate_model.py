@@ -21,7 +21,7 @@ from eval.experiment import leak_summary, log
 from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig
 from eval.metrics import score_map
 from eval.protocol import TeamInputs, score_method
-from eval.runs import RunConfig, ground_truth_for, robot_documents, train_dataset
+from eval.runs import RunConfig, ground_truth_for, team_documents, train_dataset
 
 
 def override(obj, dotted: str, text: str):
@@ -48,7 +48,7 @@ def score_variant(ds: Path, cfg: RunConfig) -> list[float]:
     runs = train_dataset(ds, cfg, progress=log, with_single=False)
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     snaps = runs.final
-    docs = {s: robot_documents(runs.run_dir(s), snap, cfg)[0] for s, snap in snaps.items()}
+    docs = {s: team_documents(runs.run_dir(s), snap, cfg) for s, snap in snaps.items()}
     team = TeamInputs(snaps, docs)
     every = sorted(snaps)
     per_robot = np.mean([score_map(s.local_map.cell_ids, s.local_map.labels(), gt).ami for s in snaps.values()])

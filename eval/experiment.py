@@ -28,7 +28,7 @@ from eval.protocol import (ProtocolConfig, TeamInputs, complete_trials, frames_s
 from eval.report import write_results
 from data.dataset import read_info
 from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
-                       lda_task, load_runs, robot_documents, robot_tasks, run_ground_truth, run_tasks,
+                       lda_task, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
                        worker_count)
 from train.teamtopics import as_received, encode_team, reinfer_with_team
 
@@ -145,7 +145,7 @@ def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
     """The final snapshots, plus what the flow-back and LDA rows need when they are among the methods (read from
     the runs' folders: the tasks wrote them)."""
     methods = cfg.protocol.methods
-    docs = {s: robot_documents(runs.run_dir(s), snap, cfg.runs)[0] for s, snap in runs.final.items()} \
+    docs = {s: team_documents(runs.run_dir(s), snap, cfg.runs) for s, snap in runs.final.items()} \
         if FLOWBACK in methods else None
     lda, single = None, None
     if LDA in methods:

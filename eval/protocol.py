@@ -18,7 +18,7 @@ class TeamInputs:
     """What a trial fuses, per stream: final snapshots, and for the flow-back and LDA rows the robots' cell
     documents and the LDA peer's snapshots, its single robot's too (None when those rows are not run)."""
     final: dict[str, Snapshot]
-    docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents (CSR)
+    docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents for the team re-inference (CSR)
     lda: dict[str, Snapshot] | None = None
     lda_single: Snapshot | None = None
 

@@ -74,13 +74,23 @@ def robot_cell_map(run_dir: Path) -> CellMap:
     return load_robot_map(checkpoint_path(run_dir))
 
 
-def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weight: float | None = None
+                    ) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(documents, counts) of a finished robot's cells in its final snapshot's cell order (what the robot itself
-    holds: the flow-back re-inference and the LDA peer run on them)."""
+    holds: the LDA peer runs on them); documents with the model's neighbour weight unless one is given."""
     cmap = robot_cell_map(run_dir)
     if not np.array_equal(cmap.ids, snap.local_map.cell_ids):
         raise ValueError(f"{run_dir}: checkpoint cells differ from the final snapshot's")
-    return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.csr()
+    w = cfg.robot.model.document_weight if neighbour_weight is None else neighbour_weight
+    return cmap.documents(cfg.robot.cells.neighbour_radius, w), cmap.csr()
+
+
+def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weight: float | None = None
+                   ) -> sp.csr_matrix:
+    """A finished robot's cell documents as it re-infers them under the team topics (the flow-back row); the
+    model's team neighbour weight unless one is given (the tuning sweeps)."""
+    w = cfg.robot.model.team_document_weight if neighbour_weight is None else neighbour_weight
+    return robot_documents(run_dir, snap, cfg, w)[0]
 
 
 def lda_path(run_dir: Path, cfg: RunConfig) -> Path:

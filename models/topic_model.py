@@ -33,13 +33,25 @@ class TopicModelConfig:
     kl_weight: float = 1.0
     input_norm: str = "hellinger"  # encoder input: sqrt of word proportions (length-invariant), or "log1p" counts
     doc_neighbour_weight: float = 0.5  # a cell's document: its words + this × its neighbours' (also in map inference)
+    team_neighbour_weight: float = 0.25  # the same, for the re-inference under the team topics (flow-back): pooled
+                                         # topics need less smoothing (0.25 > 0.5 on 8 of 8 training worlds, README)
     background_init: bool = True  # start every topic at the log word frequency of the first cells (+ noise)
     refine_iters: int = 20        # EM steps of θ under the decoder at map time (0 = the encoder's θ)
+
+    def __post_init__(self):
+        if not (self.doc_neighbour_weight >= 0 and self.team_neighbour_weight >= 0):
+            raise ValueError(f"model neighbour weights must be >= 0, got doc {self.doc_neighbour_weight}, team "
+                             f"{self.team_neighbour_weight}")
 
     @property
     def document_weight(self) -> float:
         """Weight of the neighbours' words in a cell's document (0 when neighbours are not used)."""
         return float(self.doc_neighbour_weight) if self.neighbour_input else 0.0
+
+    @property
+    def team_document_weight(self) -> float:
+        """Weight of the neighbours' words in a cell's document when it is re-inferred under team topics."""
+        return float(self.team_neighbour_weight) if self.neighbour_input else 0.0
 
 
 def laplace_prior(alpha: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

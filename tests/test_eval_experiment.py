@@ -98,6 +98,13 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
     rows = [line for line in out.splitlines() if line.startswith("| K=")]
     assert len(rows) == 3 and "best: K=" in out   # τ 0.75, 0.8 and the stable τ
     assert len(list((root / "runs").glob("env2-small-seed7-*"))) == 1  # the experiment's runs were reused
+    # the flow-back map, crossed with the team re-inference's neighbour weights: 2 τ candidates × 2 weights
+    assert tune_fusion.main(argv[:4] + ["--taus", "0.8", "--flowback", "--team-weights", "0", "0.25",
+                                        "--only-default-kind", "--robots", "4", "--trials", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| K=")]
+    assert len(rows) == 4 and sum("team_weight=0.25" in r for r in rows) == 2
+    with pytest.raises(SystemExit):
+        tune_fusion.main(argv + ["--team-weights", "0.25"])     # the weights only mean something with --flowback
 
 
 def test_ablation_script_overrides_robot_settings_and_scores_them(tiny_report, capsys):

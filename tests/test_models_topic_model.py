@@ -59,6 +59,14 @@ def test_neighbour_input_can_be_switched_off():
     assert torch.isfinite(m.loss(x, torch.full_like(x, float("nan")))["loss"])
 
 
+def test_neighbour_weights_of_documents_are_checked_and_off_without_neighbours():
+    cfg = TopicModelConfig()
+    assert (cfg.document_weight, cfg.team_document_weight) == (0.5, 0.25)
+    assert TopicModelConfig(neighbour_input=False).team_document_weight == 0.0
+    with pytest.raises(ValueError, match="neighbour weights"):
+        TopicModelConfig(team_neighbour_weight=-0.1)
+
+
 def test_encoder_input_does_not_depend_on_how_many_words_a_cell_holds():
     from models.topic_model import encoder_input
     x = torch.poisson(torch.rand(5, 12) * 3) + 1

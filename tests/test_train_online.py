@@ -213,6 +213,11 @@ def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_
     assert set(np.unique(lm.team_labels)) <= {0, 1, 2}
     back = Snapshot.load(tmp_path / "run" / "final_snapshot.npz")   # the file format keeps them
     assert back.local_map.team_round == 41 and np.array_equal(back.local_map.team_labels, lm.team_labels)
+    # the experiment's flow-back row re-infers the same documents as the robot does
+    from eval.runs import RunConfig, team_documents
+    from train.teamtopics import reinfer_with_team
+    docs = team_documents(tmp_path / "run", back, RunConfig(robot=cfg_for(tmp_path)))
+    assert np.array_equal(reinfer_with_team(docs, team).argmax(axis=1), lm.team_labels)
 
 
 def test_periodic_snapshots_bound_their_work_and_the_final_one_refreshes_every_cell(vocab, tmp_path):

@@ -220,7 +220,7 @@ class OnlineTopicModule(L.LightningModule):
                         team.round)
             return None, -1
         m, c = self.cfg.model, self.cfg.cells
-        docs = self.cell_map.documents(c.neighbour_radius, m.document_weight)
+        docs = self.cell_map.documents(c.neighbour_radius, m.team_document_weight)
         return reinfer_with_team(docs, team).argmax(axis=1).astype(np.int64), int(team.round)
 
     # --- checkpoints: the cell map and counters travel with the Lightning checkpoint --------------------------
