@@ -11,6 +11,7 @@ import itertools
 import json
 import multiprocessing
 import os
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -261,18 +262,20 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
             raise ValueError(f"task {t.name!r} must come after tasks listed before it, got {t.after}")
     out: list = [None] * len(tasks)
     finished: set[int] = set()
+    began: dict[int, float] = {}   # wall clock at hand-over: with at most `workers` in flight, when it starts
 
     def finish(i: int, result) -> None:
         out[i] = result
         finished.add(i)
         if tasks[i].done is not None:
             tasks[i].done(result)
-        progress(f"{tasks[i].name} done ({len(finished)}/{len(tasks)})")
+        progress(f"{tasks[i].name} done in {time.perf_counter() - began[i]:.1f} s ({len(finished)}/{len(tasks)})")
 
     def call(t: Task) -> tuple:
         return (t.fn, *(t.args() if callable(t.args) else t.args))
     if workers <= 1 or len(tasks) <= 1:
         for i, t in enumerate(tasks):
+            began[i] = time.perf_counter()
             finish(i, one_thread(*call(t)))
         return out
     waiting, running = list(range(len(tasks))), {}
@@ -283,6 +286,7 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
             # ready later (this dataset's LDA fits)
             for i in [i for i in waiting if finished.issuperset(tasks[i].after)][:workers - len(running)]:
                 waiting.remove(i)
+                began[i] = time.perf_counter()
                 running[pool.submit(one_thread, *call(tasks[i]))] = i
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in done:
