@@ -57,3 +57,13 @@ def test_a_task_listed_first_goes_first_once_ready(tmp_path):
     assert run_tasks(tasks, 2, progress=lambda s: None) == [True] * 5
     order = log.read_text().split()
     assert order.index("b") < order.index("e"), order
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_each_task_reports_how_long_it_took(tmp_path, workers):
+    """The log line of a task gives its own duration (the README's protocol breakdown is read from it)."""
+    lines = []
+    run_tasks([Task("slow", _mark, (tmp_path / "l", "slow", [], 0.3)), Task("quick", _mark, (tmp_path / "l", "quick", []))],
+              workers, progress=lines.append)
+    took = {ln.split(" done in ")[0]: float(ln.split(" done in ")[1].split(" s ")[0]) for ln in lines}
+    assert set(took) == {"slow", "quick"} and took["slow"] >= 0.3 and all(ln.endswith("/2)") for ln in lines)
