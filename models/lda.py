@@ -40,7 +40,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     """E-step: (γ, exp E[log θ]) iterated from `gamma`; a document stops once its mean |Δγ| < DOC_TOL and keeps
     the γ it stopped at. Most documents stop late and a few at every step, so the working rows (and their CSR and
     gather plan) are cut down only once COMPACT of them still iterate: stopped rows in between are computed and
-    their result dropped, which costs less than copying the matrix at every step (1.2× on a team robot's fit)."""
+    their result dropped, which costs less than copying the matrix at every step (1.13–1.16× per fit)."""
     gamma, beta_t = gamma.copy(), np.ascontiguousarray(exp_beta.T)     # (V, K): word rows gather fast
     exp_theta = dirichlet_expectation(gamma)
     rows, xw = np.arange(x.shape[0]), x
