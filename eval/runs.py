@@ -70,20 +70,19 @@ class DatasetRuns:
         return self.root / stream
 
 
-def robot_cell_map(run_dir: Path) -> CellMap:
-    """A finished robot's cell map (counts per cell), from its last checkpoint."""
-    return load_robot_map(checkpoint_path(run_dir))
-
-
-def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weight: float | None = None
-                    ) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """(documents, counts) of a finished robot's cells in its final snapshot's cell order (what the robot itself
-    holds: the LDA peer runs on them); documents with the model's neighbour weight unless one is given."""
-    cmap = robot_cell_map(run_dir)
+def robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
+    """A finished robot's cell map (counts per cell) from its last checkpoint, checked to hold its final snapshot's
+    cells in the same order (what the robot itself holds)."""
+    cmap = load_robot_map(checkpoint_path(run_dir))
     if not np.array_equal(cmap.ids, snap.local_map.cell_ids):
         raise ValueError(f"{run_dir}: checkpoint cells differ from the final snapshot's")
-    w = cfg.robot.model.document_weight if neighbour_weight is None else neighbour_weight
-    return cmap.documents(cfg.robot.cells.neighbour_radius, w), cmap.csr()
+    return cmap
+
+
+def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """(documents with the model's neighbour weight, counts) of a finished robot's cells: the LDA peer's input."""
+    cmap = robot_cell_map(run_dir, snap)
+    return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.csr()
 
 
 def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weight: float | None = None
@@ -91,7 +90,7 @@ def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weig
     """A finished robot's cell documents as it re-infers them under the team topics (the flow-back row); the
     model's team neighbour weight unless one is given (the tuning sweeps)."""
     w = cfg.robot.model.team_document_weight if neighbour_weight is None else neighbour_weight
-    return robot_documents(run_dir, snap, cfg, w)[0]
+    return robot_cell_map(run_dir, snap).documents(cfg.robot.cells.neighbour_radius, w)
 
 
 def lda_path(run_dir: Path, cfg: RunConfig) -> Path:

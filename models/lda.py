@@ -44,7 +44,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     gamma, beta_t = gamma.copy(), np.ascontiguousarray(exp_beta.T)     # (V, K): word rows gather fast
     exp_theta = dirichlet_expectation(gamma)
     rows, xw = np.arange(x.shape[0]), x
-    g, et, going = gamma, exp_theta.copy(), np.ones(x.shape[0], bool)
+    g, et, going = gamma, exp_theta, np.ones(x.shape[0], bool)   # written back into gamma, exp_theta
     plan, ratio = gather_plan(xw), xw.copy()
     for _ in range(DOC_ITERS):
         np.divide(xw.data, stored_mixture(xw, et, beta_t, plan=plan), out=ratio.data)   # x / p(w | θ), in place
