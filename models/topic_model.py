@@ -5,8 +5,8 @@ many words a cell holds) → logistic-normal posterior N(mu, diag σ²) over the
 approximation of Dirichlet(α). Decoder: p(w | θ) = θ · softmax(B), so topic k's word distribution is
 φ_k = softmax(B_k), started at the observed word frequency. Collapse guards (AVITM): batch-norm without scale on
 mu and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
-Map inference is semi-amortised: the encoder's θ starts a few EM steps of θ under the decoder's topics, on the
-cell's words plus half its neighbours' (ROST's spatial prior), so a cell's label rests on its evidence.
+Map inference is semi-amortised: the encoder's θ starts EM of θ (SQUAREM-accelerated) under the decoder's topics,
+on the cell's words plus half its neighbours' (ROST's spatial prior), so a cell's label rests on its evidence.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ class TopicModelConfig:
     team_neighbour_weight: float = 0.25  # the same, for the re-inference under the team topics (flow-back): pooled
                                          # topics need less smoothing (0.25 > 0.5 on 8 of 8 training worlds, README)
     background_init: bool = True  # start every topic at the log word frequency of the first cells (+ noise)
-    refine_iters: int = 20        # EM steps of θ under the decoder at map time (0 = the encoder's θ)
+    refine_iters: int = 20        # EM steps of θ under the decoder at map time, SQUAREM-accelerated (0: encoder's θ)
 
     def __post_init__(self):
         if not (self.doc_neighbour_weight >= 0 and self.team_neighbour_weight >= 0):
@@ -153,14 +153,41 @@ class TopicModel(nn.Module):
         return {"loss": loss, "rec": rec.mean(), "kl": kl.mean()}
 
 
+def em_step(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, has_words: torch.Tensor) -> torch.Tensor:
+    """One EM step of each document's topic proportions with the topics φ fixed (LDA's E-step with a flat prior):
+    θ_k ← θ_k Σ_w x_w φ_kw / p(w | θ), renormalised; rows without words keep their θ."""
+    p_w = (theta @ phi).clamp_min(1e-12)
+    new = theta * ((docs / p_w) @ phi.t())
+    return torch.where(has_words, new / new.sum(dim=1, keepdim=True).clamp_min(1e-12), theta)
+
+
+def squarem_point(theta: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor, max_step: float = 3.0) -> torch.Tensor:
+    """SQUAREM's extrapolation (Varadhan & Roland 2008, scheme S3) from θ along two EM steps θ → t1 → t2, per row,
+    in log θ (so the point stays on the simplex without clipping), its step length α bounded to [−max_step, −1]
+    (α = −1 is t2 itself). Unbounded, or clipped in θ, it overshot on cells of few words (scratch, planted
+    mixtures: some ended below plain EM for thousands of steps); the bound 3 was chosen by the fused map on the
+    training worlds (3 and 4 both meet the leak bound; 3 keeps the map of τ = 0.5, README)."""
+    l0, l1, l2 = theta.clamp_min(1e-30).log(), t1.clamp_min(1e-30).log(), t2.clamp_min(1e-30).log()
+    r, v = l1 - l0, l2 - 2 * l1 + l0
+    norm_r = torch.linalg.vector_norm(r, dim=1, keepdim=True)
+    alpha = (-norm_r / torch.linalg.vector_norm(v, dim=1, keepdim=True).clamp_min(1e-12)).clamp(-max_step, -1.0)
+    return torch.softmax(l0 - 2 * alpha * r + alpha * alpha * v, dim=1)
+
+
 def refine_theta(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, iters: int) -> torch.Tensor:
-    """EM for each document's topic proportions with the topics φ fixed (maximum likelihood, LDA's E-step with
-    a flat prior): θ_k ← θ_k Σ_w x_w φ_kw / p(w | θ), renormalised. Cells with no words keep their θ."""
+    """Each document's maximum-likelihood θ under the topics φ, from `theta`, in `iters` EM steps accelerated by
+    SQUAREM: cycles of two steps, an extrapolation along them and one step from there, then plain steps for what
+    is left. Plain EM creeps to its fixed point, and 20 plain steps stop short of it by how many words a cell
+    holds (README: the viewing leak); 20 accelerated steps get as far as 40–100 plain ones, for the same cost."""
     has_words = docs.sum(dim=1, keepdim=True) > 0
-    for _ in range(iters):
-        p_w = (theta @ phi).clamp_min(1e-12)
-        new = theta * ((docs / p_w) @ phi.t())
-        theta = torch.where(has_words, new / new.sum(dim=1, keepdim=True).clamp_min(1e-12), theta)
+    done = 0
+    while done + 3 <= iters:
+        t1 = em_step(phi, docs, theta, has_words)
+        t2 = em_step(phi, docs, t1, has_words)
+        theta = em_step(phi, docs, torch.where(has_words, squarem_point(theta, t1, t2), theta), has_words)
+        done += 3
+    for _ in range(iters - done):
+        theta = em_step(phi, docs, theta, has_words)
     return theta
 
 

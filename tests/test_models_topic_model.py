@@ -90,6 +90,38 @@ def test_em_refinement_recovers_planted_topic_mixtures():
     assert torch.allclose(empty, start[:1])   # a cell with no words keeps its start
 
 
+def test_accelerated_em_gets_further_than_plain_em_and_never_behind_it():
+    """20 SQUAREM-accelerated steps get further towards the maximum likelihood than 40 plain EM steps, and no
+    cell ends behind 20 plain steps (the unbounded or θ-clipped extrapolation left some far behind), on cells of
+    few and many words under K = 16 overlapping topics (the map θ's regime)."""
+    from models.topic_model import em_step, refine_theta
+    g = torch.Generator().manual_seed(1)
+    K, V, M = 16, 200, 400
+    phi = torch.distributions.Dirichlet(torch.full((V,), 0.3)).sample((K,)).double()
+    truth = torch.distributions.Dirichlet(torch.full((K,), 0.3)).sample((M,)).double()
+    n = torch.randint(10, 400, (M,), generator=g)
+    docs = torch.stack([torch.multinomial(t @ phi, int(k), replacement=True, generator=g).bincount(minlength=V)
+                        for t, k in zip(truth, n)]).double()
+    docs[0] = 0
+    start = torch.full((M, K), 1 / K, dtype=torch.float64)
+
+    def loglik(th):   # per cell
+        return (docs * torch.log(th @ phi)).sum(1)
+
+    def plain(steps):
+        th, has = start, docs.sum(1, keepdim=True) > 0
+        for _ in range(steps):
+            th = em_step(phi, docs, th, has)
+        return th
+
+    fast = refine_theta(phi, docs, start, 20)
+    assert float(loglik(plain(20)).sum()) < float(loglik(plain(40)).sum()) < float(loglik(fast).sum())
+    assert bool((loglik(fast) >= loglik(plain(20)) - 1e-9).all())
+    assert torch.allclose(fast.sum(1), torch.ones(M, dtype=torch.float64)) and bool((fast >= 0).all())
+    assert torch.equal(fast[0], start[0])                       # no words: keeps its start
+    assert torch.equal(refine_theta(phi, docs, start, 0), start)
+
+
 def test_decoder_starts_at_the_observed_word_frequency():
     torch.manual_seed(0)
     m = TopicModel(6, TopicModelConfig(num_topics=50, hidden=4, background_init=True))

@@ -55,9 +55,13 @@ def floored_distributions(x: np.ndarray) -> np.ndarray:
     return (x / x.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
-def reinfer_with_team(docs, team: TeamTopics, iters: int = 30) -> np.ndarray:
-    """θ (M, m) of a robot's cells over the team topics: EM from a flat start on each cell's document
-    (its words + half its neighbours', as the robot's own map inference; dense or CSR)."""
+TEAM_EM_STEPS = 10   # the flow-back map on the 8 training worlds: 0.836 at 5, 10 and 30 steps, 0.837 at 15 and 20
+
+
+def reinfer_with_team(docs, team: TeamTopics, iters: int = TEAM_EM_STEPS) -> np.ndarray:
+    """θ (M, m) of a robot's cells over the team topics: plain EM from a flat start on each cell's document
+    (its words + its neighbours' at the team weight; dense or CSR). Only the argmax is used; it settles within a few
+    steps from a flat start, so more steps (or SQUAREM, as the robot's own map θ) buy nothing but time."""
     theta0 = np.full((docs.shape[0], team.num_topics), 1.0 / team.num_topics, np.float32)
     # float32: 1.5× faster than float64, the same argmax on every cell of the paper worlds' robots
     return refine_theta_sparse(team.topic_word.astype(np.float32), sp.csr_matrix(docs), theta0, iters)
