@@ -3,8 +3,8 @@
 Encoder: a cell's word proportions and its cross-neighbours' (square roots, so the input does not depend on how
 many words a cell holds) → logistic-normal posterior N(mu, diag σ²) over the softmax basis. Prior: Laplace
 approximation of Dirichlet(α). Decoder: p(w | θ) = θ · softmax(B), so topic k's word distribution is
-φ_k = softmax(B_k), started at the observed word frequency. Collapse guards (AVITM): batch-norm without scale on
-mu and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
+φ_k = softmax(B_k), started near uniform (or at the observed word frequency). Collapse guards (AVITM): batch-norm
+without scale on mu and logvar, dropout in the encoder and on θ, Adam with β1 = 0.99 (set in train/).
 Map inference is semi-amortised: the encoder's θ starts EM of θ (SQUAREM-accelerated) under the decoder's topics,
 on the cell's words plus half its neighbours' (ROST's spatial prior), so a cell's label rests on its evidence.
 """
@@ -35,7 +35,8 @@ class TopicModelConfig:
     doc_neighbour_weight: float = 0.5  # a cell's document: its words + this × its neighbours' (also in map inference)
     team_neighbour_weight: float = 0.25  # the same, for the re-inference under the team topics (flow-back): pooled
                                          # topics need less smoothing (0.25 > 0.5 on 8 of 8 training worlds, README)
-    background_init: bool = True  # start every topic at the log word frequency of the first cells (+ noise)
+    background_init: bool = False  # True: every topic starts at the log word frequency of the first cells (+ noise);
+                                   # False: near uniform, better on 12 training worlds with the SQUAREM map θ (README)
     refine_iters: int = 20        # EM steps of θ under the decoder at map time, SQUAREM-accelerated (0: encoder's θ)
 
     def __post_init__(self):
@@ -164,8 +165,8 @@ def em_step(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, has_word
 def squarem_point(theta: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor, max_step: float = 3.0) -> torch.Tensor:
     """SQUAREM's extrapolation (Varadhan & Roland 2008, scheme S3) from θ along two EM steps θ → t1 → t2, per row,
     in log θ (so the point stays on the simplex without clipping), its step length α bounded to [−max_step, −1]
-    (α = −1 is t2 itself). Unbounded, or clipped in θ, it overshot on cells of few words (scratch, planted
-    mixtures: some ended below plain EM for thousands of steps); the bound 3 was chosen by the fused map on the
+    (α = −1 is t2 itself). Unbounded, or clipped in θ, it overshot (scratch, planted mixtures: after 20 or even 99
+    steps some cells were behind plain EM's same number of steps); the bound 3 was chosen by the fused map on the
     training worlds (3 and 4 both meet the leak bound; 3 keeps the map of τ = 0.5, README)."""
     l0, l1, l2 = theta.clamp_min(1e-30).log(), t1.clamp_min(1e-30).log(), t2.clamp_min(1e-30).log()
     r, v = l1 - l0, l2 - 2 * l1 + l0
