@@ -107,9 +107,9 @@ class TopicModel(nn.Module):
 
     @torch.no_grad()
     def init_decoder(self, counts: torch.Tensor) -> None:
-        """Topics start at the observed word frequency plus noise: a uniform start leaves the decoder far from the
-        data (e.g. 92 % of its mass on visual words where cells hold one third), and Adam needs thousands of
-        steps to move it."""
+        """With `background_init`: topics start at the observed word frequency plus noise, not near uniform (which
+        keeps e.g. 92 % of their mass on visual words where cells hold one third for thousands of Adam steps). Not
+        the default: with the SQUAREM map θ the uniform start maps better on the training worlds (README)."""
         freq = counts.sum(dim=0) + 0.5
         self.B.copy_(torch.log(freq / freq.sum())[None, :] + 0.5 * torch.randn_like(self.B))
         self.decoder_ready.fill_(True)
