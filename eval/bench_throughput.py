@@ -2,7 +2,9 @@
 (words + cells + model steps + its periodic snapshots and checkpoints; word cache off) and the TorchScript onboard
 path. One robot over the `paper` world's 12 parts in sequence, rendered on the fly (render time is excluded: it is
 the simulator's cost, not the robot's). Targets: ≥ 10 frames/s per robot, and the time per frame at the last window
-within 1.2× of the first. Prints a table, writes it as JSON with --out.
+within 1.2× of the first. At every window's edges a fixed probe (the CNN on one fixed frame, excluded from the
+robot's time) measures how fast the machine is then, so a ratio can be read at a steady machine speed as well.
+Prints a table, writes it as JSON with --out.
 
     python eval/bench_throughput.py [--frames 10000] [--window 100] [--out reports/throughput.json]
 """
@@ -25,11 +27,13 @@ def memory_mb() -> tuple[float, float]:
 
 
 class TimedFrames:
-    """Frames of a stream, recording when the robot asks for each one and how long rendering it took."""
+    """Frames of a stream, recording when the robot asks for each one and the time spent outside the robot on it:
+    rendering, and at the curve's window edges the machine-speed probe."""
 
-    def __init__(self, stream, n: int):
+    def __init__(self, stream, n: int, probe=None, probe_at=()):
         self.stream, self.n = stream, n
-        self.asked, self.render_s, self.memory = [], [], {}
+        self.probe, self.probe_at = probe, set(probe_at)
+        self.asked, self.excluded_s, self.memory, self.probe_ms = [], [], {}, {}
 
     def __iter__(self):
         for i in range(self.n):
@@ -37,23 +41,50 @@ class TimedFrames:
             if i in (100, 1000, 10000) or i == self.n - 1:
                 self.memory[i] = memory_mb()
             t = time.perf_counter()
+            if self.probe is not None and i in self.probe_at:
+                self.probe_ms[i] = self.probe()
             f = self.stream.frame(i)
-            self.render_s.append(time.perf_counter() - t)
+            self.excluded_s.append(time.perf_counter() - t)
             yield f
 
     def seconds_per_frame(self) -> np.ndarray:
-        """Robot time of frame i = gap between asking for frames i and i + 1, less rendering frame i."""
+        """Robot time of frame i = gap between asking for frames i and i + 1, less what was excluded at frame i."""
         asked = np.asarray(self.asked)
-        return np.diff(asked) - np.asarray(self.render_s[: len(asked) - 1])
+        return np.diff(asked) - np.asarray(self.excluded_s[: len(asked) - 1])
 
 
-def windows(sec: np.ndarray, points: list[int], width: int) -> list[dict]:
+def cnn_probe(backbone, rgb: np.ndarray, repeats: int = 5):
+    """A fixed workload like the robot's own (the CNN on one fixed frame): its best-of-`repeats` time in ms at a
+    moment of the run tells how fast the machine is then, so drift (a neighbour's load, clock changes) over a
+    long run can be told from cost that grows with the map."""
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float()
+
+    def probe() -> float:
+        best = np.inf
+        with torch.inference_mode():
+            for _ in range(repeats):
+                t = time.perf_counter()
+                backbone(x)
+                best = min(best, time.perf_counter() - t)
+        return 1000 * best
+    return probe
+
+
+def window_edges(points: list[int], width: int) -> list[int]:
+    return sorted({max(p - width, 0) for p in points} | set(points))
+
+
+def windows(sec: np.ndarray, points: list[int], width: int, probe_ms: dict | None = None) -> list[dict]:
     out = []
     for p in points:
         lo, hi = max(p - width, 0), min(p, len(sec))
         if hi > lo:
-            out.append({"frames": hi, "ms_per_frame": 1000 * float(sec[lo:hi].mean()),
-                        "frames_per_s": float(1 / sec[lo:hi].mean())})
+            w = {"frames": hi, "ms_per_frame": 1000 * float(sec[lo:hi].mean()),
+                 "frames_per_s": float(1 / sec[lo:hi].mean())}
+            edges = [probe_ms[i] for i in (lo, p) if probe_ms and i in probe_ms]
+            if edges:
+                w["probe_ms"] = float(np.mean(edges))
+            out.append(w)
     return out
 
 
@@ -80,14 +111,18 @@ def main(argv=None) -> None:
     stream = simulate_streams(WorldConfig(env=1, preset="paper", seed=a.seed), frames=-(-a.frames // 12),
                               single_robot=True)["r00"]
     cfg = RobotConfig(words=WordsConfig(cache_dir="", threads=a.threads), train=TrainConfig(progress=False))
-    timed = TimedFrames(stream, a.frames)
+    from models.backbone import BackboneConfig, load_backbone
+    torch.set_num_threads(a.threads)
+    probe = cnn_probe(load_backbone(BackboneConfig(cut=voc.cfg.backbone_cut)), stream.frame(0).rgb)
+    points = curve_points(a.frames)
+    timed = TimedFrames(stream, a.frames, probe, window_edges(points, a.window))
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         snap = run_robot(timed, cfg, Path(tmp) / "run", vocab=voc, export=Path(tmp) / "onboard.pt")
         total = time.perf_counter() - t0
         mod = torch.jit.load(str(Path(tmp) / "onboard.pt"))
         disk_mb = sum(p.stat().st_size for p in (Path(tmp) / "run" / "checkpoints").rglob("*")) / 2 ** 20
-    online = windows(timed.seconds_per_frame(), curve_points(a.frames), a.window)
+    online = windows(timed.seconds_per_frame(), points, a.window, timed.probe_ms)
     # TorchScript onboard path: it maps one frame's cells (no accumulating map); same windows of the same stream
     torch.set_num_threads(a.threads)
     cam = stream.renderer.camera
@@ -108,11 +143,17 @@ def main(argv=None) -> None:
            "memory_mb": {str(k): {"rss": v[0], "peak": v[1]} for k, v in sorted(timed.memory.items())}}
     print(f"{a.frames} frames at {cam.width}x{cam.height}, one thread; {rep['cells']} cells at the end; "
           f"{total:.0f} s in all (rendering included)")
-    print("| frames seen | online ms/frame | online frames/s | TorchScript frames/s |")
-    print("|---|---|---|---|")
+    print("| frames seen | online ms/frame | online frames/s | TorchScript frames/s | CNN probe ms |")
+    print("|---|---|---|---|---|")
     for o, t in zip(online, ts):
-        print(f"| {o['frames']} | {o['ms_per_frame']:.1f} | {o['frames_per_s']:.1f} | {t['frames_per_s']:.1f} |")
-    print(f"last / first window: {online[-1]['ms_per_frame'] / online[0]['ms_per_frame']:.2f}× (target ≤ 1.2)")
+        print(f"| {o['frames']} | {o['ms_per_frame']:.1f} | {o['frames_per_s']:.1f} | {t['frames_per_s']:.1f} | "
+              f"{o.get('probe_ms', float('nan')):.1f} |")
+    first, last = online[0], online[-1]
+    rep["last_over_first"] = last["ms_per_frame"] / first["ms_per_frame"]
+    rep["machine_drift"] = last.get("probe_ms", np.nan) / first.get("probe_ms", np.nan)
+    print(f"last / first window: {rep['last_over_first']:.2f}× (target ≤ 1.2); the probe's last / first "
+          f"{rep['machine_drift']:.2f}× (machine speed drift), so {rep['last_over_first'] / rep['machine_drift']:.2f}× "
+          "at a steady machine speed")
     print("memory (MB, RSS / peak) at frame: " + ", ".join(f"{k}: {v['rss']:.0f} / {v['peak']:.0f}"
                                                       for k, v in rep["memory_mb"].items())
           + f"; checkpoint files {disk_mb:.1f} MB")

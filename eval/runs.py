@@ -117,13 +117,13 @@ def lda_task(run_dir: Path, cfg: RunConfig) -> None:
     lda_snapshot(run_dir, cfg)
 
 
-def stream_frames(dataset: Path, stream: str, max_frames: int | None) -> Iterator[Frame]:
-    return itertools.islice(iter_frames(dataset, stream), max_frames)
+def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True) -> Iterator[Frame]:
+    return itertools.islice(iter_frames(dataset, stream, load_labels=labels), max_frames)
 
 
-def all_frames(dataset: Path, streams: list[str], max_frames: int | None) -> Iterator[Frame]:
+def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels: bool = True) -> Iterator[Frame]:
     """The single robot's stream: every part in sequence, as the paper's single-robot baseline."""
-    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames) for s in streams)
+    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels) for s in streams)
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -222,8 +222,9 @@ def worker_count(cfg: RunConfig) -> int:
 def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: RunConfig, vocab) -> None:
     """One robot run as a task (frames are re-opened in the worker: generators do not pickle). Its snapshots stay
     on disk, where load_runs reads them: nothing is sent back."""
-    frames = (lambda: all_frames(dataset, streams, cfg.max_frames)) if name == SINGLE else \
-        (lambda: stream_frames(dataset, streams[0], cfg.max_frames))
+    # a robot reads no labels (a bad label file would skip a frame it can use; reading them costs ~1.5 ms a frame)
+    frames = (lambda: all_frames(dataset, streams, cfg.max_frames, labels=False)) if name == SINGLE else \
+        (lambda: stream_frames(dataset, streams[0], cfg.max_frames, labels=False))
     train_one(frames, name, out, cfg, vocab)
 
 

@@ -74,16 +74,12 @@ def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor, prior_mu: torch.Tensor, 
 def encoder_input(counts: torch.Tensor, neighbour_counts: torch.Tensor, use_neighbours: bool,
                   norm: str = "log1p") -> torch.Tensor:
     """Square roots of the word proportions (a unit vector whatever the word total), or log1p of the counts."""
-    x = counts
-    if use_neighbours:
-        x = torch.cat([counts, neighbour_counts], dim=1)
     if norm != "hellinger":
-        return torch.log1p(x)
-    V = counts.shape[1]
-    own = torch.sqrt(x[:, :V] / x[:, :V].sum(dim=1, keepdim=True).clamp_min(1e-6))
+        return torch.log1p(torch.cat([counts, neighbour_counts], dim=1) if use_neighbours else counts)
+    own = torch.sqrt(counts / counts.sum(dim=1, keepdim=True).clamp_min(1e-6))
     if not use_neighbours:
         return own
-    nb = torch.sqrt(x[:, V:] / x[:, V:].sum(dim=1, keepdim=True).clamp_min(1e-6))
+    nb = torch.sqrt(neighbour_counts / neighbour_counts.sum(dim=1, keepdim=True).clamp_min(1e-6))
     return torch.cat([own, nb], dim=1)
 
 

@@ -32,6 +32,16 @@ def sample_replay(rng: np.random.Generator, newest_rows: np.ndarray, num_cells: 
     return np.concatenate([new, old])
 
 
+class RobotAdam(torch.optim.Adam):
+    """Adam without its per-step CUDA-graph capture check when every parameter is on the CPU (nothing can be
+    captured there): with Lightning's NVML-based CUDA probe that check loads the NVML library at every step, ~0.2 ms
+    of a ~4 ms step on a machine with a CUDA build of torch and no GPU."""
+
+    def _accelerator_graph_capture_health_check(self) -> None:
+        if any(p.device.type != "cpu" for g in self.param_groups for p in g["params"]):
+            super()._accelerator_graph_capture_health_check()
+
+
 class OnlineTopicModule(L.LightningModule):
     """Each training_step consumes one frame: accumulate its cells, then a few steps on a replay batch."""
 
@@ -58,7 +68,7 @@ class OnlineTopicModule(L.LightningModule):
 
     def configure_optimizers(self):
         t = self.cfg.train
-        return torch.optim.Adam(self.model.parameters(), lr=t.lr, betas=(t.beta1, t.beta2))
+        return RobotAdam(self.model.parameters(), lr=t.lr, betas=(t.beta1, t.beta2), foreach=True)
 
     # --- one frame ---------------------------------------------------------------------------------------
     def training_step(self, batch: dict, batch_idx: int):
@@ -80,9 +90,10 @@ class OnlineTopicModule(L.LightningModule):
         loss = None   # stays None with steps_per_frame=0 (mapping only) or when every step was rolled back
         for _ in range(self.cfg.train.steps_per_frame):
             loss = self.optimisation_step(self.sample_replay_batch(rows))
-        if loss is not None:
-            self.log("loss", loss, prog_bar=True, logger=False, on_step=True, batch_size=1)
-        self.log("cells", float(len(self.cell_map)), prog_bar=True, logger=False, on_step=True, batch_size=1)
+        if self.cfg.train.progress:   # only the progress bar reads these; a log call costs ~1 ms
+            if loss is not None:
+                self.log("loss", loss, prog_bar=True, logger=False, on_step=True, batch_size=1)
+            self.log("cells", float(len(self.cell_map)), prog_bar=True, logger=False, on_step=True, batch_size=1)
         return None
 
     def sample_replay_batch(self, newest_rows: np.ndarray) -> np.ndarray:
@@ -104,8 +115,10 @@ class OnlineTopicModule(L.LightningModule):
             good.copy_(t)
 
     def parameters_finite(self) -> bool:
-        """One check over every parameter (a check per tensor cost ~5 % of a step)."""
-        return bool(torch.isfinite(torch.cat([p.detach().reshape(-1) for p in self.model.parameters()])).all())
+        """One check over every parameter: the largest |value| of each tensor (NaN propagates) in one fused call,
+        4× cheaper than concatenating them (a check per tensor cost ~5 % of a step)."""
+        params = [p.detach() for p in self.model.parameters()]
+        return bool(torch.isfinite(torch.stack(torch._foreach_norm(params, ord=float("inf")))).all())
 
     def optimisation_step(self, rows: np.ndarray):
         """One Adam step; a non-finite loss or parameter rolls back to the state after the last good step."""

@@ -128,7 +128,8 @@ def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_h
 def dataset_frames(dataset: str, stream: str):
     """Frames of one stream of a shoal-rgbd dataset folder (the data package's reader)."""
     from data.dataset import StreamDataset
-    return StreamDataset(dataset, stream)  # re-iterable, skips (and counts) unreadable frames
+    # re-iterable, skips (and counts) unreadable frames; a robot never reads labels (nor skips on a bad label file)
+    return StreamDataset(dataset, stream, load_labels=False)
 
 
 def main(argv=None) -> int:
