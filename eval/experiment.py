@@ -106,9 +106,9 @@ def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Pat
 
 
 def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path, Path, list[Task]]:
-    """The work a dataset still needs, as tasks that keep every core busy: the robot runs; ground truth; each
-    robot's LDA fit as soon as that robot is done (beside the single robot's run); the single robot's fit; then
-    the trials not yet finished, beside that fit. Returns (run folder, partial-trials file, tasks): the file is
+    """The work a dataset still needs, as tasks that keep every core busy: the robot runs; ground truth; the
+    single robot's LDA fit as soon as its run is done; each robot's LDA fit as soon as that robot is done (beside
+    the single robot's run and fit); then the trials not yet finished, beside that fit. Returns (run folder, partial-trials file, tasks): the file is
     named once, here, so code edited while the experiment runs cannot orphan its trials."""
     root, tasks = robot_tasks(dataset, cfg.runs)
     info = read_info(dataset)
@@ -118,7 +118,9 @@ def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path
     ready = tuple(i for n, i in run_task.items() if n != SINGLE) + (len(tasks) - 1,)   # what the trials wait
                                                                                        # for (not the single robot)
     if LDA in cfg.protocol.methods:
-        for n in list(info.streams) + [SINGLE]:
+        # the single robot's fit first: the longest task, it starts as soon as its run is done, ahead of the
+        # team's short fits, which fill in around it (listed last, it ran alone at the end: ~20 s of a paper run)
+        for n in [SINGLE] + list(info.streams):
             if not lda_path(root / n, cfg.runs).is_file():
                 after = (run_task[n],) if n in run_task else ()
                 tasks.append(Task(f"{name}: LDA peer {n}", lda_task, (root / n, cfg.runs), after=after))
