@@ -108,8 +108,9 @@ def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Pat
 def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path, Path, list[Task]]:
     """The work a dataset still needs, as tasks that keep every core busy: the robot runs; ground truth; the
     single robot's LDA fit as soon as its run is done; each robot's LDA fit as soon as that robot is done (beside
-    the single robot's run and fit); then the trials not yet finished, beside that fit. Returns (run folder, partial-trials file, tasks): the file is
-    named once, here, so code edited while the experiment runs cannot orphan its trials."""
+    the single robot's run and fit); then the trials not yet finished, beside that fit. Returns (run folder,
+    partial-trials file, tasks): the file is named once, here, so code edited while the experiment runs cannot
+    orphan its trials."""
     root, tasks = robot_tasks(dataset, cfg.runs)
     info = read_info(dataset)
     name = info.name or Path(dataset).name

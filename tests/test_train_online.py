@@ -266,3 +266,21 @@ def test_a_step_that_leaves_a_parameter_non_finite_is_rolled_back(vocab, tmp_pat
     m = train_on_payloads(fresh_payloads(vocab), cfg_for(tmp_path), vocab.size, vocab.hash)
     assert m.stats["nan_steps"] == 1 and m.stats["steps"] > 2
     assert all(torch.isfinite(p).all() for p in m.model.parameters())
+
+
+def test_robot_adam_skips_the_graph_capture_check_on_cpu_and_steps_as_adam(monkeypatch):
+    from train.module import RobotAdam
+
+    def no_probe(*a, **k):
+        raise AssertionError("the CUDA-graph capture check ran for CPU parameters")
+    w1, w2 = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(3))
+    ref = torch.optim.Adam([w2], lr=0.1, betas=(0.99, 0.999))
+    for _ in range(3):                 # the reference first: it does run the check
+        w2.grad = torch.tensor([1.0, -2.0, 3.0])
+        ref.step()
+    monkeypatch.setattr(torch.accelerator, "current_accelerator", no_probe)
+    opt = RobotAdam([w1], lr=0.1, betas=(0.99, 0.999), foreach=True)
+    for _ in range(3):
+        w1.grad = torch.tensor([1.0, -2.0, 3.0])
+        opt.step()
+    assert torch.equal(w1.detach(), w2.detach())
