@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from eval.interleave import interleave_table
+from eval.metrics import unique_pairs
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
                           match_with_clear, similarity_matrix)
 from train.snapshot import Snapshot, TopicDescriptor
@@ -45,18 +46,6 @@ class FusedMap:
         _, pos = np.unique(self.cell_ids, return_index=True)  # cell ids sorted like `ids`
         return FusedMap(ids, self.coords[pos], labels, np.full(len(ids), -1), np.bincount(
             np.searchsorted(ids, self.cell_ids), weights=self.weights, minlength=len(ids)), self.robots, self.method)
-
-
-def unique_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """np.unique(np.stack([a, b], 1), axis=0, return_inverse=True), the same rows in the same order, by one
-    lexsort instead of a sort of structured rows (which cost a trial of the protocol ~3 s)."""
-    order = np.lexsort((b, a))
-    sa, sb = a[order], b[order]
-    new = np.ones(len(a), bool)
-    new[1:] = (sa[1:] != sa[:-1]) | (sb[1:] != sb[:-1])
-    inv = np.empty(len(a), np.int64)
-    inv[order] = np.cumsum(new) - 1
-    return np.stack([sa[new], sb[new]], 1), inv
 
 
 def check_compatible(snaps: Sequence[Snapshot]) -> None:

@@ -56,12 +56,16 @@ def frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.nda
 
 
 def unique_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(the distinct (a, b) rows in lexicographic order, each item's row): np.unique(axis=0)'s answer from three
-    1-D sorts, ~7× faster than its sort of rows as records."""
-    ua, ia = np.unique(a, return_inverse=True)
-    ub, ib = np.unique(b, return_inverse=True)
-    keys, inv = np.unique(ia.astype(np.int64).ravel() * len(ub) + ib.ravel(), return_inverse=True)
-    return np.stack([ua[keys // len(ub)], ub[keys % len(ub)]], axis=1), inv.ravel()
+    """np.unique(np.stack([a, b], 1), axis=0, return_inverse=True), the same rows in the same order, by one
+    lexsort instead of a sort of structured rows (which cost a trial of the protocol ~3 s and
+    a paper world's ground truth ~7 s)."""
+    order = np.lexsort((b, a))
+    sa, sb = a[order], b[order]
+    new = np.ones(len(a), bool)
+    new[1:] = (sa[1:] != sa[:-1]) | (sb[1:] != sb[:-1])
+    inv = np.empty(len(a), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return np.stack([sa[new], sb[new]], 1), inv
 
 
 def majority_vote(votes: np.ndarray) -> CellGroundTruth:

@@ -98,3 +98,8 @@ def test_unique_pairs_is_numpy_unique_of_stacked_rows():
         pairs, inv = np.unique(np.stack([a, b], 1), axis=0, return_inverse=True)
         got, got_inv = unique_pairs(a, b)
         assert np.array_equal(got, pairs) and np.array_equal(got_inv, inv.ravel())
+    a = rng.choice(np.array([-2 ** 62, -5, 0, 3, 2 ** 61, 2 ** 62 + 7]), 500)   # packed cell ids span int64
+    b = rng.integers(-1, 4, 500)
+    pairs, inv = np.unique(np.stack([a, b], 1), axis=0, return_inverse=True)
+    got, got_inv = unique_pairs(a, b)
+    assert np.array_equal(got, pairs) and np.array_equal(got_inv, inv.ravel())

@@ -1,7 +1,7 @@
 import numpy as np
 
 from data.types import Camera, Frame
-from eval.metrics import CellGroundTruth, cell_ground_truth, majority_vote, score_map, unique_pairs
+from eval.metrics import CellGroundTruth, cell_ground_truth, majority_vote, score_map
 from models.cells import cell_keys, pack_cells
 
 CAM = Camera(40, 30, 20.0, 20.0, 20.0, 15.0)
@@ -18,16 +18,6 @@ def test_majority_vote_picks_most_pixels():
     votes = np.array([[7, 1, 5], [7, 2, 9], [3, 0, 1], [7, 1, 5]])  # cell 7: class 1 has 10 votes, class 2 has 9
     gt = majority_vote(votes)
     assert gt.cell_ids.tolist() == [3, 7] and gt.classes.tolist() == [0, 1]
-
-
-def test_unique_pairs_is_numpys_unique_of_rows():
-    rng = np.random.default_rng(0)
-    a = rng.choice(np.array([-2 ** 62, -5, 0, 3, 2 ** 61, 2 ** 62 + 7]), 500)   # packed cell ids span int64
-    b = rng.integers(-1, 4, 500)
-    pairs, inv = unique_pairs(a, b)
-    ref, ref_inv = np.unique(np.stack([a, b], axis=1), axis=0, return_inverse=True)
-    assert np.array_equal(pairs, ref) and np.array_equal(inv, ref_inv.ravel())
-    assert np.array_equal(pairs[inv], np.stack([a, b], axis=1))
 
 
 def test_ground_truth_from_frames_matches_geometry():
