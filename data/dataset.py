@@ -276,12 +276,12 @@ class StreamDataset(IterableDataset):
     Use with DataLoader(batch_size=None, num_workers=0): frames are a time series, order matters.
     """
 
-    def __init__(self, root, stream: str, load_labels: bool = True):
+    def __init__(self, root, stream: str, load_labels: bool = True, load_rgb: bool = True):
         super().__init__()
         self.info = read_info(root)
         if stream not in self.info.streams:
             raise ValueError(f"{self.info.root}: no stream {stream!r}; streams: {self.info.streams}")
-        self.stream, self.dir, self.load_labels = stream, self.info.root / stream, load_labels
+        self.stream, self.dir, self.load_labels, self.load_rgb = stream, self.info.root / stream, load_labels, load_rgb
         self.skipped: Counter = Counter()
 
     def skip(self, n: int, key: str, detail: str = "", file: Optional[Path] = None) -> None:
@@ -301,10 +301,12 @@ class StreamDataset(IterableDataset):
                 return self.skip(n, "bad pose row", bad_rows[n], self.dir / "poses.csv")
             return self.skip(n, "missing pose row", file=self.dir / "poses.csv")
         rgb_path, depth_path = self.dir / "rgb" / name, self.dir / "depth" / name
-        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_UNCHANGED) if rgb_path.is_file() else None
-        bad = check_rgb(bgr, cam)
-        if bad:
-            return self.skip(n, "bad rgb", bad, rgb_path)
+        bgr = None
+        if self.load_rgb:   # the ground truth needs depth and labels only: the colour PNG is 2/3 of its reads
+            bgr = cv2.imread(str(rgb_path), cv2.IMREAD_UNCHANGED) if rgb_path.is_file() else None
+            bad = check_rgb(bgr, cam)
+            if bad:
+                return self.skip(n, "bad rgb", bad, rgb_path)
         raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED) if depth_path.is_file() else None
         if raw is not None and (raw.ndim != 2 or raw.dtype != np.uint16):
             return self.skip(n, "bad depth", f"not 16-bit single-channel ({raw.dtype}, {raw.shape})", depth_path)
@@ -323,7 +325,7 @@ class StreamDataset(IterableDataset):
             if self.info.classes and labels.max() >= len(self.info.classes):
                 return self.skip(n, "bad labels", f"class id {labels.max()} out of range", lab_path)
         t, pose = poses[n]
-        return Frame(rgb=np.ascontiguousarray(bgr[..., 2::-1]), depth=depth, pose=pose, camera=cam,
+        return Frame(rgb=None if bgr is None else np.ascontiguousarray(bgr[..., 2::-1]), depth=depth, pose=pose, camera=cam,
                      labels=labels, t=t, index=n, stream=self.stream)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -344,5 +346,5 @@ class StreamDataset(IterableDataset):
             yield fr
 
 
-def iter_frames(root, stream: str, load_labels: bool = True) -> Iterator[Frame]:
-    return iter(StreamDataset(root, stream, load_labels))
+def iter_frames(root, stream: str, load_labels: bool = True, load_rgb: bool = True) -> Iterator[Frame]:
+    return iter(StreamDataset(root, stream, load_labels, load_rgb))

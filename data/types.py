@@ -35,10 +35,11 @@ class Camera:
 class Frame:
     """One RGB-D observation.
 
-    rgb: (H, W, 3) uint8; depth: (H, W) float32 metres along the optical axis, 0 = no depth;
+    rgb: (H, W, 3) uint8, or None from a reader asked for geometry and labels only (the ground truth);
+    depth: (H, W) float32 metres along the optical axis, 0 = no depth;
     pose: (4, 4) float64 camera-to-world; labels: (H, W) int32 class ids or None, UNLABELLED = -1.
     """
-    rgb: np.ndarray
+    rgb: Optional[np.ndarray]
     depth: np.ndarray
     pose: np.ndarray
     camera: Camera

@@ -246,7 +246,7 @@ def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
     from eval.metrics import cell_ground_truth
     from eval.runs import all_frames
     cell = next(iter(series.values()))[-1].cell_size
-    return cell_ground_truth(all_frames(Path(dataset), read_info(dataset).streams, None), cell)
+    return cell_ground_truth(all_frames(Path(dataset), read_info(dataset).streams, None, rgb=False), cell)
 
 
 if __name__ == "__main__":

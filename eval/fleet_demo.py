@@ -57,7 +57,7 @@ def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
         from eval.metrics import cell_ground_truth
         from eval.runs import all_frames
         from models.cell_counts import CellConfig
-        gt = cell_ground_truth(all_frames(dataset, streams, None), CellConfig().cell_size)
+        gt = cell_ground_truth(all_frames(dataset, streams, None, rgb=False), CellConfig().cell_size)
         np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
     return path
 

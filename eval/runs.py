@@ -117,13 +117,16 @@ def lda_task(run_dir: Path, cfg: RunConfig) -> None:
     lda_snapshot(run_dir, cfg)
 
 
-def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True) -> Iterator[Frame]:
-    return itertools.islice(iter_frames(dataset, stream, load_labels=labels), max_frames)
+def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True, rgb: bool = True
+                  ) -> Iterator[Frame]:
+    return itertools.islice(iter_frames(dataset, stream, load_labels=labels, load_rgb=rgb), max_frames)
 
 
-def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels: bool = True) -> Iterator[Frame]:
-    """The single robot's stream: every part in sequence, as the paper's single-robot baseline."""
-    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels) for s in streams)
+def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels: bool = True, rgb: bool = True
+               ) -> Iterator[Frame]:
+    """The single robot's stream: every part in sequence, as the paper's single-robot baseline. rgb=False: depth,
+    pose and labels only (the ground truth; a frame with a bad colour image still counts there)."""
+    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels, rgb) for s in streams)
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -333,7 +336,7 @@ def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig, cell_size: floa
     if path.is_file():
         return
     info = read_info(dataset)
-    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames), cell_size or cfg.robot.cells.cell_size,
+    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames, rgb=False), cell_size or cfg.robot.cells.cell_size,
                            cfg.gt_stride)
 
     def save(tmp: Path) -> None:

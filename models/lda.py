@@ -14,7 +14,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import digamma
 
-from models.sparse_em import expected_counts_sparse, gather_plan, responsibility_weights, stored_mixture
+from models.sparse_em import (expected_counts_sparse, gather_plan, responsibility_weights, sparse_times_dense,
+                              stored_mixture)
 
 INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
 DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
@@ -33,7 +34,9 @@ class LdaConfig:
 
 def dirichlet_expectation(g: np.ndarray) -> np.ndarray:
     """exp E[log x] under Dirichlet(g), row by row."""
-    return np.exp(digamma(g) - digamma(g.sum(axis=1, keepdims=True)))
+    e = digamma(g)
+    e -= digamma(g.sum(axis=1, keepdims=True))
+    return np.exp(e, out=e)
 
 
 def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +51,9 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     plan, ratio = gather_plan(xw), xw.copy()
     for _ in range(DOC_ITERS):
         np.divide(xw.data, stored_mixture(xw, et, beta_t, plan=plan), out=ratio.data)   # x / p(w | θ), in place
-        new = et * (ratio @ beta_t) + alpha
+        new = sparse_times_dense(ratio, beta_t)
+        new *= et
+        new += alpha
         change = np.abs(new - g).mean(axis=1)
         if not going.all():
             new[~going] = g[~going]

@@ -83,6 +83,19 @@ def test_bad_frames_are_counted_skips(ds, caplog):
     assert "000001.png" in caplog.text and "r00 frame 000002 skipped: bad depth" in caplog.text
 
 
+def test_geometry_only_reader_skips_the_colour_image(ds):
+    """load_rgb=False (the ground truth): no colour decode, so a bad colour PNG no longer drops the frame's depth
+    and labels; everything else as the full reader."""
+    info, frames = ds
+    corrupt(info, "r00")
+    d = StreamDataset(info.root, "r00", load_rgb=False)
+    got = list(d)
+    assert [f.index for f in got] == [0, 1] and all(f.rgb is None for f in got)
+    assert d.skipped == {"bad depth": 2}
+    full = next(iter(StreamDataset(info.root, "r00")))
+    assert np.array_equal(got[0].depth, full.depth) and np.array_equal(got[0].labels, full.labels)
+
+
 def test_rgb_must_be_8bit_colour(ds, caplog):
     """Grey or 16-bit RGB PNGs are counted skips, not silently converted; an alpha channel is dropped."""
     info, frames = ds

@@ -3,7 +3,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from models.sparse_em import refine_theta_sparse, row_blocks
+from models.sparse_em import refine_theta_sparse, row_blocks, sparse_times_dense
 from models.topic_model import em_step
 
 
@@ -22,3 +22,19 @@ def test_sparse_refinement_matches_dense_em_across_blocks_and_empty_cells():
     want = want.numpy()
     assert np.allclose(got, want, atol=1e-9)
     assert np.array_equal(got[::97], theta0[::97])
+
+
+def test_sparse_times_dense_is_scipys_product_bit_for_bit():
+    """torch's CSR kernel sums each row's stored words in storage order, as scipy's does: the LDA peer and the
+    team re-inference keep their results exactly (float32 and float64, a sliced CSR, an empty row, no rows)."""
+    rng = np.random.default_rng(3)
+    for dtype in (np.float32, np.float64):
+        x = sp.random(700, 277, density=0.25, random_state=4, dtype=dtype, format="csr")
+        x = x[rng.permutation(700)[:600]]                     # row slicing: the E-step's compaction does it
+        x = sp.vstack([sp.csr_matrix((x.data * 37, x.indices, x.indptr), shape=x.shape),
+                       sp.csr_matrix((1, 277), dtype=dtype)], format="csr")   # and an empty row
+        d = rng.gamma(0.5, 2.0, (277, 16)).astype(dtype)
+        got = sparse_times_dense(x, d)
+        assert got.dtype == dtype and np.array_equal(got, x @ d)
+    empty = sp.csr_matrix((0, 277), dtype=np.float32)
+    assert sparse_times_dense(empty, np.ones((277, 16), np.float32)).shape == (0, 16)
