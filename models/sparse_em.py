@@ -44,10 +44,12 @@ def responsibility_weights(x: sp.csr_matrix, theta: np.ndarray, phi_t: np.ndarra
 
 def sparse_times_dense(x: sp.csr_matrix, d: np.ndarray) -> np.ndarray:
     """x @ d for a CSR x and a dense d of x's dtype, by torch's CSR kernel on the same arrays (no copies): the
-    same sums in the same order as scipy's, bit for bit (tests/test_sparse_em.py), 2-2.5x faster at K = 16 on
-    one thread, and the E-steps' largest cost after the mixture."""
+    same sums in the same order as scipy's, bit for bit (tests/test_models_sparse_em.py), 2-2.5x faster at K = 16 on
+    one thread, and the E-steps' largest cost after the mixture. Other dtypes, or mixed ones, go to scipy."""
+    if x.dtype != d.dtype or x.dtype not in (np.float32, np.float64):
+        return np.asarray(x @ d)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)    # "CSR support is in beta": the kernel used here is not
+        warnings.simplefilter("ignore", UserWarning)    # "CSR support is in beta": only its matmul is used
         t = torch.sparse_csr_tensor(torch.from_numpy(x.indptr), torch.from_numpy(x.indices),
                                     torch.from_numpy(x.data), size=x.shape, check_invariants=False)
     return (t @ torch.from_numpy(np.ascontiguousarray(d))).numpy()

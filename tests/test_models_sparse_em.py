@@ -36,5 +36,7 @@ def test_sparse_times_dense_is_scipys_product_bit_for_bit():
         d = rng.gamma(0.5, 2.0, (277, 16)).astype(dtype)
         got = sparse_times_dense(x, d)
         assert got.dtype == dtype and np.array_equal(got, x @ d)
+    mixed = sparse_times_dense(x.astype(np.float32), d)                # float32 words, float64 topics: scipy's
+    assert mixed.dtype == np.float64 and np.array_equal(mixed, x.astype(np.float32) @ d)
     empty = sp.csr_matrix((0, 277), dtype=np.float32)
     assert sparse_times_dense(empty, np.ones((277, 16), np.float32)).shape == (0, 16)
