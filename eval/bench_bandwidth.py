@@ -243,10 +243,9 @@ def main(argv=None) -> int:
 def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
     """Majority class per cell over the label votes of every stream of the dataset pooled (as the experiment)."""
     from data.dataset import read_info
-    from eval.metrics import cell_ground_truth
-    from eval.runs import all_frames
+    from eval.runs import ground_truth_from_dataset
     cell = next(iter(series.values()))[-1].cell_size
-    return cell_ground_truth(all_frames(Path(dataset), read_info(dataset).streams, None, rgb=False), cell)
+    return ground_truth_from_dataset(Path(dataset), read_info(dataset).streams, cell)
 
 
 if __name__ == "__main__":

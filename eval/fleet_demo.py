@@ -54,10 +54,9 @@ def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
     """Majority class per cell over the label votes of every stream pooled, as the experiment scores maps."""
     if not path.exists():
         import numpy as np
-        from eval.metrics import cell_ground_truth
-        from eval.runs import all_frames
+        from eval.runs import ground_truth_from_dataset
         from models.cell_counts import CellConfig
-        gt = cell_ground_truth(all_frames(dataset, streams, None, rgb=False), CellConfig().cell_size)
+        gt = ground_truth_from_dataset(dataset, streams, CellConfig().cell_size)
         np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
     return path
 

@@ -329,15 +329,21 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
     return load_runs(dataset, root, with_single)
 
 
+def ground_truth_from_dataset(dataset: Path, streams: list[str], cell_size: float, max_frames: int | None = None,
+                              stride: int = 4) -> CellGroundTruth:
+    """Majority labelled class per cell over these streams pooled, from depth, poses and labels (no colour image is
+    read): what the experiment, the fleet demo and the bandwidth bench score maps against."""
+    return cell_ground_truth(all_frames(dataset, streams, max_frames, rgb=False), cell_size, stride)
+
+
 def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig, cell_size: float | None = None) -> None:
     """Majority labelled class per cell over every stream, written beside the runs (once); cells of `cell_size`
     (default: the robots' configured one)."""
     path = root / "ground_truth.npz"
     if path.is_file():
         return
-    info = read_info(dataset)
-    gt = cell_ground_truth(all_frames(dataset, info.streams, cfg.max_frames, rgb=False), cell_size or cfg.robot.cells.cell_size,
-                           cfg.gt_stride)
+    gt = ground_truth_from_dataset(dataset, read_info(dataset).streams, cell_size or cfg.robot.cells.cell_size,
+                                   cfg.max_frames, cfg.gt_stride)
 
     def save(tmp: Path) -> None:
         with open(tmp, "wb") as f:   # a file object: np.savez would add .npz to the temp name
