@@ -73,6 +73,20 @@ def test_a_corrupt_partial_file_is_set_aside_not_trusted(tmp_path):
     assert experiment.load_partial(p) == {} and not p.exists() and p.with_suffix(".corrupt").exists()
 
 
+def test_finished_trials_are_keyed_by_the_lda_peers_settings_and_code(tmp_path, monkeypatch):
+    """The `lda` row scores the LDA peer's fits: a change to its code or settings refits them, so the finished trials
+    kept for a resume must not be reused either."""
+    from dataclasses import replace
+    from eval.runs import LDA_CODE
+    hashed = []
+    monkeypatch.setattr(experiment, "code_version", lambda entries: hashed.append(entries) or "x")
+    cfg = experiment.ExperimentConfig()
+    other = replace(cfg, runs=replace(cfg.runs, lda=replace(cfg.runs.lda, max_iter=cfg.runs.lda.max_iter + 1)))
+    root = tmp_path / "runs" / "w-0"
+    assert experiment.partial_path("w", root, tmp_path, cfg) != experiment.partial_path("w", root, tmp_path, other)
+    assert all(set(LDA_CODE) <= set(e) for e in hashed)
+
+
 def test_unknown_method_is_refused_before_training(tmp_path):
     with pytest.raises(SystemExit):
         experiment.main(["--dataset", str(tmp_path), "--out", str(tmp_path / "r"), "--methods", "clear-xx-1"])

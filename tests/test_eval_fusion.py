@@ -36,7 +36,7 @@ def _world(n=200):
 def test_clear_recovers_permuted_topics_where_id_fails():
     cells, gt = _world()
     snaps = [_robot(f"r{i}", cells, gt.classes, RNG.permutation(CLASSES), extra_unused=2) for i in range(4)]
-    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-corr-auto", "clear-corr-0.5", "hungarian-l2", "hungarian-cos", "spectral"):
+    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-corr-auto", "clear-corr-0.6", "hungarian-l2", "hungarian-cos", "spectral"):
         f = fuse_snapshots(snaps, m)
         assert len(f.cell_ids) == 4 * len(cells)  # every robot's cells are kept
         assert score_map(f.cell_ids, f.labels, gt).ami == pytest.approx(1.0), m
@@ -103,3 +103,11 @@ def test_unique_pairs_is_numpy_unique_of_stacked_rows():
     pairs, inv = np.unique(np.stack([a, b], 1), axis=0, return_inverse=True)
     got, got_inv = unique_pairs(a, b)
     assert np.array_equal(got, pairs) and np.array_equal(got_inv, inv.ravel())
+
+
+def test_the_fleet_fuses_with_the_recommended_matching():
+    # train/ cannot import eval/, so the fleet spells the name out; this keeps the two from drifting apart
+    from eval.methods import RECOMMENDED
+    from train.fleet import FleetConfig
+    assert FleetConfig().fusion_method == RECOMMENDED
+    assert get(RECOMMENDED).tau == float(RECOMMENDED.rsplit("-", 1)[1])
