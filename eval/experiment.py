@@ -27,8 +27,8 @@ from eval.protocol import (ProtocolConfig, TeamInputs, complete_trials, frames_s
                            single_scores, summarise_trials, timeline)
 from eval.report import write_results
 from data.dataset import read_info
-from eval.runs import (LDA_CODE, SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
-                       lda_task, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
+from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
+                       lda_task, lda_version, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
                        worker_count)
 from train.teamtopics import as_received, encode_team, reinfer_with_team
 
@@ -102,7 +102,7 @@ def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Pat
     """Finished trials, so an interrupted experiment resumes; keyed by the runs, the protocol, the LDA peer's
     settings and code (its fits are the `lda` row's input: an edit refits them, and the trials must follow) and the
     matching and scoring code, so a change to any of them starts the trials afresh."""
-    key = hashlib.sha256(repr((root.name, cfg.protocol, cfg.runs.lda, code_version(TRIAL_CODE + LDA_CODE))
+    key = hashlib.sha256(repr((root.name, cfg.protocol, lda_version(cfg.runs), code_version(TRIAL_CODE))
                               ).encode()).hexdigest()[:10]
     return out / f".partial-{name}-{key}.json"
 

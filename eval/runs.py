@@ -93,8 +93,14 @@ def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weig
     return robot_cell_map(run_dir, snap).documents(cfg.robot.cells.neighbour_radius, w)
 
 
+def lda_version(cfg: RunConfig) -> str:
+    """What an LDA peer fit is beyond its run, its settings and code: names the fit's cache file and keys the
+    finished trials that score it."""
+    return hashlib.sha256(repr((cfg.lda, code_version(LDA_CODE))).encode()).hexdigest()[:8]
+
+
 def lda_path(run_dir: Path, cfg: RunConfig) -> Path:
-    return run_dir / f"lda-{hashlib.sha256(repr((cfg.lda, code_version(LDA_CODE))).encode()).hexdigest()[:8]}.npz"
+    return run_dir / f"lda-{lda_version(cfg)}.npz"
 
 
 def lda_snapshot(run_dir: Path, cfg: RunConfig) -> Snapshot:

@@ -77,14 +77,16 @@ def test_finished_trials_are_keyed_by_the_lda_peers_settings_and_code(tmp_path, 
     """The `lda` row scores the LDA peer's fits: a change to its code or settings refits them, so the finished trials
     kept for a resume must not be reused either."""
     from dataclasses import replace
-    from eval.runs import LDA_CODE
-    hashed = []
-    monkeypatch.setattr(experiment, "code_version", lambda entries: hashed.append(entries) or "x")
+    from eval import runs
+    lda_code = ["v1"]
+    monkeypatch.setattr(runs, "code_version", lambda entries: lda_code[0] if set(runs.LDA_CODE) <= set(entries) else "t")
     cfg = experiment.ExperimentConfig()
     other = replace(cfg, runs=replace(cfg.runs, lda=replace(cfg.runs.lda, max_iter=cfg.runs.lda.max_iter + 1)))
     root = tmp_path / "runs" / "w-0"
-    assert experiment.partial_path("w", root, tmp_path, cfg) != experiment.partial_path("w", root, tmp_path, other)
-    assert all(set(LDA_CODE) <= set(e) for e in hashed)
+    before = experiment.partial_path("w", root, tmp_path, cfg)
+    assert before != experiment.partial_path("w", root, tmp_path, other)
+    lda_code[0] = "v2"                                     # an edit of models/lda.py
+    assert before != experiment.partial_path("w", root, tmp_path, cfg)
 
 
 def test_unknown_method_is_refused_before_training(tmp_path):
