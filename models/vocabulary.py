@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from data.atomic_files import atomic_write_bytes, exclusive_lock
 from data.types import Frame
+from models.backbone import FEATURES_VERSION
 
 
 @dataclass(frozen=True)
@@ -175,7 +176,8 @@ def cached_vocabulary(source_key: str, frames_fn, backbone, cfg: VocabConfig = V
     frames_fn() yields the training frames; it is only called on a cache miss. Concurrent callers (a fleet of
     robot processes) serialise on a lock file: the first builds, the others wait and load its result.
     """
-    key = hashlib.sha256((source_key + json.dumps(asdict(cfg), sort_keys=True)).encode()).hexdigest()[:16]
+    key = hashlib.sha256((source_key + json.dumps(asdict(cfg), sort_keys=True) + FEATURES_VERSION).encode()
+                         ).hexdigest()[:16]
     path = Path(cache_dir) / f"vocab-{key}.npz"
     if path.is_file():
         return Vocabulary.load(path)

@@ -1,6 +1,6 @@
 """Frame → visual words: one visual, one hue and one intensity word per stride×stride block of the image.
 
-Words per frame are cached under cache/words/<vocab hash>/, keyed by a hash of the image bytes, so reruns
+Words per frame are cached under cache/words/<features version>/<vocab hash>/, keyed by a hash of the image bytes, so reruns
 and the single robot that replays every stream reuse them.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 from data.atomic_files import atomic_write_bytes
 from data.geometry import pixel_grid
 from data.types import Frame
-from models.backbone import Backbone, BackboneConfig, load_backbone
+from models.backbone import FEATURES_VERSION, Backbone, BackboneConfig, load_backbone
 from models.vocabulary import Vocabulary, block_hsv, colour_word_ids, visual_word_ids
 
 
@@ -82,7 +82,7 @@ class WordExtractor:
             return None
         rgb = np.ascontiguousarray(frame.rgb)
         key = hashlib.blake2b(rgb.tobytes() + str(rgb.shape).encode(), digest_size=16).hexdigest()
-        return Path(self.cfg.cache_dir) / self.vocab.hash / key[:2] / f"{key}.npy"
+        return Path(self.cfg.cache_dir) / FEATURES_VERSION / self.vocab.hash / key[:2] / f"{key}.npy"
 
     def _compute(self, frames: Sequence[Frame]) -> List[np.ndarray]:
         for fr in frames:

@@ -44,3 +44,14 @@ def test_warm_started_passes_fit_nearly_as_well():
         return float((docs * np.log(theta @ (lam / lam.sum(axis=1, keepdims=True)))).sum())
     cold, warm = log_likelihood(False), log_likelihood(True)
     assert warm >= cold - 0.05 * abs(cold)
+
+
+def test_digamma_is_scipys_to_rounding():
+    from scipy.special import digamma
+    from models.lda import digamma_positive
+    x = np.concatenate([np.logspace(-4, 5, 5000), 1 / 16 + np.random.default_rng(0).gamma(0.1, 30, 70000)])
+    np.testing.assert_allclose(digamma_positive(x), digamma(x), rtol=1e-8, atol=1e-8)     # float64
+    x32 = x.astype(np.float32).reshape(-1, 5)                                            # blocks, 2-D, float32
+    got = digamma_positive(x32)
+    assert got.dtype == np.float32 and got.shape == x32.shape
+    np.testing.assert_allclose(got, digamma(x32.astype(np.float64)), rtol=1e-6, atol=1e-5)

@@ -34,7 +34,14 @@ def test_weights_are_torchvisions_imagenet_file_and_classify_a_cat():
         logits = net(x)
         ours, theirs = load_backbone().features(x), net.features[:7](x)
     assert 281 <= int(logits.argmax()) <= 285   # ImageNet's domestic cat classes (tabby ... Egyptian cat)
-    assert torch.equal(ours, theirs)            # the backbone is this classifier's first 7 blocks
+    # the backbone is this classifier's first 7 blocks, its batch norms folded into the convolutions (rounding)
+    torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-4 * float(theirs.abs().max()))
+
+
+def test_the_backbone_runs_no_batch_norm():
+    bb = load_backbone()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in bb.modules())
+    assert sum(isinstance(m, torch.nn.Conv2d) for m in bb.modules()) == 18   # 1 + 2 + 5 · 3 convolutions, all kept
 
 
 def test_missing_weights_error_says_how_to_install(tmp_path):
