@@ -131,7 +131,7 @@ REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoa
     Method("clear-cos-0.75", "topics", "CLEAR, τ = 0.75 (paper)", "cosine similarity", "cos", 0.75, match_with_clear),
     Method("clear-corr-auto", "topics", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", LIFTED,
            "corr", "auto", match_with_clear),
-    Method("clear-corr-0.6", "topics", "CLEAR, shoal's matching: τ = 0.6 ({variant})", LIFTED, "corr", 0.6,
+    Method("clear-corr-0.65", "topics", "CLEAR, shoal's matching: τ = 0.65 ({variant})", LIFTED, "corr", 0.65,
            match_with_clear),
     Method("flowback", "flowback", "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED),
     Method("lda", "lda", "scikit-learn LDA per robot, fused by shoal's matching", LIFTED),
@@ -139,10 +139,10 @@ REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoa
     Method("single-merged", "single", "Single robot, own topics merged", LIFTED),
     Method("lda-single", "single", "scikit-learn LDA, single robot"),
 )
-# The recommended matching (flowback and the own-topic merge build on it): τ = 0.6, the best fixed τ of the flow-back
-# map over the twelve training worlds of both kinds (README's τ tables); the label-free stable τ (clear-corr-auto)
-# is up to 0.07 below it there, so it is not the default yet.
-RECOMMENDED = "clear-corr-0.6"
+# The recommended matching (flowback and the own-topic merge build on it): τ = 0.65, over the twelve training worlds of
+# both kinds and two runs of them (README's τ tables) the best mean flow-back map and the smallest worst-world loss;
+# the label-free stable τ (clear-corr-auto) is up to 0.095 below the best fixed τ there, so it is not the default.
+RECOMMENDED = "clear-corr-0.65"
 FLOWBACK = "flowback"
 LDA = "lda"
 PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials)

@@ -36,7 +36,7 @@ def _world(n=200):
 def test_clear_recovers_permuted_topics_where_id_fails():
     cells, gt = _world()
     snaps = [_robot(f"r{i}", cells, gt.classes, RNG.permutation(CLASSES), extra_unused=2) for i in range(4)]
-    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-corr-auto", "clear-corr-0.6", "hungarian-l2", "hungarian-cos", "spectral"):
+    for m in ("clear-cos-0.75", "clear-to-0.75", "clear-corr-auto", "clear-corr-0.65", "hungarian-l2", "hungarian-cos", "spectral"):
         f = fuse_snapshots(snaps, m)
         assert len(f.cell_ids) == 4 * len(cells)  # every robot's cells are kept
         assert score_map(f.cell_ids, f.labels, gt).ami == pytest.approx(1.0), m

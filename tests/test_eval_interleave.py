@@ -76,8 +76,8 @@ def test_fusion_and_the_single_robot_merge_a_terrain_split_over_interleaved_topi
     gt = CellGroundTruth(np.sort(ids), (unpack_cells(np.sort(ids))[:, 0] >= 10).astype(np.int64))
     snap = _split_terrain_robot("r0", ids, xy)
     off = FusionConfig(interleave_threshold=0.0)
-    assert fuse_snapshots([snap], "clear-corr-0.6", off).num_labels == 3
-    on = fuse_snapshots([snap], "clear-corr-0.6", FusionConfig())
+    assert fuse_snapshots([snap], "clear-corr-0.65", off).num_labels == 3
+    on = fuse_snapshots([snap], "clear-corr-0.65", FusionConfig())
     assert on.num_labels == 2 and score_map(on.cell_ids, on.labels, gt).ami == pytest.approx(1.0)
     merged = merge_own_topics(snap)
     assert merged.descriptor.num_topics == 2

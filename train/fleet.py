@@ -31,7 +31,7 @@ class FleetConfig:
     compression: CompressionConfig = field(default_factory=CompressionConfig)
     vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
-    fusion_method: str = "clear-corr-0.6"    # eval.methods.RECOMMENDED (train/ cannot import eval/)
+    fusion_method: str = "clear-corr-0.65"   # eval.methods.RECOMMENDED (train/ cannot import eval/)
     fusion: dict = field(default_factory=dict)  # eval.methods.FusionConfig fields; the node refuses unknown ones
     takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
                                               # has been silent this long (then it is a restart and takes over)
