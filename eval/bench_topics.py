@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.metrics import cell_ground_truth, score_map
+from models.backbone import FEATURES_VERSION
 from models.cell_counts import CellConfig, CellMap
 from models.vocabulary import VocabConfig
 from models.words import WordExtractor, WordsConfig
@@ -35,7 +36,8 @@ def single_robot_frames(env: int, preset: str, seed: int):
 
 def stream_payloads(env: int, preset: str, seed: int, vocab, cells: CellConfig, cache: Path):
     """Per-frame cell counts and the per-cell ground truth of one stream (cached: rendering dominates)."""
-    key = hashlib.sha256(f"{env}-{preset}-{seed}-{vocab.hash}-{cells}-FramePayload".encode()).hexdigest()[:16]
+    key = hashlib.sha256(f"{env}-{preset}-{seed}-{vocab.hash}-{FEATURES_VERSION}-{cells}-FramePayload".encode()
+                         ).hexdigest()[:16]
     path = cache / f"payloads-{key}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())

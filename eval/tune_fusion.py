@@ -30,7 +30,7 @@ from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, team_documents, train_dataset
 
 
-TAUS = (None, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
+TAUS = (None, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 
 
 def candidates(taus=TAUS, only_default_kind: bool = False, interleaves=None) -> list[tuple[str, FusionConfig]]:

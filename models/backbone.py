@@ -76,7 +76,7 @@ class Backbone(nn.Module):
 
 def fold_batch_norms(module: nn.Module) -> nn.Module:
     """Fold every eval-mode BatchNorm2d into the Conv2d right before it (in place): the same affine map, computed
-    by one convolution instead of a convolution and a normalisation pass (words 1.6× faster on one CPU thread;
+    by one convolution instead of a convolution and a normalisation pass (the CNN 1.7–2× faster on one CPU thread;
     the features change by rounding only)."""
     for child in module.children():
         fold_batch_norms(child)
@@ -103,6 +103,8 @@ def load_backbone(cfg: BackboneConfig = BackboneConfig()) -> Backbone:
     net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
     net.eval()
     features = fold_batch_norms(nn.Sequential(*list(net.features.children())[: cfg.cut]))
+    if any(isinstance(m, nn.BatchNorm2d) for m in features.modules()):   # FEATURES_VERSION promises none is left
+        raise ValueError(f"backbone cut {cfg.cut}: a batch norm without a convolution before it cannot be folded")
     bb = Backbone(features, cfg.stride, cfg.mean, cfg.std)
     bb.eval()
     for p in bb.parameters():

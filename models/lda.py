@@ -63,7 +63,9 @@ def digamma_positive(x: np.ndarray) -> np.ndarray:
     """ψ of an array of positive values, a cache-sized block at a time: 2.1× scipy's on the E-step's γ (float32
     88,568 × 16 and 7,388 × 16; scipy computes a float32 ψ in float64, scikit-learn in float32 as here)."""
     x = np.asarray(x)
-    out, flat = np.empty_like(x), x.reshape(-1)
+    x = np.ascontiguousarray(x, dtype=x.dtype if x.dtype in (np.float32, np.float64) else np.float64)  # flat views below
+    out = np.empty(x.shape, x.dtype)
+    flat = x.reshape(-1)
     n = min(PSI_BLOCK, flat.size)
     work, step, small = np.empty(n, x.dtype), np.empty(n, x.dtype), np.empty(n, bool)
     for s in range(0, flat.size, PSI_BLOCK):

@@ -55,3 +55,5 @@ def test_digamma_is_scipys_to_rounding():
     got = digamma_positive(x32)
     assert got.dtype == np.float32 and got.shape == x32.shape
     np.testing.assert_allclose(got, digamma(x32.astype(np.float64)), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(digamma_positive(x32.T), got.T)                           # any memory order
+    np.testing.assert_allclose(digamma_positive(np.arange(1, 9)), digamma(np.arange(1.0, 9.0)), rtol=1e-8)  # ints
