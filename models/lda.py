@@ -63,15 +63,14 @@ def digamma_positive(x: np.ndarray) -> np.ndarray:
     """ψ of an array of positive values, a cache-sized block at a time: 2.1× scipy's on the E-step's γ (float32
     88,568 × 16 and 7,388 × 16; scipy computes a float32 ψ in float64, scikit-learn in float32 as here)."""
     x = np.asarray(x)
-    x = np.ascontiguousarray(x, dtype=x.dtype if x.dtype in (np.float32, np.float64) else np.float64)  # flat views below
-    out = np.empty(x.shape, x.dtype)
-    flat = x.reshape(-1)
+    flat = np.ascontiguousarray(x, dtype=x.dtype if x.dtype in (np.float32, np.float64) else np.float64).reshape(-1)
+    out = np.empty_like(flat)                     # both flat and contiguous: the blocks below are views
     n = min(PSI_BLOCK, flat.size)
-    work, step, small = np.empty(n, x.dtype), np.empty(n, x.dtype), np.empty(n, bool)
+    work, step, small = np.empty(n, flat.dtype), np.empty(n, flat.dtype), np.empty(n, bool)
     for s in range(0, flat.size, PSI_BLOCK):
         e = min(s + PSI_BLOCK, flat.size)
-        psi_into(flat[s:e], out.reshape(-1)[s:e], work[:e - s], step[:e - s], small[:e - s])
-    return out
+        psi_into(flat[s:e], out[s:e], work[:e - s], step[:e - s], small[:e - s])
+    return out.reshape(x.shape)
 
 
 def dirichlet_expectation(g: np.ndarray) -> np.ndarray:
