@@ -49,7 +49,7 @@ def score_variant(ds: Path, cfg: RunConfig) -> list[float]:
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     snaps = runs.final
     docs = {s: team_documents(runs.run_dir(s), snap, cfg) for s, snap in snaps.items()}
-    team = TeamInputs(snaps, docs)
+    team = TeamInputs(snaps, docs, smoothing=cfg.robot.model.team_label_smoothing)
     every = sorted(snaps)
     per_robot = np.mean([score_map(s.local_map.cell_ids, s.local_map.labels(), gt).ami for s in snaps.values()])
     leak = leak_summary(snaps.values(), gt)

@@ -30,7 +30,8 @@ from data.dataset import read_info
 from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
                        lda_task, lda_version, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
                        worker_count)
-from train.teamtopics import as_received, encode_team, reinfer_with_team
+from models.cells import grid_neighbours
+from train.teamtopics import as_received, encode_team, team_cell_labels
 
 
 @dataclass(frozen=True)
@@ -70,11 +71,12 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
     team = team_inputs(runs, cfg)
     done = load_partial(partial)
     trials = complete_trials([done[str(t)] for t in range(cfg.protocol.trials)], runs.final, cfg.protocol)
-    single = single_scores(runs.single, gt, cfg.protocol.fusion)
+    single = single_scores(runs.single, gt, cfg.protocol.fusion, team.smoothing)
     entry = {
         "ami": summarise_trials(trials),
         "single": {"mean": single["single"], "std": 0.0},
         "single-merged": {"mean": single["single-merged"], "std": 0.0},
+        "single-merged-smoothed": {"mean": single["single-merged-smoothed"], "std": 0.0},
         "bytes_per_exchange": {m: method_bytes(team, m) for m in cfg.protocol.methods},
         "robots": sorted(runs.final),
         "cells_per_robot": float(np.mean([len(s.local_map.cell_ids) for s in runs.final.values()])),
@@ -93,7 +95,8 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(everyone, runs.name))}
         # each robot's map once the team topics flow back (its cells re-inferred with them)
         entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
-            reinfer_with_team(team.docs[r], as_received(everyone)).argmax(axis=1) for r in runs.final])
+            team_cell_labels(team.docs[r], as_received(everyone), grid_neighbours(s.local_map.cell_ids),
+                             team.smoothing) for r, s in runs.final.items()])
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 
@@ -156,7 +159,7 @@ def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
     if LDA in methods:
         lda = {s: lda_snapshot(runs.run_dir(s), cfg.runs) for s in runs.final}
         single = lda_snapshot(runs.run_dir(SINGLE), cfg.runs) if runs.single is not None else None
-    return TeamInputs(runs.final, docs, lda, single)
+    return TeamInputs(runs.final, docs, lda, single, cfg.runs.robot.model.team_label_smoothing)
 
 
 def method_bytes(team: TeamInputs, method: str) -> int:

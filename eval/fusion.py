@@ -11,8 +11,10 @@ from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
                           match_with_clear, similarity_matrix)
+from models.cells import grid_neighbours
+from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot, TopicDescriptor
-from train.teamtopics import TeamTopics, as_received, pooled_team_topics, reinfer_with_team
+from train.teamtopics import TeamTopics, as_received, pooled_team_topics, team_cell_labels
 
 log = logging.getLogger("shoal.fusion")
 
@@ -182,16 +184,19 @@ def _fused_from_labels(snaps: Sequence[Snapshot], labels: Sequence[np.ndarray], 
 
 
 def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray], method: str = RECOMMENDED,
-                          cfg: FusionConfig = FusionConfig()) -> tuple[FusedMap, TeamTopics]:
+                          cfg: FusionConfig = FusionConfig(),
+                          smoothing: float = TopicModelConfig().team_label_smoothing) -> tuple[FusedMap, TeamTopics]:
     """The flow-back row: fuse, send the team topics back (as the downlink codes them), and let every robot label
     its cells by re-inferring them with the team topics (docs[r]: robot r's cell documents, in its local map's cell
-    order). The robots then name every terrain by one global topic id, so the fused map needs no further matching."""
+    order), then smoothing those labels over its cell grid (the robots' team_label_smoothing). The robots then
+    name every terrain by one global topic id, so the fused map needs no further matching."""
     for s, d in zip(snaps, docs):
         if d.shape[0] != len(s.local_map.cell_ids):
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
     team = team_topics(snaps, method, cfg)
     received = as_received(team)   # what the downlink delivers: log8-coded topics
-    fused = _fused_from_labels(snaps, [reinfer_with_team(d, received).argmax(axis=1) for d in docs], FLOWBACK)
+    fused = _fused_from_labels(snaps, [team_cell_labels(d, received, grid_neighbours(s.local_map.cell_ids), smoothing)
+                                       for s, d in zip(snaps, docs)], FLOWBACK)
     return merged_interleaved_map(fused, method, cfg), team
 
 

@@ -137,6 +137,8 @@ REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoa
     Method("lda", "lda", "scikit-learn LDA per robot, fused by shoal's matching", LIFTED),
     Method("single", "single", "Single robot"),
     Method("single-merged", "single", "Single robot, own topics merged", LIFTED),
+    Method("single-merged-smoothed", "single", "Single robot, own topics merged, labels smoothed as the flow-back's",
+           LIFTED),
     Method("lda-single", "single", "scikit-learn LDA, single robot"),
 )
 # The recommended matching (flowback and the own-topic merge build on it): τ = 0.65, over the twelve training worlds of

@@ -10,7 +10,10 @@ import scipy.sparse as sp
 from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, merge_own_topics
 from eval.methods import PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
 from eval.metrics import CellGroundTruth, score_map
+from models.cells import grid_neighbours
+from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot
+from train.teamtopics import smoothed_labels
 
 
 @dataclass
@@ -21,6 +24,7 @@ class TeamInputs:
     docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents for the team re-inference (CSR)
     lda: dict[str, Snapshot] | None = None
     lda_single: Snapshot | None = None
+    smoothing: float = TopicModelConfig().team_label_smoothing   # the robots' Potts weight on their team labels
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,7 @@ def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionC
         if team.docs is None:
             raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
         return fuse_with_team_topics([team.final[s] for s in chosen], [team.docs[s] for s in chosen],
-                                     RECOMMENDED, cfg)[0]
+                                     RECOMMENDED, cfg, team.smoothing)[0]
     if kind == "lda":
         if team.lda is None:
             raise ValueError("the lda row needs the LDA peer's snapshots (TeamInputs.lda)")
@@ -111,9 +115,15 @@ def summarise_trials(trials: Sequence[dict]) -> dict:
     return summary
 
 
-def single_scores(single: Snapshot, gt: CellGroundTruth, cfg: FusionConfig = FusionConfig()) -> dict:
+def single_scores(single: Snapshot, gt: CellGroundTruth, cfg: FusionConfig = FusionConfig(),
+                  smoothing: float = TopicModelConfig().team_label_smoothing) -> dict:
+    """The single robot's map, with its own topics merged, and that smoothed by the flow-back's Potts step (the
+    fair reference for a team row that smooths)."""
     merged = merge_own_topics(single, cfg)
-    return {"single": score_snapshot(single, gt), "single-merged": score_snapshot(merged, gt)}
+    ids = merged.local_map.cell_ids
+    smoothed = smoothed_labels(merged.local_map.theta, grid_neighbours(ids), smoothing)
+    return {"single": score_snapshot(single, gt), "single-merged": score_snapshot(merged, gt),
+            "single-merged-smoothed": score_map(ids, smoothed, gt).ami}
 
 
 def frames_seen(snap: Snapshot) -> int:

@@ -7,6 +7,8 @@
         --interleave 0:0 0.3:0.02 0.35:0.02 0.4:0.02     # the interleave table, judged by the flow-back map
     python eval/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
         --team-weights 0 0.25 0.5                        # neighbour words in the re-inference under team topics
+    python eval/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback \
+        --team-smoothing 0 0.1 0.2 0.3                   # the Potts weight on the team labels over the cell grid
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
 weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
@@ -44,11 +46,12 @@ def candidates(taus=TAUS, only_default_kind: bool = False, interleaves=None) -> 
             for t, m, w, (it, ish) in itertools.product(taus, merges, weightings, interleaves)]
 
 
-def describe(c: tuple[str, FusionConfig], team_weight: float | None = None) -> str:
+def describe(c: tuple[str, FusionConfig], team_weight: float | None = None, smoothing: float | None = None) -> str:
     method, cfg = c
     return (f"{method:16s} merge_own={str(cfg.merge_own):5s} weighting={cfg.weighting} "
             f"interleave={cfg.interleave_threshold:g}:{cfg.interleave_min_share:g}"
-            + ("" if team_weight is None else f" team_weight={team_weight:g}"))
+            + ("" if team_weight is None else f" team_weight={team_weight:g}")
+            + ("" if smoothing is None else f" smoothing={smoothing:g}"))
 
 
 def interleave_pair(text: str) -> tuple[float, float]:
@@ -78,36 +81,42 @@ def main(argv=None) -> int:
     ap.add_argument("--team-weights", type=float, nargs="+", default=None,
                     help="with --flowback: neighbour weights of the documents the team topics re-infer, crossed with "
                          "the candidates (default: the model's team_neighbour_weight)")
+    ap.add_argument("--team-smoothing", type=float, nargs="+", default=None,
+                    help="with --flowback: Potts weights on the team labels over each robot's cell grid, crossed "
+                         "with the candidates (default: the model's team_label_smoothing)")
     a = ap.parse_args(argv)
     per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind, a.interleave)
-    if a.team_weights and not a.flowback:
-        ap.error("--team-weights needs --flowback")
-    cands = [(K, c, w) for K in a.K for c in per_k for w in (a.team_weights or [None])]
+    if (a.team_weights or a.team_smoothing) and not a.flowback:
+        ap.error("--team-weights and --team-smoothing need --flowback")
+    cands = [(K, c, w, b) for K in a.K for c in per_k for w in (a.team_weights or [None])
+             for b in (a.team_smoothing or [None])]
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
         for K in a.K:
-            score_dataset(ds, K, a, [(i, c, w) for i, (k, c, w) in enumerate(cands) if k == K], scores[:, d])
+            score_dataset(ds, K, a, [(i, c, w, b) for i, (k, c, w, b) in enumerate(cands) if k == K], scores[:, d])
     mean = scores.mean(axis=(1, 2))
     print("| candidate | " + " | ".join(f"{ds.name} n={n}" for ds in a.dataset for n in a.robots) + " | mean |")
     print("|---|" + "---|" * (len(a.dataset) * len(a.robots) + 1))
     for c in np.argsort(-mean):
         cells = " | ".join(f"{v:.3f}" for v in scores[c].ravel())
-        print(f"| K={cands[c][0]:<3d} {describe(cands[c][1], cands[c][2])} | {cells} | {mean[c]:.3f} |")
-    K, best, w = cands[int(np.argmax(mean))]
-    print(f"best: K={K} {describe(best, w)}  (default now: K={RunConfig().robot.model.num_topics} "
-          f"{describe((RECOMMENDED, FusionConfig()), RunConfig().robot.model.team_neighbour_weight)})")
+        print(f"| K={cands[c][0]:<3d} {describe(*cands[c][1:])} | {cells} | {mean[c]:.3f} |")
+    K, best, w, b = cands[int(np.argmax(mean))]
+    model = RunConfig().robot.model
+    print(f"best: K={K} {describe(best, w, b)}  (default now: K={model.num_topics} "
+          f"{describe((RECOMMENDED, FusionConfig()), model.team_neighbour_weight, model.team_label_smoothing)})")
     return 0
 
 
-def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionConfig], float | None]],
+def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionConfig], float | None, float | None]],
                   scores: np.ndarray) -> None:
-    """Adds each (index, candidate, team weight)'s mean AMI per robot count into scores[index, robot count], for
-    robots with K topics; logs the paper's references at all robots (and the single robot with --single)."""
+    """Adds each (index, candidate, team weight, smoothing)'s mean AMI per robot count into scores[index, robot
+    count], for robots with K topics; logs the paper's references at all robots (and the single robot with
+    --single)."""
     cfg = RunConfig(run_root=a.runs).with_topics(K)
     runs = train_dataset(ds, cfg, progress=log, with_single=a.single)
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     streams = sorted(runs.final)
-    weights = {w for _, _, w in cands}
+    weights = {w for _, _, w, _ in cands}
     docs = {w: {s: team_documents(runs.root / s, runs.final[s], cfg, w) for s in streams} for w in weights} \
         if a.flowback else None
     for r, n in enumerate(a.robots):
@@ -115,18 +124,19 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
         for t in range(a.trials):
             chosen = robot_subset(streams, n, t, seed=12345)
             snaps = [runs.final[s] for s in chosen]
-            for i, (method, c), w in cands:
+            for i, (method, c), w, b in cands:
                 if docs is None:
                     scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
                 else:
-                    fused = fuse_with_team_topics(snaps, [docs[w][s] for s in chosen], method, c)[0]
+                    b = cfg.robot.model.team_label_smoothing if b is None else b
+                    fused = fuse_with_team_topics(snaps, [docs[w][s] for s in chosen], method, c, b)[0]
                     scores[i, r] += score_map(fused.cell_ids, fused.labels, gt).ami / a.trials
     for m in ("clear-cos-0.75", "hungarian-l2"):
         log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "
             f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")
     if runs.single is not None:
         log(f"{ds.name} K={K}: single robot: "
-            + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt).items()))
+            + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt, smoothing=cfg.robot.model.team_label_smoothing).items()))
 
 
 if __name__ == "__main__":

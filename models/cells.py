@@ -39,6 +39,11 @@ def cell_centres(ids: np.ndarray, cell_size: float) -> np.ndarray:
 def neighbour_ids(ids: np.ndarray, radius: int = 1) -> np.ndarray:
     """(M, 6·radius) ids of the axis-aligned 'cross' neighbours (±1..radius along each axis), as ROST uses."""
     keys = unpack_cells(ids)
+    return np.stack([pack_cells(keys + o) for o in cross_offsets(radius)], axis=1)
+
+
+def cross_offsets(radius: int = 1) -> np.ndarray:
+    """(6·radius, 3) offsets ±1..radius along each axis, in ± pairs (direction j's opposite is j ^ 1)."""
     offs = []
     for axis in range(3):
         for d in range(1, radius + 1):
@@ -46,7 +51,19 @@ def neighbour_ids(ids: np.ndarray, radius: int = 1) -> np.ndarray:
                 o = np.zeros(3, dtype=np.int64)
                 o[axis] = s * d
                 offs.append(o)
-    return np.stack([pack_cells(keys + o) for o in offs], axis=1)
+    return np.stack(offs)
+
+
+def grid_neighbours(ids: np.ndarray, radius: int = 1) -> np.ndarray:
+    """(M, 6·radius) row in `ids` of each cell's cross neighbours (neighbour_ids' order), -1 where that cell is
+    not in `ids`: a map's neighbour table from its cell ids alone (what a snapshot carries)."""
+    ids = np.asarray(ids, np.int64).reshape(-1)
+    if len(ids) == 0:
+        return np.zeros((0, 6 * radius), np.int64)
+    order = np.argsort(ids, kind="stable")
+    nb = offset_ids(ids, cross_offsets(radius))   # -1 past the packable range, never a neighbour
+    pos = np.clip(np.searchsorted(ids[order], nb), 0, len(ids) - 1)
+    return np.where((ids[order][pos] == nb) & (nb >= 0), order[pos], -1)
 
 
 def offset_ids(ids: np.ndarray, offsets: np.ndarray) -> np.ndarray:

@@ -35,6 +35,8 @@ class TopicModelConfig:
     doc_neighbour_weight: float = 0.5  # a cell's document: its words + this × its neighbours' (also in map inference)
     team_neighbour_weight: float = 0.25  # the same, for the re-inference under the team topics (flow-back): pooled
                                          # topics need less smoothing (0.25 > 0.5 on 8 of 8 training worlds, README)
+    team_label_smoothing: float = 0.2  # Potts weight on the team labels over the cell grid after that re-inference
+                                       # (0: θ's argmax; 0.2 up on 11 of 12 training worlds, README)
     background_init: bool = False  # True: every topic starts at the log word frequency of the first cells (+ noise);
                                    # False: near uniform, better on 12 training worlds with the SQUAREM map θ (README)
     refine_iters: int = 20        # EM steps of θ under the decoder at map time, SQUAREM-accelerated (0: encoder's θ)
@@ -43,6 +45,8 @@ class TopicModelConfig:
         if not (self.doc_neighbour_weight >= 0 and self.team_neighbour_weight >= 0):
             raise ValueError(f"model neighbour weights must be >= 0, got doc {self.doc_neighbour_weight}, team "
                              f"{self.team_neighbour_weight}")
+        if not self.team_label_smoothing >= 0:
+            raise ValueError(f"team_label_smoothing must be >= 0, got {self.team_label_smoothing}")
 
     @property
     def document_weight(self) -> float:

@@ -5,7 +5,7 @@ import torch
 from data.geometry import pixel_grid
 from data.types import Camera, Frame
 from models.cell_counts import CellConfig, CellMap, count_frame_words
-from models.cells import neighbour_ids, pack_cells
+from models.cells import grid_neighbours, neighbour_ids, pack_cells
 from models.vocabulary import visual_word_ids
 from models.words import Words
 from synthetic_frames import down_pose
@@ -102,6 +102,12 @@ def test_sparse_map_agrees_with_a_dense_reference():
     want_nb = np.stack([sum((ref[j] for j in row.tolist() if j in ref), np.zeros(V)) for row in nb])
     assert np.array_equal(m.neighbour_counts(np.arange(len(m)), 1), want_nb)
     assert np.allclose(m.documents(1, 0.5).toarray(), dense + 0.5 * want_nb)
+    # the neighbour table from the cell ids alone is the map's own, in any order of the ids
+    assert np.array_equal(grid_neighbours(m.ids), m._nb[: len(m)])
+    perm = np.random.default_rng(1).permutation(len(m))
+    nb_perm = grid_neighbours(m.ids[perm])
+    assert np.array_equal(np.where(nb_perm >= 0, perm[np.maximum(nb_perm, 0)], -1), m._nb[: len(m)][perm])
+    assert grid_neighbours(np.zeros(0, np.int64)).shape == (0, 6)
     back = CellMap.from_state(m.state())
     assert np.array_equal(back.ids, m.ids) and np.array_equal(back.csr().toarray(), dense)
 

@@ -7,7 +7,7 @@ from eval.metrics import CellGroundTruth, score_map
 from train.messages import MessageError, pack_message
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.teamtopics import (TEAM_SCHEMA, TeamTopics, as_received, decode_team, encode_team, pooled_team_topics,
-                              reinfer_with_team, team_codes)
+                              reinfer_with_team, smoothed_labels, team_codes)
 
 V, CLASSES = 40, 3
 PHI = np.random.default_rng(0).dirichlet(np.full(V, 0.1), size=CLASSES)
@@ -53,6 +53,27 @@ def test_reinference_labels_cells_by_the_team_topic_of_their_class():
     theta = reinfer_with_team(docs, TeamTopics(0, "v", PHI[[2, 0, 1]].astype(np.float32)))
     assert np.allclose(theta.sum(1), 1.0, atol=1e-5)
     assert (theta.argmax(1) == np.array([1, 2, 0])[cls]).all()
+
+
+def line_neighbours(n):
+    """Rows of a 1-D chain of n cells: left and right (-1 at the ends)."""
+    i = np.arange(n)
+    return np.stack([np.where(i > 0, i - 1, -1), np.where(i < n - 1, i + 1, -1)], axis=1)
+
+
+def test_potts_step_folds_a_close_speckle_into_its_terrain_and_keeps_clear_evidence():
+    theta = np.tile([0.9, 0.1], (9, 1)).astype(np.float32)
+    theta[4] = [0.45, 0.55]            # a close call inside terrain 0: its neighbours decide
+    theta[7] = [0.001, 0.999]          # clear evidence for topic 1: kept
+    nb = line_neighbours(9)
+    assert np.array_equal(smoothed_labels(theta, nb, 0.0), theta.argmax(1))   # weight 0: θ's argmax
+    got = smoothed_labels(theta, nb, 0.2)
+    assert got[4] == 0 and got[7] == 1 and (np.delete(got, 7) == 0).all()
+    perm = np.random.default_rng(0).permutation(9)   # every cell at once: the order of the cells does not matter
+    inv = np.argsort(perm)
+    nb_p = np.where(nb[perm] >= 0, inv[np.maximum(nb[perm], 0)], -1)
+    assert np.array_equal(smoothed_labels(theta[perm], nb_p, 0.2), got[perm])
+    assert smoothed_labels(np.zeros((0, 2), np.float32), np.zeros((0, 2), np.int64), 0.2).shape == (0,)
 
 
 def test_flowback_fusion_names_every_robot_s_cells_by_team_topics():

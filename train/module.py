@@ -11,11 +11,12 @@ import numpy as np
 import torch
 
 from models.cell_counts import CellMap
+from models.cells import grid_neighbours
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
 from train.config import RobotConfig, TrainConfig
 from train.mapstore import MapJournal
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
-from train.teamtopics import TeamTopics, reinfer_with_team
+from train.teamtopics import TeamTopics, team_cell_labels
 
 # Lightning 2.6 builds torch pytree LeafSpecs, which torch 2.14 flags once per Trainer run: noise, not a fault of ours.
 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
@@ -234,7 +235,8 @@ class OnlineTopicModule(L.LightningModule):
             return None, -1
         m, c = self.cfg.model, self.cfg.cells
         docs = self.cell_map.documents(c.neighbour_radius, m.team_document_weight)
-        return reinfer_with_team(docs, team).argmax(axis=1).astype(np.int64), int(team.round)
+        labels = team_cell_labels(docs, team, grid_neighbours(self.cell_map.ids), m.team_label_smoothing)
+        return labels.astype(np.int64), int(team.round)
 
     # --- checkpoints: the cell map and counters travel with the Lightning checkpoint --------------------------
     def on_save_checkpoint(self, checkpoint: dict) -> None:

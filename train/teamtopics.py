@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from models.sparse_em import refine_theta_sparse
+from models.sparse_em import refine_theta_sparse, row_blocks
 from train.messages import MessageError, log8_decode, log8_encode, pack_message, unpack_message
 
 TEAM_SCHEMA = "shoal-team/2"
@@ -65,6 +65,37 @@ def reinfer_with_team(docs, team: TeamTopics, iters: int = TEAM_EM_STEPS) -> np.
     theta0 = np.full((docs.shape[0], team.num_topics), 1.0 / team.num_topics, np.float32)
     # float32: 1.5× faster than float64, the same argmax on every cell of the paper worlds' robots
     return refine_theta_sparse(team.topic_word.astype(np.float32), sp.csr_matrix(docs), theta0, iters)
+
+
+POTTS_STEPS = 5   # synchronous sweeps; the training worlds' maps settle in 2–4
+
+
+def team_cell_labels(docs, team: TeamTopics, neighbours: np.ndarray, smoothing: float) -> np.ndarray:
+    """Each cell's team topic: the re-inference's θ, then the Potts step over the robot's cell grid."""
+    return smoothed_labels(reinfer_with_team(docs, team), neighbours, smoothing)
+
+
+def smoothed_labels(theta: np.ndarray, neighbours: np.ndarray, weight: float, iters: int = POTTS_STEPS
+                    ) -> np.ndarray:
+    """argmax_g log θ_cg + weight · #(neighbours of c labelled g): iterated conditional modes of a Potts prior
+    over the cell grid (neighbours: (M, n) rows, -1 none), every cell at once from θ's argmax, so the answer
+    does not depend on an order. A cell whose evidence is clear keeps its label; one whose two best team topics
+    are close (a terrain's speckle of its second-best topic) takes its neighbours'. weight 0: θ's argmax."""
+    lab = theta.argmax(axis=1) if len(theta) else np.zeros(0, np.int64)
+    if weight <= 0 or len(lab) == 0 or neighbours.size == 0:
+        return lab
+    m = theta.shape[1]
+    for _ in range(iters):
+        new = np.empty_like(lab)
+        for rows in row_blocks(len(lab), 65536):   # bounds the cells × topics temporaries on long missions
+            nb = neighbours[rows]
+            r, c = np.nonzero(nb >= 0)
+            votes = np.bincount(r * m + lab[nb[r, c]], minlength=nb.shape[0] * m).reshape(nb.shape[0], m)
+            new[rows] = (np.log(np.maximum(theta[rows], 1e-30)) + weight * votes).argmax(axis=1)
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    return lab
 
 
 def team_codes(team: TeamTopics) -> dict[str, np.ndarray]:
