@@ -2,9 +2,10 @@
 
 After a fusion, each global label's pooled descriptor (the sum of the expected word counts of every robot topic
 matched to it) is a team topic. The team topics go back to every robot, which re-infers its own cells with them
-(the same EM as its map inference, over the team's topics instead of its own), so every robot names the same
-terrain the same way, with statistics pooled over the team. Anchor: Doherty, Flaspohler, Roy, Girdhar,
-IROS 2018 (distributed topic models that share topics instead of observations).
+(the same EM as its map inference, over the team's topics instead of its own) and smooths those labels over its
+cell grid (a Potts step), so every robot names the same terrain the same way, with statistics pooled over the
+team. Anchor: Doherty, Flaspohler, Roy, Girdhar, IROS 2018 (distributed topic models that share topics instead of
+observations).
 
 Downlink message: the same framing as a snapshot (train/messages.py), schema `shoal-team/2`: each team topic's word
 distribution in the log8 code of the uplink descriptors (8 bits per word, ±3.2 % relative, one float32 scale per
