@@ -30,7 +30,6 @@ from data.dataset import read_info
 from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
                        lda_task, lda_version, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
                        worker_count)
-from models.cells import grid_neighbours
 from train.teamtopics import as_received, encode_team, team_cell_labels
 
 
@@ -95,8 +94,8 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(everyone, runs.name))}
         # each robot's map once the team topics flow back (its cells re-inferred with them)
         entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
-            team_cell_labels(team.docs[r], as_received(everyone), grid_neighbours(s.local_map.cell_ids),
-                             team.smoothing) for r, s in runs.final.items()])
+            team_cell_labels(team.docs[r], as_received(everyone), s.local_map.cell_ids, team.smoothing)
+            for r, s in runs.final.items()])
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 

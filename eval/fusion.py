@@ -11,7 +11,6 @@ from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
                           match_with_clear, similarity_matrix)
-from models.cells import grid_neighbours
 from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, as_received, pooled_team_topics, team_cell_labels
@@ -195,7 +194,7 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
     team = team_topics(snaps, method, cfg)
     received = as_received(team)   # what the downlink delivers: log8-coded topics
-    fused = _fused_from_labels(snaps, [team_cell_labels(d, received, grid_neighbours(s.local_map.cell_ids), smoothing)
+    fused = _fused_from_labels(snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing)
                                        for s, d in zip(snaps, docs)], FLOWBACK)
     return merged_interleaved_map(fused, method, cfg), team
 

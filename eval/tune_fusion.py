@@ -136,7 +136,8 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
             f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")
     if runs.single is not None:
         log(f"{ds.name} K={K}: single robot: "
-            + ", ".join(f"{k} {v:.3f}" for k, v in single_scores(runs.single, gt, smoothing=cfg.robot.model.team_label_smoothing).items()))
+            + ", ".join(f"{k} {v:.3f}" for k, v in
+                        single_scores(runs.single, gt, smoothing=cfg.robot.model.team_label_smoothing).items()))
 
 
 if __name__ == "__main__":

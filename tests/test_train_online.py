@@ -215,15 +215,13 @@ def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_
     assert back.local_map.team_round == 41 and np.array_equal(back.local_map.team_labels, lm.team_labels)
     # the experiment's flow-back row re-infers the same documents as the robot does
     # and smooths them over the same grid (the neighbours from the snapshot's cell ids alone)
-    from eval.fusion import fuse_with_team_topics
     from eval.runs import RunConfig, team_documents
-    from models.cells import grid_neighbours
     from train.teamtopics import team_cell_labels
     rc = RunConfig(robot=cfg_for(tmp_path))
     docs = team_documents(tmp_path / "run", back, rc)
     beta = rc.robot.model.team_label_smoothing
     assert beta > 0
-    assert np.array_equal(team_cell_labels(docs, team, grid_neighbours(back.local_map.cell_ids), beta), lm.team_labels)
+    assert np.array_equal(team_cell_labels(docs, team, back.local_map.cell_ids, beta), lm.team_labels)
 
 
 def test_periodic_snapshots_bound_their_work_and_the_final_one_refreshes_every_cell(vocab, tmp_path):

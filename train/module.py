@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from models.cell_counts import CellMap
-from models.cells import grid_neighbours
 from models.topic_model import TopicModel, expected_topic_word_counts, topics_used
 from train.config import RobotConfig, TrainConfig
 from train.mapstore import MapJournal
@@ -235,7 +234,7 @@ class OnlineTopicModule(L.LightningModule):
             return None, -1
         m, c = self.cfg.model, self.cfg.cells
         docs = self.cell_map.documents(c.neighbour_radius, m.team_document_weight)
-        labels = team_cell_labels(docs, team, grid_neighbours(self.cell_map.ids), m.team_label_smoothing)
+        labels = team_cell_labels(docs, team, self.cell_map.ids, m.team_label_smoothing)
         return labels.astype(np.int64), int(team.round)
 
     # --- checkpoints: the cell map and counters travel with the Lightning checkpoint --------------------------

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from models.cells import grid_neighbours
 from models.sparse_em import refine_theta_sparse, row_blocks
 from train.messages import MessageError, log8_decode, log8_encode, pack_message, unpack_message
 
@@ -71,9 +72,10 @@ def reinfer_with_team(docs, team: TeamTopics, iters: int = TEAM_EM_STEPS) -> np.
 POTTS_STEPS = 5   # synchronous sweeps; the training worlds' maps settle in 2–4
 
 
-def team_cell_labels(docs, team: TeamTopics, neighbours: np.ndarray, smoothing: float) -> np.ndarray:
-    """Each cell's team topic: the re-inference's θ, then the Potts step over the robot's cell grid."""
-    return smoothed_labels(reinfer_with_team(docs, team), neighbours, smoothing)
+def team_cell_labels(docs, team: TeamTopics, cell_ids: np.ndarray, smoothing: float) -> np.ndarray:
+    """Each cell's team topic: the re-inference's θ, then the Potts step over the grid of the robot's cells
+    (`cell_ids`, in the documents' order)."""
+    return smoothed_labels(reinfer_with_team(docs, team), grid_neighbours(cell_ids), smoothing)
 
 
 def smoothed_labels(theta: np.ndarray, neighbours: np.ndarray, weight: float, iters: int = POTTS_STEPS
@@ -85,14 +87,17 @@ def smoothed_labels(theta: np.ndarray, neighbours: np.ndarray, weight: float, it
     lab = theta.argmax(axis=1) if len(theta) else np.zeros(0, np.int64)
     if weight <= 0 or len(lab) == 0 or neighbours.size == 0:
         return lab
-    m = theta.shape[1]
+    m, score = theta.shape[1], np.log(np.maximum(theta, 1e-30))
+    blocks = []   # (rows, row in block, neighbour row) of every neighbour pair: the same in every sweep
+    for rows in row_blocks(len(lab), 65536):   # bounds the cells × topics votes on long missions
+        r, c = np.nonzero(neighbours[rows] >= 0)
+        blocks.append((rows, r, neighbours[rows][r, c]))
     for _ in range(iters):
         new = np.empty_like(lab)
-        for rows in row_blocks(len(lab), 65536):   # bounds the cells × topics temporaries on long missions
-            nb = neighbours[rows]
-            r, c = np.nonzero(nb >= 0)
-            votes = np.bincount(r * m + lab[nb[r, c]], minlength=nb.shape[0] * m).reshape(nb.shape[0], m)
-            new[rows] = (np.log(np.maximum(theta[rows], 1e-30)) + weight * votes).argmax(axis=1)
+        for rows, r, src in blocks:
+            n = rows.stop - rows.start
+            votes = np.bincount(r * m + lab[src], minlength=n * m).reshape(n, m)
+            new[rows] = (score[rows] + weight * votes).argmax(axis=1)
         if np.array_equal(new, lab):
             break
         lab = new
