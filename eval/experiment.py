@@ -19,8 +19,8 @@ import numpy as np
 
 from data.atomic_files import atomic_write
 from data.config_dicts import apply_overrides, config_json
-from eval.fusion import FusedMap, merge_own_topics, team_topics
-from eval.methods import FLOWBACK, LDA, PROTOCOL_METHODS, RECOMMENDED, get
+from eval.fusion import MEDOID_TAUS, FusedMap, merge_own_topics, team_topics
+from eval.methods import FLOWBACK, LDA, MEDOID, PROTOCOL_METHODS, RECOMMENDED, get
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
 from eval.metrics import CellGroundTruth, score_map, viewing_leak
 from eval.protocol import (ProtocolConfig, TeamInputs, complete_trials, frames_seen, fused_map, run_trial,
@@ -96,6 +96,10 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
             team_cell_labels(team.docs[r], as_received(everyone), s.local_map.cell_ids, team.smoothing)
             for r, s in runs.final.items()])
+    if MEDOID in cfg.protocol.methods:   # one team per grid point
+        entry.setdefault("downlink_bytes_per_robot", {})[MEDOID] = sum(
+            len(encode_team(team_topics(list(runs.final.values()), f"clear-corr-{t:g}", cfg.protocol.fusion),
+                            runs.name)) for t in MEDOID_TAUS)
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 
@@ -153,7 +157,7 @@ def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
     the runs' folders: the tasks wrote them)."""
     methods = cfg.protocol.methods
     docs = {s: team_documents(runs.run_dir(s), snap, cfg.runs) for s, snap in runs.final.items()} \
-        if FLOWBACK in methods else None
+        if any(get(m).kind == "flowback" for m in methods) else None
     lda, single = None, None
     if LDA in methods:
         lda = {s: lda_snapshot(runs.run_dir(s), cfg.runs) for s in runs.final}
@@ -165,7 +169,7 @@ def method_bytes(team: TeamInputs, method: str) -> int:
     """Uplink bytes per robot per exchange that a method's fusion needs (flow-back: the recommended matching's)."""
     if method == LDA:
         return exchange_bytes(list(team.lda.values()), RECOMMENDED)
-    return exchange_bytes(list(team.final.values()), RECOMMENDED if method == FLOWBACK else method)
+    return exchange_bytes(list(team.final.values()), RECOMMENDED if get(method).kind == "flowback" else method)
 
 
 def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:
@@ -215,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--methods", nargs="+", default=list(PROTOCOL_METHODS))
+    ap.add_argument("--add-methods", nargs="+", default=[], help="added to --methods: the opt-in rows, e.g. "
+                    f"{MEDOID} (a flow-back per τ of its grid)")
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
@@ -222,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="override an ExperimentConfig setting, dotted, repeatable (e.g. runs.robot.model.num_topics=8, "
                          "protocol.fusion.merge_own=false); the full config is written to OUT/config.json")
     a = ap.parse_args(argv)
+    a.methods += [m for m in a.add_methods if m not in a.methods]
     for m in a.methods:  # refuse a typo before hours of training, not after
         try:
             if not get(m).in_trials:

@@ -7,6 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
+from eval.ami import ami_nmi
 from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
@@ -197,6 +198,36 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
     fused = _fused_from_labels(snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing)
                                        for s, d in zip(snaps, docs)], FLOWBACK)
     return merged_interleaved_map(fused, method, cfg), team
+
+
+# flowback-auto's grid. On the twelve training worlds the medoid scored 0.855–0.859 on each of five windows of 5–7
+# of its points (README, fusion section): the grid's ends are not a tuned constant.
+MEDOID_TAUS = (0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75)
+
+
+def medoid_index(labelings: Sequence[np.ndarray]) -> int:
+    """Which labeling of the same items agrees best with the others: the highest summed AMI (first on a tie)."""
+    if len({len(x) for x in labelings}) > 1:
+        raise ValueError("medoid: the labelings must label the same items")
+    agree = np.zeros(len(labelings))
+    for i in range(len(labelings)):
+        for j in range(i + 1, len(labelings)):
+            a = ami_nmi(labelings[i], labelings[j])[0] if len(labelings[i]) > 1 else 1.0
+            agree[i] += a
+            agree[j] += a
+    return int(agree.argmax())
+
+
+def fuse_with_team_topics_medoid(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
+                                 cfg: FusionConfig = FusionConfig(),
+                                 smoothing: float = TopicModelConfig().team_label_smoothing,
+                                 taus: Sequence[float] = MEDOID_TAUS) -> tuple[FusedMap, TeamTopics, float]:
+    """flowback-auto: the flow-back map at each τ of the grid, and of those the medoid (medoid_index). Label-free:
+    the maps are only compared with each other, and where single topics join or leave a team topic as τ moves, the
+    map most of the grid agrees with is kept. Costs a flow-back per grid point."""
+    maps = [fuse_with_team_topics(snaps, docs, f"clear-corr-{t:g}", cfg, smoothing) for t in taus]
+    i = medoid_index([fused.labels for fused, _ in maps])
+    return maps[i][0], maps[i][1], float(taus[i])
 
 
 def merged_interleaved_map(fused: FusedMap, method: str, cfg: FusionConfig) -> FusedMap:

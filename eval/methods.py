@@ -114,6 +114,7 @@ class Method:
     metric: str | None = None
     tau: float | str | None = None
     match: Callable | None = None
+    opt_in: bool = False   # not among the protocol's default methods (its cost): --add-methods asks for it
 
     @property
     def in_trials(self) -> bool:
@@ -134,6 +135,8 @@ REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoa
     Method("clear-corr-0.65", "topics", "CLEAR, shoal's matching: τ = 0.65 ({variant})", LIFTED, "corr", 0.65,
            match_with_clear),
     Method("flowback", "flowback", "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED),
+    Method("flowback-auto", "flowback", "the same flow-back, τ per mission: the medoid of its maps over τ 0.45–0.75",
+           LIFTED, "corr", "auto", opt_in=True),
     Method("lda", "lda", "scikit-learn LDA per robot, fused by shoal's matching", LIFTED),
     Method("single", "single", "Single robot"),
     Method("single-merged", "single", "Single robot, own topics merged", LIFTED),
@@ -146,8 +149,9 @@ REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoa
 # the label-free stable τ (clear-corr-auto) is up to 0.095 below the best fixed τ there, so it is not the default.
 RECOMMENDED = "clear-corr-0.65"
 FLOWBACK = "flowback"
+MEDOID = "flowback-auto"
 LDA = "lda"
-PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials)
+PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials and not m.opt_in)
 _BY_NAME = {m.name: m for m in REGISTRY}
 
 

@@ -7,7 +7,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, merge_own_topics
+from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, fuse_with_team_topics_medoid, merge_own_topics
 from eval.methods import PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
 from eval.metrics import CellGroundTruth, score_map
 from models.cells import grid_neighbours
@@ -57,8 +57,10 @@ def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionC
     if kind == "flowback":
         if team.docs is None:
             raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
-        return fuse_with_team_topics([team.final[s] for s in chosen], [team.docs[s] for s in chosen],
-                                     RECOMMENDED, cfg, team.smoothing)[0]
+        snaps, docs = [team.final[s] for s in chosen], [team.docs[s] for s in chosen]
+        if get(method).tau == "auto":
+            return fuse_with_team_topics_medoid(snaps, docs, cfg, team.smoothing)[0]
+        return fuse_with_team_topics(snaps, docs, RECOMMENDED, cfg, team.smoothing)[0]
     if kind == "lda":
         if team.lda is None:
             raise ValueError("the lda row needs the LDA peer's snapshots (TeamInputs.lda)")

@@ -9,6 +9,8 @@
         --team-weights 0 0.25 0.5                        # neighbour words in the re-inference under team topics
     python eval/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback \
         --team-smoothing 0 0.1 0.2 0.3                   # the Potts weight on the team labels over the cell grid
+    python eval/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback --medoid
+                                                     # flowback-auto: the label-free τ of the flow-back map
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
 weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
@@ -25,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from eval.experiment import log
-from eval.fusion import fuse_with_team_topics
-from eval.methods import RECOMMENDED, FusionConfig
+from eval.fusion import fuse_with_team_topics, fuse_with_team_topics_medoid
+from eval.methods import MEDOID, RECOMMENDED, FusionConfig
 from eval.metrics import score_map
 from eval.protocol import robot_subset, score_fusion, single_scores
 from eval.runs import RunConfig, ground_truth_for, team_documents, train_dataset
@@ -81,13 +83,17 @@ def main(argv=None) -> int:
     ap.add_argument("--team-weights", type=float, nargs="+", default=None,
                     help="with --flowback: neighbour weights of the documents the team topics re-infer, crossed with "
                          "the candidates (default: the model's team_neighbour_weight)")
+    ap.add_argument("--medoid", action="store_true",
+                    help=f"with --flowback: also score {MEDOID} (the medoid of the flow-back maps over its τ grid)")
     ap.add_argument("--team-smoothing", type=float, nargs="+", default=None,
                     help="with --flowback: Potts weights on the team labels over each robot's cell grid, crossed "
                          "with the candidates (default: the model's team_label_smoothing)")
     a = ap.parse_args(argv)
     per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind, a.interleave)
-    if (a.team_weights or a.team_smoothing) and not a.flowback:
-        ap.error("--team-weights and --team-smoothing need --flowback")
+    if (a.team_weights or a.team_smoothing or a.medoid) and not a.flowback:
+        ap.error("--team-weights, --team-smoothing and --medoid need --flowback")
+    if a.medoid:
+        per_k.append((MEDOID, FusionConfig()))
     cands = [(K, c, w, b) for K in a.K for c in per_k for w in (a.team_weights or [None])
              for b in (a.team_smoothing or [None])]
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
@@ -129,7 +135,9 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
                     scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
                 else:
                     b = cfg.robot.model.team_label_smoothing if b is None else b
-                    fused = fuse_with_team_topics(snaps, [docs[w][s] for s in chosen], method, c, b)[0]
+                    mine = [docs[w][s] for s in chosen]
+                    fused = (fuse_with_team_topics_medoid(snaps, mine, c, b) if method == MEDOID
+                             else fuse_with_team_topics(snaps, mine, method, c, b))[0]
                     scores[i, r] += score_map(fused.cell_ids, fused.labels, gt).ami / a.trials
     for m in ("clear-cos-0.75", "hungarian-l2"):
         log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "

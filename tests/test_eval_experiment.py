@@ -16,7 +16,8 @@ def tiny_report(tmp_path_factory):
     root = tmp_path_factory.mktemp("exp")
     ds = root / "env2-tiny"
     make_dataset(WorldConfig(env=2, preset="small", seed=7), ds, n_robots=4, frames=12, quiet=True)
-    argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs")]
+    argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs"),
+            "--add-methods", "flowback-auto"]
     assert experiment.main(argv) == 0
     return root, ds, argv
 
@@ -34,12 +35,14 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
         assert d["bytes_per_exchange"][m] > 0
     assert d["bytes_per_exchange"]["id"] < d["bytes_per_exchange"]["clear-cos-0.75"]  # no descriptor needed
     assert d["downlink_bytes_per_robot"]["flowback"] > 0
+    assert sorted(d["ami"]["flowback-auto"], key=int) == ["1", "2", "3", "4"]   # the opt-in row, asked for
+    assert d["downlink_bytes_per_robot"]["flowback-auto"] > d["downlink_bytes_per_robot"]["flowback"]
     assert {"single", "single-merged", "lda-single"} <= set(d)
     for leak in (d["viewing_leak"], d["viewing_leak_lda"], d["viewing_leak_merged"], d["viewing_leak_flowback"]):
         assert set(leak) == {"topic", "class"} and all(-1 <= v <= 1 for v in leak.values())
     table = (out / "table1.md").read_text()
     for row in ("CLEAR, τ = 0.75 (paper)", "Single robot", "team topics flow back", "scikit-learn LDA per robot",
-                "scikit-learn LDA, single robot"):
+                "scikit-learn LDA, single robot", "the medoid of its maps"):
         assert row in table
     for fig in ("fig4", "fig5"):  # fig6 needs periodic snapshots (every 50 frames): none in 12 frames
         assert (out / f"{fig}_env2-small-seed7.png").stat().st_size > 1000

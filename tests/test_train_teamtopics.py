@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from eval.fusion import fuse_with_reported_team_labels, fuse_with_team_topics, team_topics
+from eval.fusion import (fuse_with_reported_team_labels, fuse_with_team_topics, fuse_with_team_topics_medoid,
+                         medoid_index, team_topics)
 from eval.metrics import CellGroundTruth, score_map
 from train.messages import MessageError, pack_message
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
@@ -83,6 +84,31 @@ def test_flowback_fusion_names_every_robot_s_cells_by_team_topics():
     assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
     with pytest.raises(ValueError, match="documents"):
         fuse_with_team_topics(snaps, [c[:5] for c in counts])
+
+
+def test_medoid_picks_the_labeling_the_others_agree_with():
+    base = np.repeat(np.arange(4), 25)
+    split = np.where(base == 3, 3 + np.arange(100) % 2, base)   # one class split cell by cell
+    merged = np.where(base == 3, 2, base)                        # two classes as one
+    renamed = (base + 1) % 4                                     # base's partition under other ids
+    assert medoid_index([split, merged, base, renamed]) == 2     # base and renamed tie: the first
+    assert medoid_index([base]) == 0
+    with pytest.raises(ValueError, match="same items"):
+        medoid_index([base, base[:5]])
+
+
+def test_flowback_auto_keeps_the_grid_map_it_chose_in_the_fusion_and_the_protocol():
+    from eval.methods import PROTOCOL_METHODS, FusionConfig, get
+    from eval.protocol import TeamInputs, fused_map
+    snaps, counts, gt = team()
+    fused, _, tau = fuse_with_team_topics_medoid(snaps, counts, taus=(0.3, 0.65, 0.95))
+    assert tau in (0.3, 0.65, 0.95)
+    assert np.array_equal(fused.labels, fuse_with_team_topics(snaps, counts, f"clear-corr-{tau:g}")[0].labels)
+    assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
+    inputs = TeamInputs({s.robot: s for s in snaps}, {s.robot: c for s, c in zip(snaps, counts)})
+    via = fused_map(inputs, [s.robot for s in snaps], "flowback-auto", FusionConfig())
+    assert np.array_equal(via.labels, fuse_with_team_topics_medoid(snaps, counts)[0].labels)
+    assert get("flowback-auto").opt_in and "flowback-auto" not in PROTOCOL_METHODS   # its cost: asked for by name
 
 
 def test_team_message_round_trip_and_rejections():
