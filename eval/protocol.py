@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, fuse_with_team_topics_medoid, merge_own_topics
-from eval.methods import PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
+from eval.methods import MEDOID, PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
 from eval.metrics import CellGroundTruth, score_map
 from models.cells import grid_neighbours
 from models.topic_model import TopicModelConfig
@@ -58,7 +58,7 @@ def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionC
         if team.docs is None:
             raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
         snaps, docs = [team.final[s] for s in chosen], [team.docs[s] for s in chosen]
-        if get(method).tau == "auto":
+        if method == MEDOID:   # τ per mission, as tune_fusion scores it
             return fuse_with_team_topics_medoid(snaps, docs, cfg, team.smoothing)[0]
         return fuse_with_team_topics(snaps, docs, RECOMMENDED, cfg, team.smoothing)[0]
     if kind == "lda":
