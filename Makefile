@@ -15,13 +15,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: venv
-	$(PY) eval/demo.py
+	$(PY) eval/tools/demo.py
 
 test: venv
 	$(PY) -m pytest -q
 
 bench: venv
-	$(PY) eval/bench_clear.py
+	$(PY) eval/bench/bench_clear.py
 
 clean:
 	rm -rf cache runs reports datasets
@@ -32,4 +32,4 @@ FLEET_DEMO_FRAMES  ?= 70
 FLEET_DEMO_SECONDS ?= 900
 .PHONY: fleet-demo
 fleet-demo: venv
-	$(PY) eval/fleet_demo.py --frames $(FLEET_DEMO_FRAMES) --max-seconds $(FLEET_DEMO_SECONDS)
+	$(PY) eval/node/fleet_demo.py --frames $(FLEET_DEMO_FRAMES) --max-seconds $(FLEET_DEMO_SECONDS)

@@ -12,7 +12,7 @@ from .matching import (Matching, as_dense_affinity, as_sparse_affinity, check_po
                        is_sparse_input, matching_from_labels, resolve_device, resolve_dtype)
 from .steps import assign_to_pivots, pick_pivots
 
-SPARSE_MIN_ITEMS = 1200  # method="auto" takes the sparse path from here: the crossover measured by eval/bench_clear.py
+SPARSE_MIN_ITEMS = 1200  # method="auto" takes the sparse path from here: the crossover measured by eval/bench/bench_clear.py
 ASSIGNMENTS = ("greedy", "hungarian")
 METHODS = ("auto", "dense", "sparse")
 

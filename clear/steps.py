@@ -14,7 +14,7 @@ from scipy.sparse.csgraph import connected_components
 from .eigen import EigenBlocks, batched_eigh, partial_dense_eigh
 from .matching import view_index
 
-PARTIAL_EIGH_MIN = 512       # CPU components from this size: only the wanted pairs (measured, eval/bench_clear.py)
+PARTIAL_EIGH_MIN = 512       # CPU components from this size: only the wanted pairs (measured, eval/bench/bench_clear.py)
 PIVOT_GRAM_MAX_ITEMS = 1024  # up to this, pivot search precomputes |U Uᵀ| instead of one matvec per pivot (above, the
                              # n² product costs more than the m matvecs it saves: 0.2 s of 0.6 at n = 4000, m = 40)
 

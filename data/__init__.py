@@ -1,0 +1,4 @@
+"""Where frames come from: the simulated world, the shoal-rgbd/1 dataset format, ROS bag import."""
+
+__all__ = ["atomic_files", "config_dicts", "dataset", "geometry", "import_bag", "make_world", "paths", "photos", "preview",
+           "render", "simulate", "textures", "types", "world"]

@@ -1,16 +1,13 @@
 """The paper's evaluation protocol on datasets in the shoal-rgbd/1 format.
 
-python eval/experiment.py --dataset DIR [DIR ...] --trials 10 --out REPORT
 Trains each robot once (runs and words cached, so a rerun resumes), runs the single-robot baseline, then fuses random
 robot subsets with every method per trial, and writes results.json, table1.md and figures 4–6.
 """
 from __future__ import annotations
 
-import argparse
 import functools
 import hashlib
 import json
-import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -18,19 +15,32 @@ from pathlib import Path
 import numpy as np
 
 from data.atomic_files import atomic_write
-from data.config_dicts import apply_overrides, config_json
-from eval.fusion import MEDOID_TAUS, FusedMap, merge_own_topics, team_topics
-from eval.methods import FLOWBACK, LDA, MEDOID, PROTOCOL_METHODS, RECOMMENDED, get
-from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
-from eval.metrics import CellGroundTruth, score_map, viewing_leak
-from eval.protocol import (ProtocolConfig, TeamInputs, complete_trials, frames_seen, fused_map, run_trial,
-                           single_scores, summarise_trials, timeline)
-from eval.report import write_results
+from data.config_dicts import config_json
 from data.dataset import read_info
-from eval.runs import (SINGLE, TRIAL_CODE, RunConfig, Task, code_version, exchange_bytes, ground_truth_task, lda_path, lda_snapshot,
-                       lda_task, lda_version, load_runs, robot_tasks, run_ground_truth, run_tasks, team_documents,
-                       worker_count)
-from train.teamtopics import as_received, encode_team, team_cell_labels
+from eval.bandwidth import exchange_bytes
+from eval.codehash import TRIAL_CODE, code_version
+from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
+from eval.fusion import MEDOID_TAUS, FusedMap, merge_own_topics, team_topics
+from eval.groundtruth import ground_truth_task, run_ground_truth
+from eval.lda_peer import lda_path, lda_snapshot, lda_task, lda_version
+from eval.methods import FLOWBACK, LDA, MEDOID, RECOMMENDED, get
+from eval.metrics import CellGroundTruth, leak_summary, score_map
+from eval.protocol import (
+    ProtocolConfig,
+    TeamInputs,
+    complete_trials,
+    frames_seen,
+    fused_map,
+    run_trial,
+    single_scores,
+    summarise_trials,
+    timeline,
+)
+from eval.runcache import SINGLE, RunConfig, load_runs, robot_tasks, team_documents
+from eval.report import write_results
+from eval.tasks import Task, log, run_tasks, worker_count
+from train.fleet.downlink import as_received, encode_team
+from train.teamtopics import team_cell_labels
 
 
 @dataclass(frozen=True)
@@ -38,10 +48,6 @@ class ExperimentConfig:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     runs: RunConfig = field(default_factory=RunConfig)
     timeline_methods: tuple[str, ...] = (RECOMMENDED, "clear-cos-0.75", "hungarian-l2", "id")
-
-
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
 def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
@@ -172,15 +178,6 @@ def method_bytes(team: TeamInputs, method: str) -> int:
     return exchange_bytes(list(team.final.values()), RECOMMENDED if get(method).kind == "flowback" else method)
 
 
-def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:
-    """Mean over robots of AMI(topic, word-total octile) and AMI(class, word-total octile); `labels` (one array per
-    snapshot) replaces the robots' own topics."""
-    snaps = list(snaps)
-    labels = [s.local_map.labels() for s in snaps] if labels is None else labels
-    pairs = [viewing_leak(s.local_map.cell_ids, lab, s.local_map.word_totals, gt) for s, lab in zip(snaps, labels)]
-    return {"topic": float(np.mean([p[0] for p in pairs])), "class": float(np.mean([p[1] for p in pairs]))}
-
-
 def load_partial(path: Path) -> dict:
     """Trials finished by an earlier run; an unreadable file is set aside (logged), not trusted."""
     if not path.exists():
@@ -213,52 +210,18 @@ def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict,
         plot_ami_vs_frames(tl, single_tl, f"{name}: fused AMI vs images per robot", out / f"fig6_{name}.png")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", nargs="+", required=True, type=Path)
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--methods", nargs="+", default=list(PROTOCOL_METHODS))
-    ap.add_argument("--add-methods", nargs="+", default=[], help="added to --methods: the opt-in rows, e.g. "
-                    f"{MEDOID} (a flow-back per τ of its grid)")
-    ap.add_argument("--max-robots", type=int, default=None)
-    ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
-    ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an ExperimentConfig setting, dotted, repeatable (e.g. runs.robot.model.num_topics=8, "
-                         "protocol.fusion.merge_own=false); the full config is written to OUT/config.json")
-    a = ap.parse_args(argv)
-    a.methods += [m for m in a.add_methods if m not in a.methods]
-    for m in a.methods:  # refuse a typo before hours of training, not after
-        try:
-            if not get(m).in_trials:
-                ap.error(f"{m!r} is a single-robot row, always scored; --methods takes fused methods")
-        except ValueError as e:
-            ap.error(str(e))
-    cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
-                           RunConfig(run_root=a.runs, max_frames=a.max_frames))
-    try:
-        cfg = apply_overrides(cfg, a.set)
-    except ValueError as e:
-        ap.error(str(e))
-    a.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(a.out / "config.json", lambda p: p.write_text(config_json(cfg)))
-    for d in a.dataset:
-        if not (d / "dataset.json").is_file():
-            print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)
-            return 2
+def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig) -> dict:
+    """The whole protocol on these datasets: OUT/config.json, then every task, then results.json, table1.md and the
+    figures. Returns the results."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "config.json", lambda p: p.write_text(config_json(cfg)))
     t0 = time.time()
     entries: dict = {}
-    tasks, names = experiment_tasks(a.dataset, a.out, cfg, entries)
-    log(f"{len(tasks)} tasks for {len(a.dataset)} dataset(s), {worker_count(cfg.runs)} at a time")
-    run_tasks(tasks, worker_count(cfg.runs), log)
+    tasks, names = experiment_tasks(datasets, out, cfg, entries)
+    log(f"{len(tasks)} tasks for {len(datasets)} dataset(s), {worker_count(cfg.runs.workers)} at a time")
+    run_tasks(tasks, worker_count(cfg.runs.workers), log)
     results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},
                "seconds": round(time.time() - t0, 1)}
-    write_results(results, a.out)
-    print((a.out / "table1.md").read_text())
-    log(f"wrote {a.out}/results.json, table1.md and figures in {results['seconds']:.0f}s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    write_results(results, out)
+    log(f"wrote {out}/results.json, table1.md and figures in {results['seconds']:.0f}s")
+    return results

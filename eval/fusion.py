@@ -14,7 +14,8 @@ from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, ge
                           match_with_clear, similarity_matrix)
 from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot, TopicDescriptor
-from train.teamtopics import TeamTopics, as_received, pooled_team_topics, team_cell_labels
+from train.teamtopics import TeamTopics, pooled_team_topics, team_cell_labels
+from train.fleet.downlink import as_received
 
 log = logging.getLogger("shoal.fusion")
 

@@ -141,3 +141,12 @@ def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> 
     t, p = truth[keep], labels[keep]
     ami, nmi = ami_nmi(t, p)   # scikit-learn's scores, 9× faster (eval/ami.py)
     return MapScore(float(np.nan_to_num(ami)), float(np.nan_to_num(nmi)), int(keep.sum()))
+
+
+def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:
+    """Mean over robots of AMI(topic, word-total octile) and AMI(class, word-total octile); `labels` (one array per
+    snapshot) replaces the robots' own topics."""
+    snaps = list(snaps)
+    labels = [s.local_map.labels() for s in snaps] if labels is None else labels
+    pairs = [viewing_leak(s.local_map.cell_ids, lab, s.local_map.word_totals, gt) for s, lab in zip(snaps, labels)]
+    return {"topic": float(np.mean([p[0] for p in pairs])), "class": float(np.mean([p[1] for p in pairs]))}

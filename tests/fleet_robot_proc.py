@@ -11,7 +11,7 @@ from dataclasses import replace
 
 from models.vocabulary import Vocabulary
 from train.config import RobotConfig
-from train.fleet import fleet_hook
+from train.fleet.publisher import fleet_hook
 from train.online import run_robot
 from synthetic_frames import synthetic_frames
 

@@ -3,7 +3,7 @@ import time
 
 import numpy as np
 
-from eval.bench_throughput import TimedFrames, window_edges, windows
+from eval.bench.bench_throughput import TimedFrames, window_edges, windows
 
 
 class SlowStream:

@@ -99,7 +99,7 @@ def test_unknown_method_is_refused_before_training(tmp_path):
 
 def test_oracle_matching_sends_each_topic_to_its_majority_class():
     import numpy as np
-    from eval.diagnose_fusion import oracle_labels
+    from eval.tools.diagnose_fusion import oracle_labels
     from eval.metrics import CellGroundTruth
     gt = CellGroundTruth(np.array([1, 2, 3, 4]), np.array([0, 0, 1, 1]))
     ids = np.array([1, 2, 3, 4, 9])            # cell 9 has no ground truth

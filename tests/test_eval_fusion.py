@@ -108,6 +108,6 @@ def test_unique_pairs_is_numpy_unique_of_stacked_rows():
 def test_the_fleet_fuses_with_the_recommended_matching():
     # train/ cannot import eval/, so the fleet spells the name out; this keeps the two from drifting apart
     from eval.methods import RECOMMENDED
-    from train.fleet import FleetConfig
+    from train.fleet.config import FleetConfig
     assert FleetConfig().fusion_method == RECOMMENDED
     assert get(RECOMMENDED).tau == float(RECOMMENDED.rsplit("-", 1)[1])

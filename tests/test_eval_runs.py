@@ -3,7 +3,7 @@ import time
 
 import pytest
 
-from eval.runs import Task, run_tasks
+from eval.tasks import Task, run_tasks
 
 
 def _mark(log, name, needs, pause=0.0):

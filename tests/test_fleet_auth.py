@@ -2,13 +2,16 @@
 import numpy as np
 import pytest
 
-from eval.fuse import FusionNode
+from eval.node.node import FusionNode
 from fleet_helpers import make_snapshot, simple_fuse
-from train.auth import TAG_BYTES, AuthConfig, Keyring, key_path, sign, verify, write_keys
-from train.fleet import FleetConfig, FleetPublisher
-from train.messages import Encoder, MessageError
-from train.teamtopics import TeamTopics, encode_team
-from train.transport import snapshot_key
+from train.fleet.auth import TAG_BYTES, AuthConfig, Keyring, key_path, sign, verify, write_keys
+from train.fleet.config import FleetConfig
+from train.fleet.publisher import FleetPublisher
+from train.fleet.messages import Encoder
+from train.fleet.framing import MessageError
+from train.teamtopics import TeamTopics
+from train.fleet.downlink import encode_team
+from train.fleet.transport import snapshot_key
 
 ROBOTS = ["r00", "r01", "r02"]
 
@@ -181,6 +184,6 @@ def test_unsigned_messages_never_move_the_replay_state(tmp_path, keys):
 
 
 def test_a_restart_gets_a_later_epoch_even_when_the_clock_went_back(tmp_path):
-    from train.fleet import next_epoch
+    from train.fleet.publisher import next_epoch
     first = next_epoch(tmp_path, 5_000)
     assert next_epoch(tmp_path, 4_000) == first + 1 and next_epoch(tmp_path, 9_000) == 9_000

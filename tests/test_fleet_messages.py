@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from fleet_helpers import make_snapshot
-from train.messages import (MSG_SCHEMA, PREFIX, CompressionConfig, Encoder, MessageError, decode_snapshot,
-                            pack_message, unpack_message)
+from train.fleet.messages import MSG_SCHEMA, Encoder, decode_snapshot
+from train.fleet.framing import PREFIX, MessageError, pack_message, unpack_message
+from train.fleet.compression import CompressionConfig
 
 
 def roundtrip(snap, cfg, enc=None):

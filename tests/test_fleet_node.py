@@ -5,12 +5,14 @@ import time
 import numpy as np
 import pytest
 
-from eval.fuse import FusionNode
+from eval.node.node import FusionNode
 from eval.fusion import fuse_snapshots
 from fleet_helpers import make_snapshot, simple_fuse
-from train.fleet import FleetConfig
-from train.messages import CompressionConfig, Encoder, encode_snapshot, pack_message, unpack_message
-from train.transport import snapshot_key
+from train.fleet.config import FleetConfig
+from train.fleet.compression import CompressionConfig
+from train.fleet.messages import Encoder, encode_snapshot
+from train.fleet.framing import pack_message, unpack_message
+from train.fleet.transport import snapshot_key
 
 
 class Clock:
@@ -209,7 +211,7 @@ def test_rounds_robots_hold_outlive_the_rounds_the_downlink_never_delivered(tmp_
     """At an acoustic rate most rounds are replaced before they leave; the one a robot received must stay known
     however many rounds were made since, or its team labels are lost."""
     from dataclasses import replace
-    from train.teamtopics import decode_team
+    from train.fleet.downlink import decode_team
     sent = []
     node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
     node.attach_downlink(sent.append, rate=1e-6, burst=4000, max_delay_s=0.1)   # one ~2.5 kB round, then none

@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.fuse import run_node
+from eval.node.node import run_node
 from fleet_helpers import free_port, simple_fuse
 from models.backbone import BackboneConfig
 from models.vocabulary import VocabConfig, Vocabulary
-from train.fleet import FleetConfig
+from train.fleet.config import FleetConfig
 from train.snapshot import Snapshot
-from train.transport import TransportConfig
+from train.fleet.transport import TransportConfig
 
 pytestmark = pytest.mark.slow   # a real robot process killed mid-stream: `pytest -m 'not slow'` skips it
 

@@ -7,11 +7,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from eval.fuse import run_node
+from eval.node.node import run_node
 from fleet_helpers import free_port, make_snapshot, simple_fuse
-from train.fleet import FleetConfig, FleetPublisher
-from train.messages import CompressionConfig
-from train.transport import BudgetedPublisher, TokenBucket, TransportConfig, fleet_key, open_session
+from train.fleet.config import FleetConfig
+from train.fleet.publisher import FleetPublisher
+from train.fleet.compression import CompressionConfig
+from train.fleet.transport import BudgetedPublisher, TokenBucket, TransportConfig, fleet_key, open_session
 
 pytestmark = pytest.mark.slow   # end to end: `pytest -m 'not slow'` skips it while iterating
 
@@ -147,12 +148,12 @@ class FailingSession:
 
 def test_failed_declare_still_closes_sessions_and_restores_signals(tmp_path, monkeypatch):
     import signal
-    import eval.fuse
-    import train.fleet
+    import eval.node.node as node
+    import train.fleet.publisher as publisher
     sessions = []
     fake_open = lambda cfg, role: sessions.append(FailingSession()) or sessions[-1]  # noqa: E731
-    monkeypatch.setattr(train.fleet, "open_session", fake_open)
-    monkeypatch.setattr(eval.fuse, "open_session", fake_open)
+    monkeypatch.setattr(publisher, "open_session", fake_open)
+    monkeypatch.setattr(node, "open_session", fake_open)
     with pytest.raises(RuntimeError):
         FleetPublisher(loopback_cfg(), "r00")
     handler = signal.getsignal(signal.SIGTERM)
@@ -191,10 +192,11 @@ def test_every_fault_over_loopback_is_counted_and_the_fleet_goes_on(tmp_path, mo
     import sys
     from pathlib import Path
 
-    import eval.fuse
-    from eval.fuse import REJECT_REASONS, FusionNode
-    from train.messages import Encoder, encode_snapshot, pack_message, unpack_message
-    from train.transport import snapshot_key
+    import eval.node.node as node
+    from eval.node.node import REJECT_REASONS, FusionNode
+    from train.fleet.messages import Encoder, encode_snapshot
+    from train.fleet.framing import pack_message, unpack_message
+    from train.fleet.transport import snapshot_key
 
     nodes = []
 
@@ -203,7 +205,7 @@ def test_every_fault_over_loopback_is_counted_and_the_fleet_goes_on(tmp_path, mo
             super().__init__(*a, **kw)
             nodes.append(self)
 
-    monkeypatch.setattr(eval.fuse, "FusionNode", RecordedNode)
+    monkeypatch.setattr(node, "FusionNode", RecordedNode)
     cfg = loopback_cfg(fuse_every_s=0.1, max_message_bytes=40_000, takeover_after_s=60)
     out, key = tmp_path / "node", snapshot_key("t", "r00")
     stop = threading.Event()

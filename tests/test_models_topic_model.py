@@ -137,7 +137,6 @@ def test_online_model_recovers_planted_topics():
     """Cells drawn from 3 planted word distributions: after online training the map's labels are those classes."""
     import numpy as np
     from sklearn.metrics import adjusted_mutual_info_score
-    from models.topic_model import refine_theta
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     V = 24

@@ -215,7 +215,7 @@ def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_
     assert back.local_map.team_round == 41 and np.array_equal(back.local_map.team_labels, lm.team_labels)
     # the experiment's flow-back row re-infers the same documents as the robot does
     # and smooths them over the same grid (the neighbours from the snapshot's cell ids alone)
-    from eval.runs import RunConfig, team_documents
+    from eval.runcache import RunConfig, team_documents
     from train.teamtopics import team_cell_labels
     rc = RunConfig(robot=cfg_for(tmp_path))
     docs = team_documents(tmp_path / "run", back, rc)

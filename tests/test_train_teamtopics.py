@@ -5,10 +5,10 @@ import pytest
 from eval.fusion import (fuse_with_reported_team_labels, fuse_with_team_topics, fuse_with_team_topics_medoid,
                          medoid_index, team_topics)
 from eval.metrics import CellGroundTruth, score_map
-from train.messages import MessageError, pack_message
+from train.fleet.framing import MessageError, pack_message
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
-from train.teamtopics import (TEAM_SCHEMA, TeamTopics, as_received, decode_team, encode_team, pooled_team_topics,
-                              reinfer_with_team, smoothed_labels, team_codes)
+from train.fleet.downlink import TEAM_SCHEMA, as_received, decode_team, encode_team, team_codes
+from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team, smoothed_labels
 
 V, CLASSES = 40, 3
 PHI = np.random.default_rng(0).dirichlet(np.full(V, 0.1), size=CLASSES)
@@ -190,8 +190,9 @@ class _Stub:
 
 
 def test_robot_keeps_the_newest_valid_team_topics_and_counts_the_downlink():
-    from train.fleet import FleetConfig, FleetPublisher
-    from train.transport import team_key
+    from train.fleet.config import FleetConfig
+    from train.fleet.publisher import FleetPublisher
+    from train.fleet.transport import team_key
     stub = _Stub()
     pub = FleetPublisher(FleetConfig(mission="m"), "r01", session=stub)
     assert team_key("m") in stub.subs and pub.latest_team() is None

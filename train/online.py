@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--export", default="", help="write a TorchScript onboard module here")
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--snapshot-every", type=int, default=None)
-    ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet.py)")
+    ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet/publisher.py)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a RobotConfig setting, dotted, repeatable (e.g. model.num_topics=8, "
                          "cells.cell_size=0.5); the full config is written to OUT/config.json")
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
         voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
         fleet = None
         if a.fleet:
-            from train.fleet import fleet_hook
+            from train.fleet.publisher import fleet_hook
             fleet = fleet_hook(a.fleet, a.stream, state_dir=out)
         try:
             snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,

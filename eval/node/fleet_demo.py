@@ -1,9 +1,9 @@
 """`make fleet-demo`: 12 robot processes of a `small` world + the fusion node, over Zenoh on loopback.
 
-    python eval/fleet_demo.py [--frames 70] [--max-seconds 900] [--out runs/fleet-demo]
+    python eval/node/fleet_demo.py [--frames 70] [--max-seconds 900] [--out runs/fleet-demo]
 
 Builds (once) the dataset, the mission vocabulary and the per-cell ground truth, writes a fleet config with a
-free loopback port, starts `eval/fuse.py` and 12 × `train/online.py --fleet`, and prints each fusion's robots,
+free loopback port, starts the fusion node (`eval/node/serve.py`) and 12 × `train/online.py --fleet`, and prints each fusion's robots,
 cells and AMI as they arrive, so the fused map can be seen improving. Everything is killed at --max-seconds.
 """
 from __future__ import annotations
@@ -12,64 +12,14 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from train.auth import AuthConfig, write_keys
-from train.fleet import FleetConfig
-from train.messages import CompressionConfig
-from train.transport import TransportConfig
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def ensure_dataset(path: Path, frames: int, robots: int) -> Path:
-    if not (path / "dataset.json").exists():
-        from data.make_world import make_dataset
-        from data.world import WorldConfig
-        make_dataset(WorldConfig(env=1, preset="small", seed=0), path, robots, frames)
-    return path
-
-
-def ensure_vocabulary(dataset: Path, path: Path) -> Path:
-    """The mission vocabulary (the first frames of every stream), built once before the robots start (12
-    processes must not each build it); what `python train/vocab.py --dataset DIR --out V.npz` writes."""
-    if not path.exists():
-        from train.vocab import mission_vocabulary
-        mission_vocabulary([dataset]).save(path)
-    return path
-
-
-def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
-    """Majority class per cell over the label votes of every stream pooled, as the experiment scores maps."""
-    if not path.exists():
-        import numpy as np
-        from eval.runs import ground_truth_from_dataset
-        from models.cell_counts import CellConfig
-        gt = ground_truth_from_dataset(dataset, streams, CellConfig().cell_size)
-        np.savez(path, cell_ids=gt.cell_ids, classes=gt.classes)
-    return path
-
-
-def demo_config(port: int, key_dir: str | None = "keys") -> FleetConfig:
-    """The compressed setting the bandwidth study recommends, under a per-robot budget, signed with the keys in
-    `key_dir` (relative to the config file)."""
-    return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
-                       budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
-                       compression=CompressionConfig(theta_top=1, map_coding="sorted", descriptor_coding="log8",
-                                                     deflate=True, codec="lzma", keyframe_every=5,
-                                                     send_extra=False),
-                       auth=AuthConfig(key_dir))
+from eval.node.localfleet import ROOT, demo_config, ensure_dataset, ensure_ground_truth, ensure_vocabulary, free_port
+from train.fleet.auth import write_keys
 
 
 def print_timeline(path: Path, seen: int, t0: float) -> int:
@@ -154,7 +104,7 @@ def main(argv=None) -> int:
 
     deadline = t0 + a.max_seconds
     try:
-        start("node", ["eval/fuse.py", "--fleet", str(cfg_path), "--out", str(node_out), "--gt", str(gt),
+        start("node", ["eval/node/serve.py", "--fleet", str(cfg_path), "--out", str(node_out), "--gt", str(gt),
                        "--ready-file", str(ready)])
         while not ready.exists() and time.monotonic() < deadline and procs["node"].poll() is None:
             time.sleep(0.2)
@@ -197,7 +147,3 @@ def main(argv=None) -> int:
     print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
           f"took {time.monotonic() - t0:.0f} s")
     return 0 if rep.get("last_fusion") else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,11 +11,12 @@ from typing import Callable
 
 import numpy as np
 
-from train.auth import TAG_BYTES, Keyring, drop_tag, is_signed, verify
-from train.fleet import FleetConfig
-from train.messages import MessageError, decode_snapshot, unpack_message
+from train.fleet.auth import TAG_BYTES, Keyring, drop_tag, is_signed, verify
+from train.fleet.config import FleetConfig
+from train.fleet.framing import MessageError, unpack_message
+from train.fleet.messages import decode_snapshot
+from train.fleet.transport import robot_from_key
 from train.snapshot import Snapshot
-from train.transport import robot_from_key
 
 log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",

@@ -6,7 +6,7 @@ within 1.2× of the first. At every window's edges a fixed probe (the CNN on one
 robot's time) measures how fast the machine is then, so a ratio can be read at a steady machine speed as well.
 Prints a table, writes it as JSON with --out.
 
-    python eval/bench_throughput.py [--frames 10000] [--window 100] [--out reports/throughput.json]
+    python eval/bench/bench_throughput.py [--frames 10000] [--window 100] [--out reports/throughput.json]
 """
 from __future__ import annotations
 

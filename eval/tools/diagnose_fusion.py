@@ -1,8 +1,8 @@
 """What limits the fused map? Label-reading diagnostics for the README — they explain, they never choose settings.
 
-    python eval/diagnose_fusion.py --dataset datasets/env1-paper [--robots 12] [--K 16]
+    python eval/tools/diagnose_fusion.py --dataset datasets/env1-paper [--robots 12] [--K 16]
 
-For the first N robots of a trained dataset (runs reused from eval/experiment.py) it prints the AMI of:
+For the first N robots of a trained dataset (runs reused from eval/tools/experiment.py) it prints the AMI of:
   * no matching        every robot's topics kept apart (the floor);
   * the recommended    clear-corr-auto, with its number of global labels;
   * oracle matching    each robot topic sent to the ground-truth class most of its cells hold: the best any
@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from eval.fusion import fuse_snapshots
+from eval.groundtruth import ground_truth_for
 from eval.methods import RECOMMENDED, FusionConfig
 from eval.metrics import CellGroundTruth, score_map
-from eval.runs import RunConfig, ground_truth_for, train_dataset
+from eval.runcache import RunConfig, train_dataset
 from train.snapshot import Snapshot
 
 

@@ -1,6 +1,6 @@
 """Fleet scale: one fusion node against many robots.
 
-python eval/bench_fleet.py --run runs/env1-paper-seed0-<hash> [--robots 12 50 100 200] [--publishers 100]
+python eval/bench/bench_fleet.py --run runs/env1-paper-seed0-<hash> [--robots 12 50 100 200] [--publishers 100]
 
 1. Fusion latency against robots: the run's final snapshots, copied with shifted cells and new ids up to N robots,
    sent through the wire format (the fleet demo's compression, signed) into the node's receive path, then one
@@ -23,18 +23,18 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 import numpy as np
 
-from eval.fuse import FusionNode, run_node
-from eval.fleet_demo import demo_config, free_port
+from eval.node.node import FusionNode, run_node
+from eval.node.localfleet import demo_config, free_port
 from models.cells import pack_cells, unpack_cells
-from train.auth import AuthConfig, Keyring, sign, write_keys
-from train.fleet import FleetConfig
-from train.messages import Encoder
+from train.fleet.auth import AuthConfig, Keyring, sign, write_keys
+from train.fleet.config import FleetConfig
+from train.fleet.messages import Encoder
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
-from train.transport import TransportConfig, open_session, snapshot_key
+from train.fleet.transport import TransportConfig, open_session, snapshot_key
 
 
 def peak_rss_mb() -> float:

@@ -1,7 +1,7 @@
 """Message authentication: HMAC-SHA256 (standard library `hmac`) with one secret key per robot for the uplink, and
 an Ed25519 signature (`cryptography`) by the fusion node for the downlink.
 
-A signed message is the framed message (train/messages.py) with the `signed` flag set in its prefix, followed by
+A signed message is the framed message (train/fleet/messages.py) with the `signed` flag set in its prefix, followed by
 a tag over everything before it (prefix, header, body), so no byte can change unnoticed. The node picks the key by
 the robot id of the Zenoh key expression the message came on, before parsing anything else, so a robot id is bound
 to its key: a message for robot A verifies only with A's key, and the header must then name A. The downlink is
@@ -10,10 +10,10 @@ speak for itself and nobody else: it can neither sign team topics nor pass as an
 Keys never travel; they live in files under the fleet config's `auth.key_dir`: `robots/<id>.key` (64 hex digits,
 shared by that robot and the node), `node.key` (the node's Ed25519 private key, hex) and `node.pub` (its public key).
 
-Replay protection lives in the node (eval/fuse.py): each robot's instance (its process start, `epoch` in the
+Replay protection lives in the node (eval/node/serve.py): each robot's instance (its process start, `epoch` in the
 header) and sequence number must move forward, and the node keeps them in its cache across restarts.
 
-python train/auth.py --key-dir DIR --robots r00 r01 ...   # a fresh key per robot and the node's key pair
+python train/fleet/auth.py --key-dir DIR --robots r00 r01 ...   # a fresh key per robot and the node's key pair
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from data.config_dicts import config_from_dict
-from train.messages import FLAG_SIGNED, MAGIC, PREFIX, MessageError
+from train.fleet.framing import FLAG_SIGNED, MAGIC, PREFIX, MessageError
 
 TAG_BYTES = 32        # HMAC-SHA256 (uplink)
 SIG_BYTES = 64        # Ed25519 (downlink)
@@ -98,7 +98,7 @@ class Keyring:
         key = self.robot(robot)
         if key is None:
             raise ValueError(f"auth: no key for robot {robot!r} at {key_path(self.cfg.key_dir, robot)} "
-                             f"(python train/auth.py --key-dir {self.cfg.key_dir} --robots ...)")
+                             f"(python train/fleet/auth.py --key-dir {self.cfg.key_dir} --robots ...)")
         return key
 
     def node_private(self) -> Ed25519PrivateKey:

@@ -1,6 +1,6 @@
 """`make demo`: build both small simulated worlds, run a reduced paper protocol end to end, print Table I.
 
-    python eval/demo.py [--trials 3] [--out reports/demo]
+    python eval/tools/demo.py [--trials 3] [--out reports/demo]
 """
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from pathlib import Path
 
 from data.make_world import make_dataset
 from data.world import WorldConfig
-from eval import experiment
+from eval.experiment import ExperimentConfig, run_experiment
+from eval.protocol import ProtocolConfig
 
 
 def ensure_world(env: int, seed: int, root: Path) -> Path:
@@ -31,9 +32,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     t0 = time.time()
     dirs = [ensure_world(env, a.seed, a.datasets) for env in (1, 2)]
-    rc = experiment.main(["--dataset", *map(str, dirs), "--trials", str(a.trials), "--out", str(a.out)])
+    run_experiment(dirs, a.out, ExperimentConfig(ProtocolConfig(trials=a.trials)))
+    print((a.out / "table1.md").read_text())
     print(f"demo finished in {time.time() - t0:.0f}s; figures in {a.out}/")
-    return rc
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Measure the per-robot model's levers on TRAINING worlds: each variant is the default robot configuration with some
 fields overridden; every robot of each dataset is trained with it (runs cached like the experiment's) and scored.
 
-    python eval/ablate_model.py --dataset datasets/train-env1 datasets/train-env1-photo \
+    python eval/tools/ablate_model.py --dataset datasets/train-env1 datasets/train-env1-photo \
         --variant default --variant log1p-input model.input_norm=log1p --variant no-border words.border_px=0
 
 Columns, at all robots of a dataset: mean per-robot AMI; the viewing leak (mean over robots of AMI(topic,
@@ -17,11 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.experiment import leak_summary, log
+from eval.groundtruth import ground_truth_for
 from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig
-from eval.metrics import score_map
+from eval.metrics import leak_summary, score_map
 from eval.protocol import TeamInputs, score_method
-from eval.runs import RunConfig, ground_truth_for, team_documents, train_dataset
+from eval.runcache import RunConfig, team_documents, train_dataset
+from eval.tasks import log
 
 
 def override(obj, dotted: str, text: str):

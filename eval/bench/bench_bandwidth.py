@@ -1,6 +1,6 @@
 """Bandwidth study: bytes per exchange vs fused-map AMI over a sweep of message compression settings.
 
-    python eval/bench_bandwidth.py --run RUN [--gt GT.npz | --dataset DIR] [--out reports/bandwidth]
+    python eval/bench/bench_bandwidth.py --run RUN [--gt GT.npz | --dataset DIR] [--out reports/bandwidth]
 
 RUN holds one folder per robot with snapshots/*.npz (the series a robot would send) and final_snapshot.npz.
 Each setting encodes every robot's series through the real wire format (keyframes + deltas where configured),
@@ -23,8 +23,10 @@ import numpy as np
 from eval.fusion import fuse_snapshots
 from eval.methods import RECOMMENDED
 from eval.metrics import load_ground_truth
-from train.auth import TAG_BYTES, sign, verify
-from train.messages import CompressionConfig, Encoder, decode_snapshot, unpack_message
+from train.fleet.auth import TAG_BYTES, sign, verify
+from train.fleet.compression import CompressionConfig
+from train.fleet.messages import Encoder, decode_snapshot
+from train.fleet.framing import unpack_message
 from train.snapshot import Snapshot
 
 BENCH_KEY = bytes(range(32))   # any key: only the tag's size matters here
@@ -243,7 +245,7 @@ def main(argv=None) -> int:
 def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
     """Majority class per cell over the label votes of every stream of the dataset pooled (as the experiment)."""
     from data.dataset import read_info
-    from eval.runs import ground_truth_from_dataset
+    from eval.groundtruth import ground_truth_from_dataset
     cell = next(iter(series.values()))[-1].cell_size
     return ground_truth_from_dataset(Path(dataset), read_info(dataset).streams, cell)
 

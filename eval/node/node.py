@@ -1,20 +1,17 @@
-"""Fusion node: `python eval/fuse.py --fleet CONFIG --out DIR [--duration S] [--gt GT.npz]`.
+"""The fusion node (its command: eval/node/serve.py, `shoal-fuse`).
 
 Subscribes to every robot's snapshot messages, keeps the newest snapshot per robot (by frame index, never going
 backwards), rejects bad messages with a logged reason and a counter, persists what it accepted under DIR/cache so
 a restarted node recovers the same fused map, and fuses with CLEAR every `fuse_every_s` (or on each update),
 writing DIR/fused.npz, DIR/fused.png, DIR/report.json and one line per fusion in DIR/timeline.jsonl.
 The transport-free core (FusionNode.receive/fuse) is what the fault tests drive byte by byte; admission, the cache
-and the outputs are each their own module (eval/node_*.py).
+and the outputs are each their own module (admission.py, cache.py, outputs.py beside this file).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import queue
 import signal
-import sys
 import threading
 import time
 from collections import Counter, defaultdict, deque
@@ -26,21 +23,21 @@ import numpy as np
 from eval.fusion import fuse_snapshots, fuse_with_reported_team_labels
 from eval.methods import FusionConfig
 from eval.metrics import load_ground_truth, score_map
-from eval.node_admission import REJECT_REASONS, Admission, Mission, Verdict
-from eval.node_cache import NodeCache
-from eval.node_outputs import write_fusion, write_json
-from train.auth import sign
-from train.fleet import FleetConfig
+from eval.node.admission import REJECT_REASONS, Admission, Mission, Verdict
+from eval.node.cache import NodeCache
+from eval.node.outputs import write_fusion, write_json
+from train.fleet.auth import sign
+from train.fleet.config import FleetConfig
+from train.fleet.downlink import encode_team
+from train.fleet.transport import BudgetedPublisher, fleet_key, open_session, robot_from_key, team_key
 from train.snapshot import Snapshot
-from train.teamtopics import encode_team
-from train.transport import BudgetedPublisher, fleet_key, open_session, robot_from_key, team_key
 
 log = logging.getLogger("shoal.fuse")
 
 
 class FusionNode:
-    """Admission (eval/node_admission.py) → newest snapshot per robot, cached (eval/node_cache.py) → fusion every
-    `fuse_every_s` → outputs (eval/node_outputs.py)."""
+    """Admission (eval/node/admission.py) → newest snapshot per robot, cached (eval/node/cache.py) → fusion every
+    `fuse_every_s` → outputs (eval/node/outputs.py)."""
     KEEP_KEYFRAMES = 2  # per robot: a delta that arrives after the next keyframe can still be decoded
     KEEP_TEAM_ROUNDS = 8  # team topics of this many past delivered rounds: robots' team labels refer to one of them
 
@@ -278,27 +275,3 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
             for s, h in old.items():
                 signal.signal(s, h)
     return node
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fleet", required=True, help="fleet config JSON")
-    ap.add_argument("--out", required=True, help="output folder (fused map, report, cache)")
-    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes); overrides the config")
-    ap.add_argument("--ready-file", default=None, help="touched once subscribed (for scripts and tests)")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
-    try:
-        cfg = FleetConfig.load(args.fleet)
-        gt = load_ground_truth(args.gt) if args.gt else None
-    except ValueError as e:
-        print(f"fuse.py: {e}", file=sys.stderr)
-        return 2
-    node = run_node(cfg, args.out, args.duration, gt, args.ready_file)
-    print(json.dumps(node.report(), indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,89 +1,21 @@
-"""Fleet configuration (one JSON file shared by robots and fusion node) and the robot-side snapshot publisher."""
+"""The robot-side snapshot publisher: signs, budgets and sends snapshots; receives the team topics."""
 from __future__ import annotations
 
-import json
 import logging
 import threading
-from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from data.atomic_files import atomic_write
-from data.config_dicts import config_from_dict
-from train.auth import SIG_BYTES, AuthConfig, Keyring, drop_tag, sign, verify
-from train.messages import DEFAULT_MAX_BYTES, CompressionConfig, Encoder, MessageError
+from train.fleet.auth import SIG_BYTES, Keyring, drop_tag, sign, verify
+from train.fleet.config import FleetConfig
+from train.fleet.downlink import decode_team
+from train.fleet.framing import MessageError
+from train.fleet.messages import Encoder
+from train.fleet.transport import BudgetedPublisher, open_session, snapshot_key, team_key
 from train.snapshot import Snapshot
-from train.teamtopics import TeamTopics, decode_team
-from train.transport import BudgetedPublisher, TransportConfig, open_session, snapshot_key, team_key
+from train.teamtopics import TeamTopics
 
 log = logging.getLogger("shoal.fleet")
-
-
-@dataclass(frozen=True)
-class FleetConfig:
-    mission: str = "shoal"
-    transport: TransportConfig = field(default_factory=TransportConfig)
-    budget_bytes_per_s: float | None = None   # per robot; None = unlimited
-    burst_bytes: int = 256 * 1024             # token-bucket depth
-    budget_policy: str = "drop"               # drop | delay (then drop after max_delay_s) | latest (the newest
-                                              # waiting snapshot goes out when the budget allows; no deltas)
-    max_delay_s: float = 2.0
-    max_message_bytes: int = DEFAULT_MAX_BYTES
-    compression: CompressionConfig = field(default_factory=CompressionConfig)
-    vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
-    fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
-    fusion_method: str = "clear-corr-0.65"   # eval.methods.RECOMMENDED (train/ cannot import eval/)
-    fusion: dict = field(default_factory=dict)  # eval.methods.FusionConfig fields; the node refuses unknown ones
-    takeover_after_s: float = 5.0             # a second instance of a robot id is a duplicate unless the first
-                                              # has been silent this long (then it is a restart and takes over)
-    ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
-    team_topics: bool = True                  # the node sends the team topics back after each fusion; robots
-                                              # label their cells with them (the flow-back, README)
-    auth: AuthConfig = field(default_factory=AuthConfig)   # HMAC-signed messages (train/auth.py)
-    downlink_bytes_per_s: float | None = None  # the node's budget for team topics (one broadcast); None = unlimited;
-    downlink_burst_bytes: int = 64 * 1024      # the newest round waiting goes out when it allows (policy latest)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FleetConfig":
-        return config_from_dict(cls, d, "fleet config")   # nested transport/compression/auth objects too
-
-    def __post_init__(self):
-        if self.budget_policy not in ("drop", "delay", "latest"):
-            raise ValueError(f"budget_policy must be drop, delay or latest, got {self.budget_policy!r}")
-        if self.budget_policy == "latest" and self.compression.keyframe_every != 1:
-            raise ValueError("budget_policy latest may drop any waiting message, so it needs keyframe_every = 1")
-        for name in ("budget_bytes_per_s", "downlink_bytes_per_s"):
-            if getattr(self, name) is not None and not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0 (null = unlimited), got {getattr(self, name)}")
-        for name in ("burst_bytes", "max_message_bytes", "downlink_burst_bytes"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_delay_s", "fuse_every_s", "takeover_after_s"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-
-    @classmethod
-    def load(cls, path: str | Path) -> "FleetConfig":
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read fleet config {path}: {e}") from None
-        try:
-            cfg = cls.from_dict(d)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{path}: {e}") from None
-        if cfg.auth.key_dir is not None and not Path(cfg.auth.key_dir).is_absolute():   # beside the config
-            cfg = replace(cfg, auth=replace(cfg.auth, key_dir=str(path.parent / cfg.auth.key_dir)))
-        return cfg
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=2))
-        return path
 
 
 class FleetPublisher:

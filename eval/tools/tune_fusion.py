@@ -1,15 +1,15 @@
 """Choose shoal's fusion settings on a TRAINING world (never the evaluation worlds) and print the table.
 
-    python eval/tune_fusion.py --dataset datasets/train-env1 datasets/train-env2 [--trials 3]
-    python eval/tune_fusion.py --dataset datasets/train-env1-paper datasets/train-env2-paper --K 8 12 16 24 \
+    python eval/tools/tune_fusion.py --dataset datasets/train-env1 datasets/train-env2 [--trials 3]
+    python eval/tools/tune_fusion.py --dataset datasets/train-env1-paper datasets/train-env2-paper --K 8 12 16 24 \
         --taus 0.75 0.8 0.85 --only-default-kind          # the K table: topics per robot, judged by the fused map
-    python eval/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
+    python eval/tools/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
         --interleave 0:0 0.3:0.02 0.35:0.02 0.4:0.02     # the interleave table, judged by the flow-back map
-    python eval/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
+    python eval/tools/tune_fusion.py --dataset ... --taus 0.5 --only-default-kind --flowback \
         --team-weights 0 0.25 0.5                        # neighbour words in the re-inference under team topics
-    python eval/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback \
+    python eval/tools/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback \
         --team-smoothing 0 0.1 0.2 0.3                   # the Potts weight on the team labels over the cell grid
-    python eval/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback --medoid
+    python eval/tools/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback --medoid
                                                      # flowback-auto: the label-free τ of the flow-back map
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
@@ -26,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.experiment import log
 from eval.fusion import fuse_with_team_topics, fuse_with_team_topics_medoid
+from eval.groundtruth import ground_truth_for
 from eval.methods import MEDOID, RECOMMENDED, FusionConfig
 from eval.metrics import score_map
 from eval.protocol import robot_subset, score_fusion, single_scores
-from eval.runs import RunConfig, ground_truth_for, team_documents, train_dataset
-
+from eval.runcache import RunConfig, team_documents, train_dataset
+from eval.tasks import log
 
 TAUS = (None, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 

@@ -1,7 +1,7 @@
 """Single-robot map quality: the neural topic model vs scikit-learn LDA (partial_fit) on the same words, the
 same cells, the same K and the same replay schedule, on both simulated environments. Prints a table.
 
-    python eval/bench_topics.py [--seed 0] [--preset small] [--K 8] [--V 256] [--envs 1 2]
+    python eval/bench/bench_topics.py [--seed 0] [--preset small] [--K 8] [--V 256] [--envs 1 2]
 
 --seed picks the evaluation world; tuning (K, V, ...) must use a training seed (e.g. 1001), never this one.
 """

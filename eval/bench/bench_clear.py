@@ -1,8 +1,8 @@
 """Benchmark clear.match: against the reference's Python port at n ≈ 2000, wall time against n on both paths
 (and, side by side, another checkout's `clear`), and greedy vs Hungarian assignment quality.
 
-    python eval/bench_clear.py --reference REF/CLEAR_Python --compare OLD     # every table
-    python eval/bench_clear.py --sizes 1000 20000 --skip-quality --skip-reference
+    python eval/bench/bench_clear.py --reference REF/CLEAR_Python --compare OLD     # every table
+    python eval/bench/bench_clear.py --sizes 1000 20000 --skip-quality --skip-reference
 REF/CLEAR_Python: the reference's port (mit-acl/clear, branch `python`; GPL-3, never copied here), e.g.
 `git -C clear show python:CLEAR_Python/CLEAR.py > REF/CLEAR_Python/CLEAR.py` and the same for util.py.
 OLD: the root of another shoal checkout (e.g. `git worktree add OLD <rev>`), timed with the same problems.
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parents[1]  # this checkout's root: its `clear` is the one timed
+HERE = Path(__file__).resolve().parents[2]  # this checkout's root: its `clear` is the one timed
 DENSE_MAX = 4000  # a dense n×n float64 graph beyond this is itself gigabytes
 # (views, objects, probability a view sees an object, fraction of links flipped): n ≈ 2000 each
 REFERENCE_PROBLEMS = [(200, 120, 0.085, 0.1), (200, 120, 0.085, 0.3), (100, 200, 0.1, 0.2), (200, 40, 0.25, 0.2),

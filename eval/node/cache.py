@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from data.atomic_files import atomic_write
-from eval.node_admission import Mission, RobotState
+from eval.node.admission import Mission, RobotState
 from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics
 

@@ -1,0 +1,47 @@
+"""Ground truth per cell: the majority labelled class over every stream, cached beside the runs."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from data.atomic_files import atomic_write
+from data.dataset import read_info
+from eval.metrics import CellGroundTruth, cell_ground_truth, load_ground_truth
+from eval.runcache import DatasetRuns, RunConfig, all_frames
+
+
+def ground_truth_from_dataset(dataset: Path, streams: list[str], cell_size: float, max_frames: int | None = None,
+                              stride: int = 4) -> CellGroundTruth:
+    """Majority labelled class per cell over these streams pooled, from depth, poses and labels (no colour image is
+    read): what the experiment, the fleet demo and the bandwidth bench score maps against."""
+    return cell_ground_truth(all_frames(dataset, streams, max_frames, rgb=False), cell_size, stride)
+
+
+def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig, cell_size: float | None = None) -> None:
+    """Majority labelled class per cell over every stream, written beside the runs (once); cells of `cell_size`
+    (default: the robots' configured one)."""
+    path = root / "ground_truth.npz"
+    if path.is_file():
+        return
+    gt = ground_truth_from_dataset(dataset, read_info(dataset).streams, cell_size or cfg.robot.cells.cell_size,
+                                   cfg.max_frames, cfg.gt_stride)
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:   # a file object: np.savez would add .npz to the temp name
+            np.savez(f, cell_ids=gt.cell_ids, classes=gt.classes)
+    atomic_write(path, save)
+
+
+def run_ground_truth(root: Path) -> CellGroundTruth:
+    return load_ground_truth(root / "ground_truth.npz")
+
+
+def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
+                     progress: Callable[[str], None] = print) -> CellGroundTruth:
+    """Majority labelled class per cell over every stream (cached beside the runs)."""
+    if not (runs.root / "ground_truth.npz").is_file():
+        progress(f"{runs.name}: ground truth per cell")
+        ground_truth_task(dataset, runs.root, cfg, runs.cell_size)
+    return run_ground_truth(runs.root)

@@ -1,0 +1,33 @@
+"""The fusion node's command: `shoal-fuse --fleet CONFIG --out DIR [--duration S] [--gt GT.npz]`
+(`python eval/node/serve.py …`); eval/node/node.py is the node.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from eval.metrics import load_ground_truth
+from eval.node.node import run_node
+from train.fleet.config import FleetConfig
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fleet", required=True, help="fleet config JSON")
+    ap.add_argument("--out", required=True, help="output folder (fused map, report, cache)")
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes); overrides the config")
+    ap.add_argument("--ready-file", default=None, help="touched once subscribed (for scripts and tests)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
+    try:
+        cfg = FleetConfig.load(args.fleet)
+        gt = load_ground_truth(args.gt) if args.gt else None
+    except ValueError as e:
+        print(f"fuse.py: {e}", file=sys.stderr)
+        return 2
+    node = run_node(cfg, args.out, args.duration, gt, args.ready_file)
+    print(json.dumps(node.report(), indent=1))
+    return 0
