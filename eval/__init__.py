@@ -2,4 +2,4 @@
 node in eval/node/, benchmarks in eval/bench/, commands in eval/tools/."""
 
 __all__ = ["bench", "node", "tools", "ami", "bandwidth", "codehash", "experiment", "figures", "fusion", "groundtruth",
-           "interleave", "lda_peer", "methods", "metrics", "protocol", "report", "runcache", "tasks"]
+           "interleave", "lda_peer", "matching", "methods", "metrics", "protocol", "report", "runcache", "tasks"]

@@ -17,17 +17,15 @@ import numpy as np
 from data.atomic_files import atomic_write
 from data.config_dicts import config_json
 from data.dataset import read_info
-from eval.bandwidth import exchange_bytes
 from eval.codehash import TRIAL_CODE, code_version
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
-from eval.fusion import MEDOID_TAUS, FusedMap, merge_own_topics, team_topics
+from eval.fusion import merge_own_topics
 from eval.groundtruth import ground_truth_task, run_ground_truth
 from eval.lda_peer import lda_path, lda_snapshot, lda_task, lda_version
-from eval.methods import FLOWBACK, LDA, MEDOID, RECOMMENDED, get
+from eval.methods import FLOWBACK, RECOMMENDED, TeamInputs, get, snapshot_map
 from eval.metrics import CellGroundTruth, leak_summary, score_map
 from eval.protocol import (
     ProtocolConfig,
-    TeamInputs,
     complete_trials,
     frames_seen,
     fused_map,
@@ -39,8 +37,6 @@ from eval.protocol import (
 from eval.runcache import SINGLE, RunConfig, load_runs, robot_tasks, team_documents
 from eval.report import write_results
 from eval.tasks import Task, log, run_tasks, worker_count
-from train.fleet.downlink import as_received, encode_team
-from train.teamtopics import team_cell_labels
 
 
 @dataclass(frozen=True)
@@ -76,13 +72,11 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
     team = team_inputs(runs, cfg)
     done = load_partial(partial)
     trials = complete_trials([done[str(t)] for t in range(cfg.protocol.trials)], runs.final, cfg.protocol)
-    single = single_scores(runs.single, gt, cfg.protocol.fusion, team.smoothing)
+    methods = [get(m) for m in cfg.protocol.methods]
     entry = {
         "ami": summarise_trials(trials),
-        "single": {"mean": single["single"], "std": 0.0},
-        "single-merged": {"mean": single["single-merged"], "std": 0.0},
-        "single-merged-smoothed": {"mean": single["single-merged-smoothed"], "std": 0.0},
-        "bytes_per_exchange": {m: method_bytes(team, m) for m in cfg.protocol.methods},
+        **{m: {"mean": v, "std": 0.0} for m, v in single_scores(team, gt, cfg.protocol.fusion).items()},
+        "bytes_per_exchange": {m.name: m.uplink(team, m) for m in methods},
         "robots": sorted(runs.final),
         "cells_per_robot": float(np.mean([len(s.local_map.cell_ids) for s in runs.final.values()])),
         "viewing_leak": leak_summary(runs.final.values(), gt),
@@ -90,22 +84,13 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         "viewing_leak_merged": leak_summary([merge_own_topics(s, cfg.protocol.fusion)
                                              for s in runs.final.values() if len(s.local_map.cell_ids)], gt),
     }
-    if LDA in cfg.protocol.methods:
-        lda_single = team.lda_single
-        entry["lda-single"] = {"mean": score_map(lda_single.local_map.cell_ids, lda_single.local_map.labels(), gt).ami,
-                               "std": 0.0}
-        entry["viewing_leak_lda"] = leak_summary(team.lda.values(), gt)
-    if FLOWBACK in cfg.protocol.methods:   # downlink: the team topics of a fusion of every robot, per robot
-        everyone = team_topics(list(runs.final.values()), RECOMMENDED, cfg.protocol.fusion)
-        entry["downlink_bytes_per_robot"] = {FLOWBACK: len(encode_team(everyone, runs.name))}
-        # each robot's map once the team topics flow back (its cells re-inferred with them)
-        entry["viewing_leak_flowback"] = leak_summary(runs.final.values(), gt, [
-            team_cell_labels(team.docs[r], as_received(everyone), s.local_map.cell_ids, team.smoothing)
-            for r, s in runs.final.items()])
-    if MEDOID in cfg.protocol.methods:   # one team per grid point
-        entry.setdefault("downlink_bytes_per_robot", {})[MEDOID] = sum(
-            len(encode_team(team_topics(list(runs.final.values()), f"clear-corr-{t:g}", cfg.protocol.fusion),
-                            runs.name)) for t in MEDOID_TAUS)
+    for m in methods:   # what a method reports beyond its AMI: its robots' maps' leak, its downlink
+        if m.leak is not None:
+            snaps, labels = m.leak(team, cfg.protocol.fusion, m)
+            entry[f"viewing_leak_{m.name}"] = leak_summary(snaps, gt, labels)
+        if m.downlink is not None:
+            entry.setdefault("downlink_bytes_per_robot", {})[m.name] = m.downlink(team, cfg.protocol.fusion,
+                                                                                  runs.name, m)
     figures(runs.name, runs, team, gt, entry, out, cfg)
     return runs.name, entry
 
@@ -132,7 +117,7 @@ def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path
     tasks.append(Task(f"{name}: ground truth", ground_truth_task, (dataset, root, cfg.runs)))
     ready = tuple(i for n, i in run_task.items() if n != SINGLE) + (len(tasks) - 1,)   # what the trials wait
                                                                                        # for (not the single robot)
-    if LDA in cfg.protocol.methods:
+    if "lda" in needs(cfg):
         # the single robot's fit first: the longest task, it starts as soon as its run is done, ahead of the
         # team's short fits, which fill in around it (listed last, it ran alone at the end: ~20 s of a paper run)
         for n in [SINGLE] + list(info.streams):
@@ -158,24 +143,22 @@ def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path
     return root, partial, tasks
 
 
+def needs(cfg: ExperimentConfig) -> frozenset[str]:
+    """What the protocol's methods need beyond the final snapshots ("docs", "lda")."""
+    return frozenset().union(*(get(m).needs for m in cfg.protocol.methods))
+
+
 def team_inputs(runs, cfg: ExperimentConfig) -> TeamInputs:
-    """The final snapshots, plus what the flow-back and LDA rows need when they are among the methods (read from
-    the runs' folders: the tasks wrote them)."""
-    methods = cfg.protocol.methods
+    """The final snapshots, plus what the protocol's methods need (read from the runs' folders: the tasks wrote
+    them)."""
+    want = needs(cfg)
     docs = {s: team_documents(runs.run_dir(s), snap, cfg.runs) for s, snap in runs.final.items()} \
-        if any(get(m).kind == "flowback" for m in methods) else None
+        if "docs" in want else None
     lda, single = None, None
-    if LDA in methods:
+    if "lda" in want:
         lda = {s: lda_snapshot(runs.run_dir(s), cfg.runs) for s in runs.final}
         single = lda_snapshot(runs.run_dir(SINGLE), cfg.runs) if runs.single is not None else None
-    return TeamInputs(runs.final, docs, lda, single, cfg.runs.robot.model.team_label_smoothing)
-
-
-def method_bytes(team: TeamInputs, method: str) -> int:
-    """Uplink bytes per robot per exchange that a method's fusion needs (flow-back: the recommended matching's)."""
-    if method == LDA:
-        return exchange_bytes(list(team.lda.values()), RECOMMENDED)
-    return exchange_bytes(list(team.final.values()), RECOMMENDED if get(method).kind == "flowback" else method)
+    return TeamInputs(runs.final, docs, lda, single, cfg.runs.robot.model.team_label_smoothing, runs.single)
 
 
 def load_partial(path: Path) -> dict:
@@ -198,9 +181,7 @@ def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict,
                        f"{name}: AMI vs robots fused", out / f"fig4_{name}.png")
     snaps = [runs.final[s] for s in sorted(runs.final)]
     fused = {m: fused_map(team, sorted(runs.final), m, cfg.protocol.fusion) for m in cfg.protocol.methods}
-    s = runs.single
-    fused["single"] = FusedMap(s.local_map.cell_ids, s.local_map.coords, s.local_map.labels(),
-                               np.zeros(len(s.local_map.cell_ids), np.int64), s.local_map.word_totals, [s.robot], "single")
+    fused["single"] = snapshot_map(runs.single)
     plot_maps(gt, fused, runs.cell_size, f"{name}: ground truth and fused maps ({len(snaps)} robots)", out / f"fig5_{name}.png")
     if runs.series and min(len(v) for v in runs.series.values()) > 0:
         tl = timeline(runs.series, gt, cfg.timeline_methods, cfg.protocol.fusion, progress=log)

@@ -10,8 +10,7 @@ import numpy as np
 from eval.ami import ami_nmi
 from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
-from eval.methods import (FLOWBACK, RECOMMENDED, FusionConfig, distributions, get, match_topics,
-                          match_with_clear, similarity_matrix)
+from eval.matching import RECOMMENDED, FusionConfig, distributions, match_topics, match_with_clear, matching, similarity_matrix
 from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot, TopicDescriptor
 from train.teamtopics import TeamTopics, pooled_team_topics, team_cell_labels
@@ -68,7 +67,7 @@ def check_compatible(snaps: Sequence[Snapshot]) -> None:
 def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> list[np.ndarray]:
     """Per robot, a (K,) table local topic → global label (-1 for topics never used, which are never sent)."""
     tables = [np.full(s.descriptor.num_topics, -1, dtype=np.int64) for s in snaps]
-    if get(method).kind == "id":
+    if not matching(method).uses_descriptors:   # ID: topic indices are the labels
         return [np.arange(s.descriptor.num_topics) for s in snaps]
     used = [s.descriptor.used_topics(s.local_map) for s in snaps]
     labels = match_topics([s.descriptor.topic_word[u] for s, u in zip(snaps, used)], method, cfg)
@@ -82,8 +81,8 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
 
 
 def interleave_applies(method: str, cfg: FusionConfig) -> bool:
-    """The interleave merge runs for clear-corr matchings (and so flowback, lda, single-merged) when it is on."""
-    return get(method).metric == "corr" and cfg.interleave_threshold > 0
+    """The interleave merge runs after the matchings that carry it (clear-corr) when it is on."""
+    return matching(method).interleave and cfg.interleave_threshold > 0
 
 
 def relabelled(tables: list[np.ndarray], mapping: np.ndarray) -> list[np.ndarray]:
@@ -197,7 +196,7 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
     team = team_topics(snaps, method, cfg)
     received = as_received(team)   # what the downlink delivers: log8-coded topics
     fused = _fused_from_labels(snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing)
-                                       for s, d in zip(snaps, docs)], FLOWBACK)
+                                       for s, d in zip(snaps, docs)], "flowback")
     return merged_interleaved_map(fused, method, cfg), team
 
 
@@ -245,7 +244,7 @@ def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig(), method:
     """'single-merged': one robot's duplicate topics merged by the same CLEAR step as `method` (a clear-corr
     method: same weighting and τ rule, distinct=False, one view, interleaved labels merged as in fusion) — the
     fair single-robot comparison."""
-    m = get(method)
+    m = matching(method)
     if m.match is not match_with_clear or m.metric != "corr":
         raise ValueError(f"merging a robot's own topics needs a clear-corr method, got {method!r}")
     used = snap.descriptor.used_topics(snap.local_map)

@@ -1,180 +1,231 @@
-"""One registry of the methods a fused map can come from: name → how it matches topics and how Table I names it.
+"""One registry of the methods a map can come from; each entry is a whole strategy.
 
-Fusion, the protocol, the report and every CLI read `REGISTRY`. Adding a method is one entry there; CLEAR on
-any similarity of `clear.METRICS` at any τ (`clear-<metric>-<τ|auto>`) and Hungarian on any of its distances
-need not even that: `get` builds them from the name.
+A method fuses (`fuse(team, chosen, cfg) -> FusedMap`), names its Table I row, says what its fusion needs, what it
+costs on the uplink and the downlink, and carries its post-steps (the matching's interleave merge, the team
+labels' smoothing). The protocol, the experiment's summary, the report and the tuning tools iterate `REGISTRY`;
+adding a method is one entry. CLEAR on any similarity at any τ (`clear-<metric>-<τ|auto>`) needs not even that:
+`get` builds it from the name.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 
-import clear
-from data.config_dicts import config_from_dict
+from eval.bandwidth import exchange_bytes
+from eval.fusion import (MEDOID_TAUS, FusedMap, fuse_snapshots, fuse_with_team_topics, fuse_with_team_topics_medoid,
+                         merge_own_topics, team_topics)
+from eval.matching import RECOMMENDED, FusionConfig, matching
+from models.cells import grid_neighbours
+from models.topic_model import TopicModelConfig
+from train.fleet.downlink import as_received, encode_team
+from train.snapshot import Snapshot
+from train.teamtopics import smoothed_labels, team_cell_labels
 
-
-@dataclass(frozen=True)
-class FusionConfig:
-    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults chosen on training worlds (README).
-
-    merge_own: a robot's own duplicate topics may merge (CLEAR without per-view distinctness).
-    weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so
-    words every terrain shares (colour casts, blur) stop making unrelated topics look alike; or "none".
-    tau_step, tau_upper: the grid of the stable-τ search (clear.stable_threshold) for -auto.
-    interleave_threshold, interleave_min_share: after the matching, global labels that each hold at least that
-    share of the map's cells and interleave cell by cell by at least the threshold are one terrain and merge
-    (eval/interleave.py; 0 = off). clear-corr methods only, and so flowback, lda and single-merged.
-    """
-    merge_own: bool = True
-    weighting: str = "lift"
-    tau_step: float = 0.02
-    tau_upper: float = 0.85
-    hungarian_max_distance: float | None = None
-    interleave_threshold: float = 0.35
-    interleave_min_share: float = 0.02
-
-    def __post_init__(self):
-        if self.weighting not in ("lift", "none"):
-            raise ValueError(f"fusion weighting must be lift or none, got {self.weighting!r}")
-        if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
-            raise ValueError(f"fusion tau_step must be in (0, 1) and tau_upper in (0, 1], got {self.tau_step}, "
-                             f"{self.tau_upper}")
-        if not (0 <= self.interleave_threshold <= 1 and 0 <= self.interleave_min_share < 1):
-            raise ValueError(f"interleave_threshold must be in [0, 1] and interleave_min_share in [0, 1), got "
-                             f"{self.interleave_threshold}, {self.interleave_min_share}")
-        if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
-            raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FusionConfig":
-        return config_from_dict(cls, d, "fusion")
+__all__ = ["FLOWBACK", "LDA", "MEDOID", "PROTOCOL_METHODS", "RECOMMENDED", "REGISTRY", "FusionConfig", "Method",
+           "TeamInputs", "flowback_over", "get", "register", "snapshot_map"]
 
 
-# --- how each kind matches: (K_r × V expected-count descriptors per robot, cfg, method) → global labels ---------
-def distributions(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(x.sum(axis=1, keepdims=True), 1e-12)
+@dataclass
+class TeamInputs:
+    """What a method fuses, per stream: final snapshots; for the rows that need them the robots' cell documents,
+    the LDA peer's snapshots and the single robot's (None when not loaded)."""
+    final: dict[str, Snapshot]
+    docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents for the team re-inference (CSR)
+    lda: dict[str, Snapshot] | None = None
+    lda_single: Snapshot | None = None
+    smoothing: float = TopicModelConfig().team_label_smoothing   # the robots' Potts weight on their team labels
+    single: Snapshot | None = None                   # one robot over every stream (the single-robot rows)
+
+    def snapshots(self, peer: str) -> dict[str, Snapshot]:
+        """The robots a method fuses: the neural robots ("final") or the LDA peer ("lda")."""
+        got = self.final if peer == "final" else self.lda
+        if got is None:
+            raise ValueError(f"this method fuses the {peer} snapshots, which were not loaded (TeamInputs.{peer})")
+        return got
 
 
-def reweight(p: np.ndarray, weighting: str) -> np.ndarray:
-    if weighting == "none":
-        return p
-    if weighting == "lift":
-        return p / (p.mean(axis=0, keepdims=True) + 1e-6)
-    raise ValueError(f"unknown descriptor weighting {weighting!r} (none | lift)")
+# --- strategies: (team, chosen streams, cfg, method) → FusedMap ---------------------------------------------------
+def snapshot_map(s: Snapshot, labels: np.ndarray | None = None, method: str = "single") -> FusedMap:
+    """One robot's map as a FusedMap, labelled by its own topics (or `labels`)."""
+    m = s.local_map
+    return FusedMap(m.cell_ids, m.coords, m.labels() if labels is None else labels,
+                    np.zeros(len(m.cell_ids), np.int64), m.word_totals, [s.robot], method)
 
 
-def similarity_matrix(p: np.ndarray, metric: str, q: np.ndarray | None = None) -> np.ndarray:
-    """clear.similarity of the rows of p with themselves (or with the rows of q), as numpy."""
-    sim = clear.similarity(p, q, metric=metric)
-    return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
+def _documents(team: TeamInputs, chosen: Sequence[str]) -> list:
+    if team.docs is None:
+        raise ValueError("the flow-back needs the robots' cell documents (TeamInputs.docs)")
+    return [team.docs[s] for s in chosen]
 
 
-def choose_tau(sim: np.ndarray, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
-    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold), each topic
-    weighted by its word mass. Too few topics to judge (< 3) → every topic apart (τ above any similarity)."""
-    if len(sim) < 3:
-        return float(np.max(sim)) + 1.0
-    return clear.stable_threshold(sim, sizes, weights=weights, step=cfg.tau_step, upper=cfg.tau_upper,
-                                  distinct=distinct).tau
+def fuse_matched(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+    """The paper's fusion: every robot's cells labelled by its topic's global label."""
+    snaps = team.snapshots(m.peer)
+    return fuse_snapshots([snaps[s] for s in chosen], m.matching, cfg)
 
 
-def match_with_hungarian(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
-    dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[method.metric]
-    return clear.match_hungarian(distributions(x), sizes, metric=dist,
-                                 max_distance=cfg.hungarian_max_distance).labels.cpu().numpy()
+def fuse_flowback(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+    """Team topics flow back; every robot re-infers its cells with them and smooths its labels."""
+    snaps = [team.final[s] for s in chosen]
+    return fuse_with_team_topics(snaps, _documents(team, chosen), m.matching, cfg, team.smoothing)[0]
 
 
-def match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
-    return clear.match_spectral(similarity_matrix(distributions(x), method.metric), sizes).labels.cpu().numpy()
+def fuse_flowback_medoid(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+    """The flow-back at each τ of its grid, and the medoid of those maps (label-free)."""
+    snaps = [team.final[s] for s in chosen]
+    return fuse_with_team_topics_medoid(snaps, _documents(team, chosen), cfg, team.smoothing, m.taus)[0]
 
 
-def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Method") -> np.ndarray:
-    """The paper's CLEAR on raw distributions (one topic per robot each), or shoal's variant (`corr`: lifted
-    descriptors, own-topic merge per cfg); τ fixed or chosen per mission."""
-    ours = method.metric == "corr"
-    p = distributions(x)
-    sim = similarity_matrix(reweight(p, cfg.weighting) if ours else p, method.metric)
-    distinct = not (ours and cfg.merge_own)
-    tau = choose_tau(sim, sizes, x.sum(axis=1), distinct, cfg) if method.tau == "auto" else float(method.tau)
-    return clear.match(clear.association_graph(sim, tau), sizes, distinct=distinct).labels.cpu().numpy()
+def _single(team: TeamInputs, peer: str) -> Snapshot:
+    s = team.single if peer == "final" else team.lda_single
+    if s is None:
+        raise ValueError(f"the single-robot row needs the {peer} single robot (TeamInputs.single / lda_single)")
+    return s
 
 
-# --- the registry ---------------------------------------------------------------------------------------------
+def single_own(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+    return snapshot_map(_single(team, m.peer), method=m.name)
+
+
+def single_merged(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+    """One robot's duplicate topics merged by the recommended matching (the fair single-robot comparison), its
+    labels smoothed as the flow-back's when the method smooths."""
+    merged = merge_own_topics(_single(team, m.peer), cfg, m.matching)
+    if not m.smooth:
+        return snapshot_map(merged, method=m.name)
+    ids = merged.local_map.cell_ids
+    return snapshot_map(merged, smoothed_labels(merged.local_map.theta, grid_neighbours(ids), team.smoothing), m.name)
+
+
+# --- costs and diagnostics ------------------------------------------------------------------------------------------
+def uplink_bytes(team: TeamInputs, m: "Method") -> int:
+    """Mean bytes of one robot's uncompressed snapshot message that the method's fusion needs."""
+    return exchange_bytes(list(team.snapshots(m.peer).values()), matching(m.matching).uses_descriptors)
+
+
+def downlink_team(team: TeamInputs, cfg: FusionConfig, mission: str, m: "Method") -> int:
+    """Bytes per robot of the team topics of a fusion of every robot, one message per τ of the method's grid."""
+    snaps = list(team.final.values())
+    return sum(len(encode_team(team_topics(snaps, name, cfg), mission)) for name in m.downlink_matchings)
+
+
+def leak_own(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
+    return list(team.snapshots(m.peer).values()), None
+
+
+def leak_flowback(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
+    """Each robot's map once the team topics of a fusion of every robot flow back (its cells re-inferred)."""
+    received = as_received(team_topics(list(team.final.values()), m.matching, cfg))
+    return list(team.final.values()), [team_cell_labels(team.docs[r], received, s.local_map.cell_ids, team.smoothing)
+                                       for r, s in team.final.items()]
+
+
+# --- the registry ---------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Method:
-    """kind: "topics" = a matching of descriptors (`match` set), "id" = topic indices as labels, "flowback" /
-    "lda" = shoal's team rows (eval/protocol.py builds them), "single" = one robot's map, scored once.
-    row, measure: Table I's row name and its similarity / distance column."""
+    """name; row, measure: Table I's row and its similarity / distance column; fuse: the strategy; matching: the
+    matching its fusion runs (eval/matching.py); peer: whose snapshots it fuses ("final" neural robots, "lda" the
+    LDA peer); needs: what TeamInputs must hold ("docs", "lda"); single: scored once on the single robot, not in the
+    trials; smooth: labels smoothed over the cell grid (the robots' Potts weight); taus: a τ grid the strategy
+    runs over; downlink: bytes per robot sent back, None = nothing; leak: the robots' maps for the viewing-leak
+    diagnostic (results.json `viewing_leak_<name>`), None = not reported; opt_in: not among the protocol's default
+    methods (its cost); --add-methods asks for it."""
     name: str
-    kind: str
     row: str
     measure: str = "—"
-    metric: str | None = None
-    tau: float | str | None = None
-    match: Callable | None = None
-    opt_in: bool = False   # not among the protocol's default methods (its cost): --add-methods asks for it
+    fuse: Callable[[TeamInputs, Sequence[str], FusionConfig, "Method"], FusedMap] = fuse_matched
+    matching: str | None = None
+    peer: str = "final"
+    needs: frozenset[str] = frozenset()
+    single: bool = False
+    smooth: bool = False
+    taus: tuple[float, ...] = ()
+    downlink: Callable[[TeamInputs, FusionConfig, str, "Method"], int] | None = None
+    leak: Callable[[TeamInputs, FusionConfig, "Method"], tuple] | None = None
+    opt_in: bool = False
+    uplink: Callable[[TeamInputs, "Method"], int] = field(default=uplink_bytes)
+
+    def __post_init__(self):
+        if self.matching is None:
+            object.__setattr__(self, "matching", self.name)
+        matching(self.matching)   # an unknown matching fails here, at registration
 
     @property
     def in_trials(self) -> bool:
-        return self.kind != "single"
+        return not self.single
+
+    @property
+    def downlink_matchings(self) -> tuple[str, ...]:
+        return tuple(f"clear-corr-{t:g}" for t in self.taus) or (self.matching,)
+
+    def map(self, team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig) -> FusedMap:
+        return self.fuse(team, chosen, cfg, self)
+
+    def available(self, team: TeamInputs) -> bool:
+        """Whether the team holds what this method needs (the LDA rows need the LDA peer, etc.)."""
+        return ("docs" not in self.needs or team.docs is not None) and ("lda" not in self.needs or (
+            team.lda is not None and (not self.single or team.lda_single is not None)))
 
 
-LIFTED = "correlation of lifted descriptors"
-REGISTRY: tuple[Method, ...] = (  # Table I's order: the paper's rows, then shoal's
-    Method("id", "id", "ID-based matching"),
-    Method("hungarian-l1", "topics", "Hungarian matching", "L1 distance", "l1", match=match_with_hungarian),
-    Method("hungarian-l2", "topics", "Hungarian matching", "L2 distance", "l2", match=match_with_hungarian),
-    Method("hungarian-cos", "topics", "Hungarian matching", "cosine distance", "cos", match=match_with_hungarian),
-    Method("spectral", "topics", "Spectral (Pachauri 2013)", "cosine similarity", "cos", match=match_with_spectral),
-    Method("clear-to-0.75", "topics", "CLEAR, τ = 0.75", "topic overlap", "to", 0.75, match_with_clear),
-    Method("clear-cos-0.75", "topics", "CLEAR, τ = 0.75 (paper)", "cosine similarity", "cos", 0.75, match_with_clear),
-    Method("clear-corr-auto", "topics", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", LIFTED,
-           "corr", "auto", match_with_clear),
-    Method("clear-corr-0.65", "topics", "CLEAR, shoal's matching: τ = 0.65 ({variant})", LIFTED, "corr", 0.65,
-           match_with_clear),
-    Method("flowback", "flowback", "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED),
-    Method("flowback-auto", "flowback", "the same flow-back, τ per mission: the medoid of its maps over τ 0.45–0.75",
-           LIFTED, "corr", "auto", opt_in=True),
-    Method("lda", "lda", "scikit-learn LDA per robot, fused by shoal's matching", LIFTED),
-    Method("single", "single", "Single robot"),
-    Method("single-merged", "single", "Single robot, own topics merged", LIFTED),
-    Method("single-merged-smoothed", "single", "Single robot, own topics merged, labels smoothed as the flow-back's",
-           LIFTED),
-    Method("lda-single", "single", "scikit-learn LDA, single robot"),
-)
-# The recommended matching (flowback and the own-topic merge build on it): τ = 0.65, over the twelve training worlds of
-# both kinds and two runs of them (README's τ tables) the best mean flow-back map and the smallest worst-world loss;
-# the label-free stable τ (clear-corr-auto) is up to 0.095 below the best fixed τ there, so it is not the default.
-RECOMMENDED = "clear-corr-0.65"
 FLOWBACK = "flowback"
 MEDOID = "flowback-auto"
 LDA = "lda"
+LIFTED = "correlation of lifted descriptors"
+DOCS, PEER = frozenset({"docs"}), frozenset({"lda"})
+REGISTRY: list[Method] = [  # Table I's order: the paper's rows, then shoal's
+    Method("id", "ID-based matching"),
+    Method("hungarian-l1", "Hungarian matching", "L1 distance"),
+    Method("hungarian-l2", "Hungarian matching", "L2 distance"),
+    Method("hungarian-cos", "Hungarian matching", "cosine distance"),
+    Method("spectral", "Spectral (Pachauri 2013)", "cosine similarity"),
+    Method("clear-to-0.75", "CLEAR, τ = 0.75", "topic overlap"),
+    Method("clear-cos-0.75", "CLEAR, τ = 0.75 (paper)", "cosine similarity"),
+    Method("clear-corr-auto", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", LIFTED),
+    Method(RECOMMENDED, "CLEAR, shoal's matching: τ = 0.65 ({variant})", LIFTED),
+    Method(FLOWBACK, "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED,
+           fuse_flowback, RECOMMENDED, needs=DOCS, smooth=True, downlink=downlink_team, leak=leak_flowback),
+    Method(MEDOID, "the same flow-back, τ per mission: the medoid of its maps over τ 0.45–0.75", LIFTED,
+           fuse_flowback_medoid, RECOMMENDED, needs=DOCS, smooth=True, taus=MEDOID_TAUS, downlink=downlink_team,
+           opt_in=True),
+    Method(LDA, "scikit-learn LDA per robot, fused by shoal's matching", LIFTED, fuse_matched, RECOMMENDED,
+           peer="lda", needs=PEER, leak=leak_own),
+    Method("single", "Single robot", fuse=single_own, matching="id", single=True),
+    Method("single-merged", "Single robot, own topics merged", LIFTED, single_merged, RECOMMENDED, single=True),
+    Method("single-merged-smoothed", "Single robot, own topics merged, labels smoothed as the flow-back's", LIFTED,
+           single_merged, RECOMMENDED, single=True, smooth=True),
+    Method("lda-single", "scikit-learn LDA, single robot", fuse=single_own, matching="id", peer="lda", needs=PEER,
+           single=True),
+]
 PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials and not m.opt_in)
 _BY_NAME = {m.name: m for m in REGISTRY}
 
 
+def register(m: Method) -> Method:
+    """Adds a method (an extension's): the protocol, the summary and the table then know it by name. It is not
+    among the protocol's default methods; --methods or --add-methods asks for it."""
+    if m.name in _BY_NAME:
+        raise ValueError(f"method {m.name!r} is registered already")
+    REGISTRY.append(m)
+    _BY_NAME[m.name] = m
+    return m
+
+
 def get(name: str) -> Method:
-    """The registered method, or one built from a pattern name (clear-<metric>-<τ|auto>, hungarian-<l1|l2|cos>)."""
+    """The registered method, or a paper-style fusion over any matching name (clear-<metric>-<τ|auto>, …)."""
     if name in _BY_NAME:
         return _BY_NAME[name]
-    parts = name.split("-")
-    if len(parts) == 3 and parts[0] == "clear" and parts[1] in clear.METRICS:
-        try:
-            tau = "auto" if parts[2] == "auto" else float(parts[2])
-        except ValueError:
-            tau = None
-        if tau is not None:
-            return Method(name, "topics", f"CLEAR, τ = {parts[2]}", parts[1], parts[1], tau, match_with_clear)
-    raise ValueError(f"unknown method {name!r}; known: {', '.join(_BY_NAME)} "
-                     f"(or clear-<{'|'.join(clear.METRICS)}>-<tau|auto>)")
+    try:
+        m = matching(name)
+    except ValueError:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(_BY_NAME)} (or any matching: "
+                         f"clear-<metric>-<tau|auto>)") from None
+    return Method(name, f"CLEAR, τ = {name.split('-')[2]}" if m.tau is not None else name, m.metric or "—")
 
 
-def match_topics(descriptors: Sequence[np.ndarray], method: str, cfg: FusionConfig = FusionConfig()) -> np.ndarray:
-    """Global label of every (robot, used topic) row, in robot order; descriptors are (K_r, V) expected counts."""
-    m = get(method)
-    if m.match is None:
-        raise ValueError(f"{method!r} is not a matching of topic descriptors ({m.kind}); see eval/protocol.py")
-    sizes = [int(d.shape[0]) for d in descriptors]
-    return m.match(np.concatenate(descriptors, axis=0).astype(np.float64), sizes, cfg, m)
+def flowback_over(name: str) -> Method:
+    """The flow-back over another matching (the tuning sweeps' τ grid); a flow-back method stays itself."""
+    m = get(name)
+    return m if m.fuse is not fuse_matched else replace(_BY_NAME[FLOWBACK], name=f"{FLOWBACK}@{name}", matching=name)

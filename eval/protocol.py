@@ -5,26 +5,11 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
-import scipy.sparse as sp
 
-from eval.fusion import FusedMap, fuse_snapshots, fuse_with_team_topics, fuse_with_team_topics_medoid, merge_own_topics
-from eval.methods import MEDOID, PROTOCOL_METHODS, RECOMMENDED, FusionConfig, get
+from eval.fusion import FusedMap
+from eval.methods import PROTOCOL_METHODS, REGISTRY, FusionConfig, TeamInputs, get
 from eval.metrics import CellGroundTruth, score_map
-from models.cells import grid_neighbours
-from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot
-from train.teamtopics import smoothed_labels
-
-
-@dataclass
-class TeamInputs:
-    """What a trial fuses, per stream: final snapshots, and for the flow-back and LDA rows the robots' cell
-    documents and the LDA peer's snapshots, its single robot's too (None when those rows are not run)."""
-    final: dict[str, Snapshot]
-    docs: dict[str, "sp.csr_matrix"] | None = None   # each robot's cell documents for the team re-inference (CSR)
-    lda: dict[str, Snapshot] | None = None
-    lda_single: Snapshot | None = None
-    smoothing: float = TopicModelConfig().team_label_smoothing   # the robots' Potts weight on their team labels
 
 
 @dataclass(frozen=True)
@@ -42,30 +27,9 @@ def robot_subset(streams: Sequence[str], n: int, trial: int, seed: int) -> list[
     return [streams[i] for i in sorted(rng.choice(len(streams), size=n, replace=False))]
 
 
-def score_snapshot(snap: Snapshot, gt: CellGroundTruth) -> float:
-    return score_map(snap.local_map.cell_ids, snap.local_map.labels(), gt).ami
-
-
-def score_fusion(snaps: Sequence[Snapshot], method: str, gt: CellGroundTruth, cfg: FusionConfig) -> float:
-    fused = fuse_snapshots(snaps, method, cfg)
-    return score_map(fused.cell_ids, fused.labels, gt).ami
-
-
 def fused_map(team: TeamInputs, chosen: Sequence[str], method: str, cfg: FusionConfig) -> FusedMap:
-    """One method's fused map of the chosen robots."""
-    kind = get(method).kind
-    if kind == "flowback":
-        if team.docs is None:
-            raise ValueError("the flowback row needs the robots' cell documents (TeamInputs.docs)")
-        snaps, docs = [team.final[s] for s in chosen], [team.docs[s] for s in chosen]
-        if method == MEDOID:   # τ per mission, as tune_fusion scores it
-            return fuse_with_team_topics_medoid(snaps, docs, cfg, team.smoothing)[0]
-        return fuse_with_team_topics(snaps, docs, RECOMMENDED, cfg, team.smoothing)[0]
-    if kind == "lda":
-        if team.lda is None:
-            raise ValueError("the lda row needs the LDA peer's snapshots (TeamInputs.lda)")
-        return fuse_snapshots([team.lda[s] for s in chosen], RECOMMENDED, cfg)
-    return fuse_snapshots([team.final[s] for s in chosen], method, cfg)
+    """One method's map of the chosen robots (its registry entry's strategy)."""
+    return get(method).map(team, chosen, cfg)
 
 
 def score_method(team: TeamInputs, chosen: Sequence[str], method: str, gt: CellGroundTruth, cfg: FusionConfig) -> float:
@@ -117,15 +81,9 @@ def summarise_trials(trials: Sequence[dict]) -> dict:
     return summary
 
 
-def single_scores(single: Snapshot, gt: CellGroundTruth, cfg: FusionConfig = FusionConfig(),
-                  smoothing: float = TopicModelConfig().team_label_smoothing) -> dict:
-    """The single robot's map, with its own topics merged, and that smoothed by the flow-back's Potts step (the
-    fair reference for a team row that smooths)."""
-    merged = merge_own_topics(single, cfg)
-    ids = merged.local_map.cell_ids
-    smoothed = smoothed_labels(merged.local_map.theta, grid_neighbours(ids), smoothing)
-    return {"single": score_snapshot(single, gt), "single-merged": score_snapshot(merged, gt),
-            "single-merged-smoothed": score_map(ids, smoothed, gt).ami}
+def single_scores(team: TeamInputs, gt: CellGroundTruth, cfg: FusionConfig = FusionConfig()) -> dict:
+    """Every single-robot row of the registry the team can score (the LDA rows need the LDA peer): name → AMI."""
+    return {m.name: score_method(team, [], m.name, gt, cfg) for m in REGISTRY if m.single and m.available(team)}
 
 
 def frames_seen(snap: Snapshot) -> int:
@@ -139,9 +97,9 @@ def timeline(series: dict[str, list[Snapshot]], gt: CellGroundTruth, methods: Se
     n_steps = min(len(v) for v in series.values())
     out = {"frames": [], **{m: [] for m in methods}}
     for k in range(n_steps):
-        snaps = [series[s][k] for s in sorted(series)]
-        out["frames"].append(int(np.mean([frames_seen(s) for s in snaps])))
+        team = TeamInputs({s: series[s][k] for s in sorted(series)})
+        out["frames"].append(int(np.mean([frames_seen(s) for s in team.final.values()])))
         for m in methods:
-            out[m].append(score_fusion(snaps, m, gt, cfg))
+            out[m].append(score_method(team, sorted(series), m, gt, cfg))
         progress(f"timeline {k + 1}/{n_steps}")
     return out

@@ -6,6 +6,7 @@ import pytest
 from data.make_world import make_dataset
 from data.world import WorldConfig
 from eval import experiment
+from eval.tools import experiment as experiment_cli
 from eval.protocol import PROTOCOL_METHODS
 
 pytestmark = pytest.mark.slow   # end to end: `pytest -m 'not slow'` skips it while iterating
@@ -18,7 +19,7 @@ def tiny_report(tmp_path_factory):
     make_dataset(WorldConfig(env=2, preset="small", seed=7), ds, n_robots=4, frames=12, quiet=True)
     argv = ["--dataset", str(ds), "--trials", "2", "--out", str(root / "report"), "--runs", str(root / "runs"),
             "--add-methods", "flowback-auto"]
-    assert experiment.main(argv) == 0
+    assert experiment_cli.main(argv) == 0
     return root, ds, argv
 
 
@@ -48,9 +49,32 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
         assert (out / f"{fig}_env2-small-seed7.png").stat().st_size > 1000
 
 
+def test_a_method_registered_in_one_entry_reaches_results_and_table(tiny_report):
+    """A new team-level method is one Method: its strategy, row and costs; nothing else changes."""
+    from dataclasses import replace
+    from eval import methods
+    raw = methods.Method("flowback-raw", "the flow-back without the Potts step", "lifted",
+                         lambda team, chosen, cfg, m: methods.fuse_flowback(replace(team, smoothing=0.0), chosen, cfg, m),
+                         methods.RECOMMENDED, needs=frozenset({"docs"}), downlink=methods.downlink_team)
+    methods.register(raw)
+    try:
+        root, ds, _ = tiny_report
+        out = root / "registered"   # in this process (workers=1): a spawned worker would not know the new method
+        assert experiment_cli.main(["--dataset", str(ds), "--trials", "1", "--out", str(out), "--runs", str(root / "runs"),
+                                    "--methods", "flowback", "flowback-raw", "--set", "runs.workers=1"]) == 0
+        d = json.loads((out / "results.json").read_text())["datasets"]["env2-small-seed7"]
+        assert sorted(d["ami"]["flowback-raw"], key=int) == ["1", "2", "3", "4"]
+        assert d["bytes_per_exchange"]["flowback-raw"] == d["bytes_per_exchange"]["flowback"]
+        assert d["downlink_bytes_per_robot"]["flowback-raw"] == d["downlink_bytes_per_robot"]["flowback"]
+        assert "the flow-back without the Potts step" in (out / "table1.md").read_text()
+    finally:   # registered for this test only
+        methods.REGISTRY.remove(raw)
+        del methods._BY_NAME[raw.name]
+
+
 def test_rerun_reuses_runs_and_trials(tiny_report, capsys):
     _, _, argv = tiny_report
-    assert experiment.main(argv) == 0
+    assert experiment_cli.main(argv) == 0
     out = capsys.readouterr().out
     assert "robot run" not in out and "trial 0 done" not in out and "summary and figures done" in out
 
@@ -80,9 +104,11 @@ def test_finished_trials_are_keyed_by_the_lda_peers_settings_and_code(tmp_path, 
     """The `lda` row scores the LDA peer's fits: a change to its code or settings refits them, so the finished trials
     kept for a resume must not be reused either."""
     from dataclasses import replace
-    from eval import runs
+    from eval import lda_peer
     lda_code = ["v1"]
-    monkeypatch.setattr(runs, "code_version", lambda entries: lda_code[0] if set(runs.LDA_CODE) <= set(entries) else "t")
+    fake = lambda entries: lda_code[0] if set(lda_peer.LDA_CODE) <= set(entries) else "t"  # noqa: E731
+    monkeypatch.setattr(lda_peer, "code_version", fake)
+    monkeypatch.setattr(experiment, "code_version", fake)
     cfg = experiment.ExperimentConfig()
     other = replace(cfg, runs=replace(cfg.runs, lda=replace(cfg.runs.lda, max_iter=cfg.runs.lda.max_iter + 1)))
     root = tmp_path / "runs" / "w-0"
@@ -94,7 +120,7 @@ def test_finished_trials_are_keyed_by_the_lda_peers_settings_and_code(tmp_path, 
 
 def test_unknown_method_is_refused_before_training(tmp_path):
     with pytest.raises(SystemExit):
-        experiment.main(["--dataset", str(tmp_path), "--out", str(tmp_path / "r"), "--methods", "clear-xx-1"])
+        experiment_cli.main(["--dataset", str(tmp_path), "--out", str(tmp_path / "r"), "--methods", "clear-xx-1"])
 
 
 def test_oracle_matching_sends_each_topic_to_its_majority_class():
@@ -108,7 +134,7 @@ def test_oracle_matching_sends_each_topic_to_its_majority_class():
 
 
 def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
-    from eval import tune_fusion
+    from eval.tools import tune_fusion
     root, ds, _ = tiny_report
     argv = ["--dataset", str(ds), "--runs", str(root / "runs"), "--taus", "0.75", "0.8", "--only-default-kind",
             "--robots", "2", "4", "--trials", "1"]
@@ -127,7 +153,7 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
 
 
 def test_ablation_script_overrides_robot_settings_and_scores_them(tiny_report, capsys):
-    from eval import ablate_model
+    from eval.tools import ablate_model
     from train.config import RobotConfig
     root, ds, _ = tiny_report
     cfg = ablate_model.override(RobotConfig(), "model.input_norm", "log1p")

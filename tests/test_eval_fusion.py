@@ -78,11 +78,14 @@ def test_fusion_refuses_mismatched_vocabulary_and_unknown_methods():
 
 
 def test_the_registry_builds_pattern_methods_and_the_table_lists_them():
-    from eval.methods import REGISTRY, get, match_topics
+    from eval.matching import match_topics
+    from eval.methods import REGISTRY, get
     from eval.report import table1
     assert [m.name for m in REGISTRY][:3] == ["id", "hungarian-l1", "hungarian-l2"]
     m = get("clear-hellinger-0.6")
-    assert (m.kind, m.metric, m.tau) == ("topics", "hellinger", 0.6)
+    assert (m.matching, m.single, m.needs) == ("clear-hellinger-0.6", False, frozenset())
+    from eval.matching import matching
+    assert (matching(m.matching).metric, matching(m.matching).tau) == ("hellinger", 0.6)
     d = np.array([[5.0, 1, 0, 0], [0, 0, 1, 5]])
     labels = match_topics([d, d[::-1].copy()], "clear-hellinger-0.6")
     assert labels[0] == labels[3] and labels[1] == labels[2] and labels[0] != labels[1]
@@ -110,4 +113,5 @@ def test_the_fleet_fuses_with_the_recommended_matching():
     from eval.methods import RECOMMENDED
     from train.fleet.config import FleetConfig
     assert FleetConfig().fusion_method == RECOMMENDED
-    assert get(RECOMMENDED).tau == float(RECOMMENDED.rsplit("-", 1)[1])
+    from eval.matching import matching
+    assert matching(get(RECOMMENDED).matching).tau == float(RECOMMENDED.rsplit("-", 1)[1])

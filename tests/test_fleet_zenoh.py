@@ -164,12 +164,12 @@ def test_failed_declare_still_closes_sessions_and_restores_signals(tmp_path, mon
     assert (tmp_path / "node" / "report.json").exists()
 
 
-# A second robot process claiming a live robot id: torch-free (zenoh + train.transport only), it puts the bytes it
+# A second robot process claiming a live robot id: torch-free (zenoh + train.fleet.transport only), it puts the bytes it
 # is handed once the node's subscriber matches, then holds its session open until the test closes its stdin.
 DUPLICATE_PROC = """
 import sys, time
 from pathlib import Path
-from train.transport import TransportConfig, open_session
+from train.fleet.transport import TransportConfig, open_session
 listen, key, payload = sys.argv[1:4]
 session = open_session(TransportConfig(listen=[listen]), "robot")
 pub = session.declare_publisher(key)

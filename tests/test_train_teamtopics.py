@@ -99,7 +99,8 @@ def test_medoid_picks_the_labeling_the_others_agree_with():
 
 def test_flowback_auto_keeps_the_grid_map_it_chose_in_the_fusion_and_the_protocol():
     from eval.methods import PROTOCOL_METHODS, FusionConfig, get
-    from eval.protocol import TeamInputs, fused_map
+    from eval.methods import TeamInputs
+    from eval.protocol import fused_map
     snaps, counts, gt = team()
     fused, _, tau = fuse_with_team_topics_medoid(snaps, counts, taus=(0.3, 0.65, 0.95))
     assert tau in (0.3, 0.65, 0.95)

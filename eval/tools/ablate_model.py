@@ -20,7 +20,8 @@ import numpy as np
 from eval.groundtruth import ground_truth_for
 from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig
 from eval.metrics import leak_summary, score_map
-from eval.protocol import TeamInputs, score_method
+from eval.methods import TeamInputs
+from eval.protocol import score_method
 from eval.runcache import RunConfig, team_documents, train_dataset
 from eval.tasks import log
 

@@ -26,11 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.fusion import fuse_with_team_topics, fuse_with_team_topics_medoid
 from eval.groundtruth import ground_truth_for
-from eval.methods import MEDOID, RECOMMENDED, FusionConfig
+from eval.methods import MEDOID, RECOMMENDED, FusionConfig, TeamInputs, flowback_over, get
 from eval.metrics import score_map
-from eval.protocol import robot_subset, score_fusion, single_scores
+from eval.protocol import robot_subset, score_method, single_scores
 from eval.runcache import RunConfig, team_documents, train_dataset
 from eval.tasks import log
 
@@ -129,23 +128,20 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
         n = min(n, len(streams))
         for t in range(a.trials):
             chosen = robot_subset(streams, n, t, seed=12345)
-            snaps = [runs.final[s] for s in chosen]
             for i, (method, c), w, b in cands:
-                if docs is None:
-                    scores[i, r] += score_fusion(snaps, method, gt, c) / a.trials
-                else:
-                    b = cfg.robot.model.team_label_smoothing if b is None else b
-                    mine = [docs[w][s] for s in chosen]
-                    fused = (fuse_with_team_topics_medoid(snaps, mine, c, b) if method == MEDOID
-                             else fuse_with_team_topics(snaps, mine, method, c, b))[0]
-                    scores[i, r] += score_map(fused.cell_ids, fused.labels, gt).ami / a.trials
+                team = TeamInputs(runs.final) if docs is None else TeamInputs(
+                    runs.final, docs[w], smoothing=cfg.robot.model.team_label_smoothing if b is None else b)
+                strategy = get(method) if docs is None else flowback_over(method)
+                fused = strategy.map(team, chosen, c)
+                scores[i, r] += score_map(fused.cell_ids, fused.labels, gt).ami / a.trials
     for m in ("clear-cos-0.75", "hungarian-l2"):
         log(f"{ds.name} K={K}: {m} at {len(streams)} robots: "
-            f"{score_fusion([runs.final[s] for s in streams], m, gt, FusionConfig()):.3f}")
+            f"{score_method(TeamInputs(runs.final), streams, m, gt, FusionConfig()):.3f}")
     if runs.single is not None:
         log(f"{ds.name} K={K}: single robot: "
             + ", ".join(f"{k} {v:.3f}" for k, v in
-                        single_scores(runs.single, gt, smoothing=cfg.robot.model.team_label_smoothing).items()))
+                        single_scores(TeamInputs(runs.final, smoothing=cfg.robot.model.team_label_smoothing,
+                                                 single=runs.single), gt).items()))
 
 
 if __name__ == "__main__":
