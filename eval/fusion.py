@@ -82,7 +82,7 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
 
 def interleave_applies(method: str, cfg: FusionConfig) -> bool:
     """The interleave merge runs after the matchings that carry it (clear-corr) when it is on."""
-    return matching(method).interleave and cfg.interleave_threshold > 0
+    return matching(method).variant and cfg.interleave_threshold > 0
 
 
 def relabelled(tables: list[np.ndarray], mapping: np.ndarray) -> list[np.ndarray]:
@@ -245,7 +245,7 @@ def merge_own_topics(snap: Snapshot, cfg: FusionConfig = FusionConfig(), method:
     method: same weighting and τ rule, distinct=False, one view, interleaved labels merged as in fusion) — the
     fair single-robot comparison."""
     m = matching(method)
-    if m.match is not match_with_clear or m.metric != "corr":
+    if m.match is not match_with_clear or not m.variant:
         raise ValueError(f"merging a robot's own topics needs a clear-corr method, got {method!r}")
     used = snap.descriptor.used_topics(snap.local_map)
     if len(used) == 0:

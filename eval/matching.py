@@ -2,7 +2,8 @@
 
 A matching is the descriptor step of a method (eval/methods.py holds the methods, each a whole strategy): CLEAR on
 any similarity of `clear.METRICS` at any τ (`clear-<metric>-<τ|auto>`), Hungarian on a distance, spectral, or ID
-(topic indices as labels). Its post-step, the interleave merge, is a field of the matching.
+(topic indices as labels). Whether shoal's variant and its post-step (the interleave merge) apply is a field of
+the matching.
 """
 from __future__ import annotations
 
@@ -92,7 +93,7 @@ def match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matchi
 def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
     """The paper's CLEAR on raw distributions (one topic per robot each), or shoal's variant (`corr`: lifted
     descriptors, own-topic merge per cfg); τ fixed or chosen per mission."""
-    ours = method.metric == "corr"
+    ours = method.variant
     p = distributions(x)
     sim = similarity_matrix(reweight(p, cfg.weighting) if ours else p, method.metric)
     distinct = not (ours and cfg.merge_own)
@@ -103,13 +104,14 @@ def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching"
 @dataclass(frozen=True)
 class Matching:
     """name; metric and τ of its similarity; match: (stacked descriptors, sizes, cfg, self) → labels, None = topic
-    indices as labels (no descriptor is needed); interleave: global labels that interleave cell by cell merge after
-    it (eval/interleave.py, when FusionConfig.interleave_threshold > 0)."""
+    indices as labels (no descriptor is needed); variant: shoal's variant of CLEAR (lifted descriptors, a robot's own
+    topics may merge, and after it global labels that interleave cell by cell merge: eval/interleave.py, when
+    FusionConfig.interleave_threshold > 0)."""
     name: str
     metric: str | None = None
     tau: float | str | None = None
     match: Callable | None = None
-    interleave: bool = False
+    variant: bool = False
 
     @property
     def uses_descriptors(self) -> bool:
@@ -124,7 +126,7 @@ RECOMMENDED = "clear-corr-0.65"
 
 def matching(name: str) -> Matching:
     """The matching a name spells: id, spectral, hungarian-<l1|l2|cos>, clear-<metric>-<τ|auto>. shoal's variant
-    (clear-corr-*: lifted descriptors, own-topic merge) merges interleaved labels after it."""
+    (clear-corr-*: lifted descriptors, own-topic merge, interleaved labels merged) is the variant."""
     parts = name.split("-")
     if name == "id":
         return Matching(name)
@@ -138,7 +140,7 @@ def matching(name: str) -> Matching:
         except ValueError:
             tau = None
         if tau is not None:
-            return Matching(name, parts[1], tau, match_with_clear, interleave=parts[1] == "corr")
+            return Matching(name, parts[1], tau, match_with_clear, variant=parts[1] == "corr")
     raise ValueError(f"unknown matching {name!r}: id, spectral, hungarian-<l1|l2|cos> or "
                      f"clear-<{'|'.join(clear.METRICS)}>-<tau|auto>")
 
