@@ -1,7 +1,8 @@
-"""TorchScript onboard module: image + depth + pose + camera → (cell ids, per-cell topic distributions).
+"""Onboard module: image + depth + pose + camera → (cell ids, per-cell topic distributions), saved as TorchScript and
+as a torch.export program (`.pt2`) beside it, both with the same `shoal.json`.
 
 It runs one frame's whole pipeline (backbone, words, back-projection, cell counts, neighbour counts,
-encoder) with no project import at load time, so a robot needs only torch to run it.
+encoder) with no project import at load time, so a robot needs only torch (and models/onboard.py) to run it.
 """
 from __future__ import annotations
 
@@ -15,12 +16,20 @@ from torch import nn
 
 from models.backbone import BackboneConfig, load_backbone
 from models.cells import _BITS, _OFF
+from models.onboard import META_FILE, SCHEMA, load_onboard
 from models.topic_model import TopicModel, encoder_input, refine_theta
 from models.vocabulary import Vocabulary
 from models.words import WordExtractor, WordsConfig, frame_words_tensor
 
-SCHEMA, META_FILE = "shoal-onboard/1", "shoal.json"   # metadata stored inside the TorchScript archive
+__all__ = ["SCHEMA", "META_FILE", "OnboardTopicMap", "export_onboard", "export_program", "program_path",
+           "onboard_metadata", "load_onboard", "frame_topics_eager"]
 _B1, _B2 = 1 << _BITS, 1 << (2 * _BITS)   # models.cells packing as multipliers (ids = k0·B2 + k1·B1 + k2)
+
+
+def _crop(t: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(B, C, ≥h, ≥w) → its top-left (B, C, h, w) as a copy. frame_words_tensor crops by a strided view, whose
+    layout torch.export decides while tracing: that tied the program to sides that are multiples of the stride."""
+    return t.index_select(2, torch.arange(h)).index_select(3, torch.arange(w))
 
 
 class OnboardTopicMap(nn.Module):
@@ -32,7 +41,12 @@ class OnboardTopicMap(nn.Module):
         self.register_buffer("mean", mean)
         self.register_buffer("comps", comps)
         self.register_buffer("centres", centres)
-        self.enc, self.mu, self.bn_mu = model.enc, model.mu, model.bn_mu
+        self.enc, self.mu = model.enc, model.mu
+        # The cell count is data dependent (torch.export cannot branch on it), so an empty frame takes the same ops
+        # and bn_mu is its eval-mode affine map: nn.BatchNorm1d's kernel tests the batch for emptiness.
+        bn = model.bn_mu
+        self.register_buffer("bn_shift", bn.running_mean.detach().clone())
+        self.register_buffer("bn_scale", torch.rsqrt(bn.running_var.detach() + bn.eps))
         self.register_buffer("phi", model.topic_word().detach().clone())
         self.input_norm = model.cfg.input_norm
         self.doc_weight = model.cfg.document_weight
@@ -86,10 +100,11 @@ class OnboardTopicMap(nn.Module):
                 ) -> Tuple[torch.Tensor, torch.Tensor]:
         """rgb (H, W, 3) uint8, depth (H, W) float metres, pose (4, 4) camera-to-world, camera (fx, fy, cx, cy)."""
         x = rgb.permute(2, 0, 1).unsqueeze(0).float()
-        feat = self.backbone(x)
-        words = frame_words_tensor(feat, x, self.mean, self.comps, self.centres, self.stride, self.hue_bins,
-                                   self.intensity_bins, self.sat_threshold)[0]          # (3, h*w)
-        h, w = rgb.shape[0] // self.stride, rgb.shape[1] // self.stride
+        s = self.stride
+        h, w = rgb.shape[0] // s, rgb.shape[1] // s
+        words = frame_words_tensor(_crop(self.backbone(x), h, w), _crop(x, h * s, w * s), self.mean, self.comps,
+                                   self.centres, s, self.hue_bins, self.intensity_bins,
+                                   self.sat_threshold)[0]   # (3, h*w)
         cell, valid = self.cells_of_blocks(depth, pose, camera, h, w)
         keep = valid & (words[0] >= 0)
         cell_k = cell[keep]
@@ -99,16 +114,15 @@ class OnboardTopicMap(nn.Module):
         for r in range(3):
             counts.index_put_((inv, words[r][keep]), ones, accumulate=True)
         nb = self.neighbour_counts(uniq, counts) if self.radius > 0 else torch.zeros_like(counts)
-        if uniq.shape[0] == 0:
-            return uniq, torch.zeros(0, self.mu.out_features)
         hid = self.enc(encoder_input(counts, nb, self.neighbour_input, self.input_norm))
-        theta = torch.softmax(self.bn_mu(self.mu(hid)), dim=1)
+        theta = torch.softmax((self.mu(hid) - self.bn_shift) * self.bn_scale, dim=1)
         docs = counts + self.doc_weight * nb if self.doc_weight != 0.0 else counts
         return uniq, refine_theta(self.phi, docs, theta, self.refine_iters)
 
 
-def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) -> Path:
-    """Script and save the onboard module; cfg is a train.config.RobotConfig (cells settings)."""
+def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path, program: bool = True) -> Path:
+    """Script and save the onboard module at `path` and, unless program=False, its torch.export program at
+    program_path(path); cfg is a train.config.RobotConfig (cells settings). Returns `path`."""
     c = cfg.cells
     model = copy.deepcopy(model).eval()   # the onboard module shares layers with it: never flip the caller's mode
     onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth,
@@ -117,10 +131,29 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path) 
         p.requires_grad_(False)   # inference only: outputs are plain tensors
     mod = torch.jit.script(onboard)
     path = Path(path)
+    if program and program_path(path) == path:
+        raise ValueError(f"{path}: the TorchScript file must not end in .pt2, its program's suffix")
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = onboard_metadata(model, vocab, cfg, onboard.backbone)
-    mod.save(str(path), _extra_files={META_FILE: json.dumps(meta)})
+    extra = {META_FILE: json.dumps(onboard_metadata(model, vocab, cfg, onboard.backbone))}
+    mod.save(str(path), _extra_files=extra)
+    if program:
+        torch.export.save(export_program(onboard), program_path(path), extra_files=extra)
     return path
+
+
+def program_path(path: str | Path) -> Path:
+    """Where export_onboard writes the torch.export program of the TorchScript file `path`."""
+    return Path(path).with_suffix(".pt2")
+
+
+def export_program(onboard: OnboardTopicMap) -> torch.export.ExportedProgram:
+    """torch.export of the module for any H×W of at least two blocks a side (depth float32 of the same size); the
+    cell count stays symbolic (unbacked: torch.unique of the masked cells), as nothing branches on it."""
+    s = onboard.stride
+    H, W = torch.export.Dim("H", min=2 * s), torch.export.Dim("W", min=2 * s)
+    example = (torch.zeros(3 * s, 4 * s, 3, dtype=torch.uint8), torch.zeros(3 * s, 4 * s),
+               torch.eye(4, dtype=torch.float64), torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
+    return torch.export.export(onboard, example, dynamic_shapes=({0: H, 1: W}, {0: H, 1: W}, None, None))
 
 
 def onboard_metadata(model: TopicModel, vocab: Vocabulary, cfg, backbone) -> dict:
@@ -134,20 +167,6 @@ def onboard_metadata(model: TopicModel, vocab: Vocabulary, cfg, backbone) -> dic
                          "mean": (backbone.mean / 255).flatten().tolist(), "std": (backbone.std / 255).flatten().tolist()},
             "inputs": "rgb (H, W, 3) uint8, depth (H, W) metres, pose (4, 4) camera-to-world, camera (fx, fy, cx, cy)",
             "outputs": "packed cell ids (models.cells), theta (cells, K)"}
-
-
-def load_onboard(path: str | Path, expect_vocab_hash: str | None = None):
-    """(scripted module, metadata) of an exported file; refuses a file of another schema or vocabulary."""
-    extra = {META_FILE: ""}
-    mod = torch.jit.load(str(path), _extra_files=extra)
-    if not extra[META_FILE]:
-        raise ValueError(f"{path}: no {META_FILE} inside — not a shoal onboard export (or one older than {SCHEMA})")
-    meta = json.loads(extra[META_FILE])
-    if meta.get("schema") != SCHEMA:
-        raise ValueError(f"{path}: schema {meta.get('schema')!r}, this shoal reads {SCHEMA!r}")
-    if expect_vocab_hash is not None and meta["vocab_hash"] != expect_vocab_hash:
-        raise ValueError(f"{path}: vocabulary {meta['vocab_hash']}, expected {expect_vocab_hash}")
-    return mod, meta
 
 
 @torch.no_grad()

@@ -189,6 +189,7 @@ def test_export_from_a_trained_run_maps_a_seen_frame(vocab, tmp_path):
     frames = list(synthetic_frames(8))
     snap = run_robot(frames, cfg_for(tmp_path), tmp_path / "run", vocab=vocab, export=tmp_path / "onboard.pt")
     onboard = torch.jit.load(str(tmp_path / "onboard.pt"))
+    assert (tmp_path / "onboard.pt2").is_file()   # the torch.export program, written beside it
     f = frames[-1]
     cam = torch.tensor([f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy], dtype=torch.float64)
     ids, theta = onboard(torch.from_numpy(f.rgb), torch.from_numpy(f.depth.astype(np.float32)),

@@ -76,6 +76,10 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
 
     Every snapshot's `extra` holds the module's counters, `hook_errors` and, when the frame source keeps skip
     counts (a `.skipped` mapping, as data.dataset.StreamDataset), `reader_skipped`."""
+    if export:
+        from models.export import program_path
+        if program_path(export) == Path(export):   # found now, not after the whole run
+            raise ValueError(f"export {export}: the TorchScript path must not end in .pt2 (its program's suffix)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     voc = resolve_vocabulary(cfg, vocab)
@@ -139,7 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="", help="output folder for snapshots and checkpoints "
                     "(default: runs/online/<dataset folder>/<stream>)")
     ap.add_argument("--vocab", default="", help="vocabulary .npz (default: built from a training world)")
-    ap.add_argument("--export", default="", help="write a TorchScript onboard module here")
+    ap.add_argument("--export", default="", help="write the TorchScript onboard module here, "
+                    "and its torch.export program beside it (suffix .pt2)")
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--snapshot-every", type=int, default=None)
     ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet.py)")
