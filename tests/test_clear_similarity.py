@@ -79,12 +79,12 @@ def test_association_graph_thresholds_symmetrically():
         clear.association_graph(sim, tau="high")
 
 
-def test_auto_threshold_splits_a_bimodal_distribution():
+def test_histogram_threshold_splits_a_bimodal_distribution():
     rng = np.random.default_rng(0)
     n = 300  # 3 % of pairs are matches near 0.87, the rest spread around 0.17
     values = np.where(rng.random((n, n)) < 0.03, rng.beta(20, 3, (n, n)), rng.beta(2, 10, (n, n)))
     sim = np.triu(values, 1) + np.triu(values, 1).T + np.eye(n)
-    tau = clear.auto_threshold(sim)
+    tau = clear.histogram_threshold(sim)
     assert 0.45 < tau < 0.7  # both densities are ~0 in this band; the Bayes boundary is near .58
     upper = sim[np.triu_indices(n, 1)]
     assert (upper >= tau).mean() == pytest.approx(0.03, abs=0.005)
@@ -96,12 +96,13 @@ def test_auto_graph_on_descriptors_recovers_matches():
     views = [rng.permutation(12)[:10] for _ in range(5)]
     x = np.concatenate([topics[v] + 0.05 * rng.dirichlet(np.ones(60), size=v.size) for v in views])
     truth, sizes = np.concatenate(views), [v.size for v in views]
-    g = clear.association_graph(clear.similarity(x, metric="to"), "auto", sizes)
+    sim = clear.similarity(x, metric="to")
+    g = clear.association_graph(sim, clear.histogram_threshold(sim, sizes))
     assert clear.pairwise_scores(clear.match(g, sizes).labels, truth)["f1"] == 1.0
 
 
-def test_auto_threshold_refuses_degenerate_input():
+def test_histogram_threshold_refuses_degenerate_input():
     with pytest.raises(ValueError, match="cross-view"):
-        clear.auto_threshold(np.eye(4), [4])
+        clear.histogram_threshold(np.eye(4), [4])
     with pytest.raises(ValueError, match="every cross-view similarity"):
-        clear.auto_threshold(np.ones((4, 4)))
+        clear.histogram_threshold(np.ones((4, 4)))

@@ -1,9 +1,9 @@
-"""The label-free τ (clear.stable_threshold) and the correlation similarity."""
+"""The label-free τ rules (clear/thresholds.py) and the correlation similarity."""
 import numpy as np
 import pytest
 
 import clear
-from clear.auto import otsu_threshold, weighted_ari
+from clear.thresholds import otsu_threshold, weighted_ari
 
 
 def noisy_descriptors(num_views=6, num_objects=8, dim=60, noise=0.3, seed=0):
