@@ -82,3 +82,17 @@ def apply_overrides(cfg, assignments: Sequence[str]):
 def config_json(cfg) -> str:
     """The full config as JSON (what a CLI writes beside its output)."""
     return json.dumps(asdict(cfg), indent=1, sort_keys=True, default=str)
+
+
+def add_set_argument(ap, what: str, example: str) -> None:
+    """Every CLI's `--set KEY=VALUE` (dotted, repeatable) over its stage's config dataclass `what`."""
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help=f"override a {what} setting, dotted, repeatable (e.g. {example})")
+
+
+def overridden(ap, cfg, assignments: Sequence[str]):
+    """cfg with the --set assignments applied; a bad one is the parser's usage error (exit 2), not a traceback."""
+    try:
+        return apply_overrides(cfg, assignments)
+    except ValueError as e:
+        ap.error(str(e))

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from data.atomic_files import atomic_write
-from data.config_dicts import apply_overrides, config_json
+from data.config_dicts import add_set_argument, config_json, overridden
 from data.dataset import DatasetInfo, write_dataset
 from data.paths import DEFAULT_FRAMES
 from data.simulate import simulate_streams
@@ -52,16 +52,12 @@ def main(argv=None) -> None:
     ap.add_argument("--robots", type=int, default=12, help="multiple of 4 (4 quadrants × parts)")
     ap.add_argument("--frames", type=int, default=None, help="frames per robot (default: paper 250, small 70)")
     ap.add_argument("--single-robot", action="store_true", help="baseline: one robot over all 12 parts")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a WorldConfig setting, repeatable (e.g. size_m=120)")
+    add_set_argument(ap, "WorldConfig", "size_m=120")
     a = ap.parse_args(argv)
     if (a.out / "dataset.json").exists():
         ap.error(f"{a.out} already holds a dataset; choose another --out or delete it")
     print(f"building env {a.env}, {a.imagery} imagery, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
-    try:
-        cfg = apply_overrides(WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.set)
-    except ValueError as e:
-        ap.error(str(e))
+    cfg = overridden(ap, WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.set)
     make_dataset(cfg, a.out, a.robots, a.frames, a.single_robot)
 
 

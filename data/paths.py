@@ -15,7 +15,7 @@ from data.world import World
 DEFAULT_FRAMES = {"paper": 250, "small": 70}
 
 
-@dataclass
+@dataclass(frozen=True)
 class PathConfig:
     altitude_m: float = 4.0       # above the local (smoothed) floor: robots follow the terrain
     rate_hz: float = 3.0          # frame time stamps

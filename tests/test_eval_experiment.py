@@ -154,13 +154,9 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
 
 def test_ablation_script_overrides_robot_settings_and_scores_them(tiny_report, capsys):
     from eval.tools import ablate_model
-    from train.config import RobotConfig
     root, ds, _ = tiny_report
-    cfg = ablate_model.override(RobotConfig(), "model.input_norm", "log1p")
-    cfg = ablate_model.override(cfg, "words.border_px", "0")
-    assert (cfg.model.input_norm, cfg.words.border_px, cfg.model.num_topics) == ("log1p", 0, RobotConfig().model.num_topics)
-    with pytest.raises(ValueError, match="no field"):
-        ablate_model.override(cfg, "model.nope", "1")
+    with pytest.raises(SystemExit):   # a variant's overrides are --set's: a typo is a usage error before training
+        ablate_model.main(["--dataset", str(ds), "--variant", "typo", "model.nope=1"])
     assert ablate_model.main(["--dataset", str(ds), "--runs", str(root / "runs"), "--variant", "default",
                               "--variant", "few-topics", "model.num_topics=4"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| default |")

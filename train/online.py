@@ -19,7 +19,7 @@ from typing import Callable, Optional, Sequence
 import lightning as L
 import torch
 
-from data.config_dicts import apply_overrides
+from data.config_dicts import add_set_argument, overridden
 from models.vocabulary import Vocabulary
 from models.words import WordExtractor
 from train.callbacks import ResumeCheckpoint, SnapshotCallback
@@ -148,19 +148,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--snapshot-every", type=int, default=None)
     ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet/publisher.py)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a RobotConfig setting, dotted, repeatable (e.g. model.num_topics=8, "
-                         "cells.cell_size=0.5); the full config is written to OUT/config.json")
+    add_set_argument(ap, "RobotConfig", "model.num_topics=8, cells.cell_size=0.5; the full config is written to "
+                     "OUT/config.json")
     a = ap.parse_args(argv)
     out = a.out or str(Path("runs") / "online" / Path(a.dataset).resolve().name / a.stream)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = RobotConfig(robot=a.stream)
     if a.snapshot_every is not None:
         cfg = replace(cfg, train=replace(cfg.train, snapshot_every=a.snapshot_every))
-    try:
-        cfg = apply_overrides(cfg, a.set)
-    except ValueError as e:
-        ap.error(str(e))
+    cfg = overridden(ap, cfg, a.set)
     from train.vocab import vocabulary_for_dataset
     try:
         voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from data.config_dicts import apply_overrides, config_json
+from data.config_dicts import add_set_argument, config_json, overridden
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from models.backbone import BackboneConfig, load_backbone
@@ -108,8 +108,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="where to write the vocabulary .npz")
     ap.add_argument("--frames-per-stream", type=int, default=MissionVocabConfig.frames_per_stream)
     ap.add_argument("--visual-words", type=int, default=VocabConfig.num_visual_words, help="k-means codebook size")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a MissionVocabConfig setting, dotted, repeatable (e.g. codebook.hue_bins=12)")
+    add_set_argument(ap, "MissionVocabConfig", "codebook.hue_bins=12")
     a = ap.parse_args(argv)
     if a.frames_per_stream <= 0:
         ap.error("--frames-per-stream must be positive")
@@ -117,10 +116,7 @@ def main(argv=None) -> int:
         if not (Path(d) / "dataset.json").is_file():
             ap.error(f"{d} is not a shoal-rgbd dataset (no dataset.json)")
     cfg = MissionVocabConfig(a.frames_per_stream, replace(VocabConfig(), num_visual_words=a.visual_words))
-    try:
-        cfg = apply_overrides(cfg, a.set)
-    except ValueError as e:
-        ap.error(str(e))
+    cfg = overridden(ap, cfg, a.set)
     try:
         voc = mission_vocabulary(a.dataset, cfg)
     except ValueError as e:

@@ -12,38 +12,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields, is_dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from data.config_dicts import apply_overrides
 from eval.groundtruth import ground_truth_for
-from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig
+from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig, TeamInputs
 from eval.metrics import leak_summary, score_map
-from eval.methods import TeamInputs
 from eval.protocol import score_method
 from eval.runcache import RunConfig, team_documents, train_dataset
 from eval.tasks import log
-
-
-def override(obj, dotted: str, text: str):
-    """A copy of a (nested, frozen) dataclass with field `a.b.c` set from its text form."""
-    head, _, rest = dotted.partition(".")
-    names = {f.name for f in fields(obj)}
-    if head not in names:
-        raise ValueError(f"{type(obj).__name__} has no field {head!r} (fields: {', '.join(sorted(names))})")
-    cur = getattr(obj, head)
-    if rest:
-        if not is_dataclass(cur):
-            raise ValueError(f"{head} is not a config section")
-        return replace(obj, **{head: override(cur, rest, text)})
-    if isinstance(cur, bool):
-        value = {"true": True, "1": True, "false": False, "0": False}[text.lower()]
-    elif cur is None or isinstance(cur, str):
-        value = text
-    else:
-        value = type(cur)(text)
-    return replace(obj, **{head: value})
 
 
 def score_variant(ds: Path, cfg: RunConfig) -> list[float]:
@@ -63,20 +43,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", nargs="+", type=Path, required=True)
     ap.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]",
-                    help="a name and robot-config overrides, e.g. no-border words.border_px=0")
+                    help="a name and RobotConfig overrides as --set takes them, e.g. no-border words.border_px=0")
     ap.add_argument("--runs", type=Path, default=Path("runs"))
     a = ap.parse_args(argv)
     base = RunConfig(run_root=a.runs)
     variants = []
     for name, *sets in a.variant:
-        robot = base.robot
         try:
-            for kv in sets:
-                key, _, text = kv.partition("=")
-                robot = override(robot, key, text)
-        except (ValueError, KeyError) as e:
+            variants.append((name, replace(base, robot=apply_overrides(base.robot, sets))))
+        except ValueError as e:
             ap.error(f"variant {name}: {e}")
-        variants.append((name, replace(base, robot=robot)))
     cols = ["robot AMI", "leak topic", "leak class", RECOMMENDED, FLOWBACK]
     table = {name: [score_variant(ds, cfg) for ds in a.dataset] for name, cfg in variants}
     print("| variant | dataset | " + " | ".join(cols) + " |")

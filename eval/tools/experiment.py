@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from data.config_dicts import apply_overrides
+from data.config_dicts import add_set_argument, overridden
 from eval.experiment import ExperimentConfig, run_experiment
 from eval.methods import MEDOID, PROTOCOL_METHODS, get
 from eval.protocol import ProtocolConfig
@@ -29,9 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an ExperimentConfig setting, dotted, repeatable (e.g. runs.robot.model.num_topics=8, "
-                         "protocol.fusion.merge_own=false); the full config is written to OUT/config.json")
+    add_set_argument(ap, "ExperimentConfig", "runs.robot.model.num_topics=8, protocol.fusion.merge_own=false; "
+                     "the full config is written to OUT/config.json")
     a = ap.parse_args(argv)
     a.methods += [m for m in a.add_methods if m not in a.methods]
     for m in a.methods:  # refuse a typo before hours of training, not after
@@ -42,10 +41,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
                            RunConfig(run_root=a.runs, max_frames=a.max_frames))
-    try:
-        cfg = apply_overrides(cfg, a.set)
-    except ValueError as e:
-        ap.error(str(e))
+    cfg = overridden(ap, cfg, a.set)
     for d in a.dataset:
         if not (d / "dataset.json").is_file():
             print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)
