@@ -112,3 +112,30 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def label_colours(labels: np.ndarray) -> np.ndarray:
+    """One colour per global label (RGB in 0..1), the same in every figure, the node's map and the recording."""
+    return np.asarray(plt.get_cmap("tab20")(np.asarray(labels) % 20))[..., :3]
+
+
+def plot_fused_map(fused: FusedMap, cell_size: float, path: Path, title: str, max_legend: int = 20) -> Path:
+    """Top view of a map with one label per world cell, one colour per label, a legend with each label's share."""
+    fig, ax = plt.subplots(figsize=(7.5, 6))
+    if len(fused.cell_ids):
+        grid = raster_grid(fused.cell_ids, cell_size)
+        img = top_view(fused.cell_ids, fused.labels, cell_size, grid, fused.weights)
+        rgb = np.ones(img.shape + (3,))
+        rgb[img >= 0] = label_colours(img[img >= 0])
+        lo = grid[0] * cell_size
+        ax.imshow(rgb, origin="lower", interpolation="nearest",
+                  extent=(lo[0], lo[0] + img.shape[1] * cell_size, lo[1], lo[1] + img.shape[0] * cell_size))
+        labels, counts = np.unique(fused.labels, return_counts=True)
+        top = np.argsort(-counts)[:max_legend]
+        handles = [plt.Rectangle((0, 0), 1, 1, color=label_colours(labels[k])) for k in top]
+        ax.legend(handles, [f"label {labels[k]}: {counts[k] / counts.sum():.1%}" for k in top], fontsize=7,
+                  loc="upper left", bbox_to_anchor=(1.01, 1.0), title="share of cells", title_fontsize=7)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)

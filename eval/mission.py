@@ -1,0 +1,227 @@
+"""A mission from its recordings to a fused map, with no label anywhere: what the team does in the field.
+
+The mission's vocabulary from the first frames of every robot's stream; every robot online (side by side, each run
+cached and resumable); the recommended fusion with the team topics flowing back (each robot re-infers its cells
+with them). Labels are optional: where a dataset has them, the fused map is also scored (AMI).
+
+    OUT/fused.npz        cell_ids (int64, models.cells packing), labels (global label per world cell), centres (m)
+    OUT/fused.png        top view, one colour per global label, a legend with each label's share of the cells
+    OUT/robots/<name>/   the robot's run: final_snapshot.npz, map.npz (cell_ids, own labels, team labels, centres)
+    OUT/report.json      robots, frames used and skipped by reason, cells, topics, team topics, bytes, seconds
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from data.atomic_files import atomic_write
+from data.dataset import StreamDataset, read_info
+from eval.bandwidth import exchange_bytes
+from eval.codehash import code_version
+from eval.figures import plot_fused_map
+from eval.fusion import FusedMap, team_topics
+from eval.groundtruth import ground_truth_from_dataset
+from eval.matching import FusionConfig, matching
+from eval.methods import FLOWBACK, TeamInputs, get
+from eval.metrics import score_map
+from eval.runcache import RunConfig, team_documents, train_one
+from eval.tasks import Task, log, run_tasks, worker_count
+from models.cells import cell_centres
+from train.fleet.downlink import encode_team
+from train.snapshot import Snapshot
+from train.vocab import MissionVocabConfig, mission_vocabulary
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    runs: RunConfig = field(default_factory=RunConfig)      # the robots' settings (runs.robot), workers, max_frames
+    vocab: MissionVocabConfig = field(default_factory=MissionVocabConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    method: str = FLOWBACK                                  # any registered method; its needs are met from the runs
+    progress_every_s: float = 30.0                          # a robot's progress line at most this often
+
+
+@dataclass(frozen=True)
+class RobotSource:
+    name: str
+    dataset: Path
+    stream: str
+
+
+def mission_robots(datasets: list[Path]) -> list[RobotSource]:
+    """Every stream of every dataset is a robot, named by its stream (prefixed by its dataset where names repeat)."""
+    pairs = [(Path(d), s) for d in datasets for s in read_info(d).streams]
+    repeated = len({s for _, s in pairs}) < len(pairs)
+    return [RobotSource(f"{d.name}-{s}" if repeated else s, d, s) for d, s in pairs]
+
+
+def is_labelled(dataset: Path) -> bool:
+    """Whether every stream of the dataset carries per-pixel labels (then the map can be scored)."""
+    info = read_info(dataset)
+    return all((info.root / s / "labels").is_dir() for s in info.streams)
+
+
+class ProgressFrames:
+    """A robot's frames with a progress line (frames, frames/s) at most every `every_s` seconds; re-iterable, and
+    keeps the reader's skip counts visible (`skipped`) as the robot's run expects."""
+
+    def __init__(self, reader: StreamDataset, name: str, every_s: float, max_frames: int | None = None):
+        self.reader, self.name, self.every_s, self.max_frames = reader, name, every_s, max_frames
+
+    @property
+    def skipped(self):
+        return self.reader.skipped
+
+    def __iter__(self) -> Iterator:
+        t0 = last = time.perf_counter()
+        n = 0
+        for n, frame in enumerate(itertools.islice(self.reader, self.max_frames), 1):
+            yield frame
+            now = time.perf_counter()
+            if now - last >= self.every_s:
+                log(f"{self.name}: {n} frames, {n / (now - t0):.1f} frames/s")
+                last = now
+        log(f"{self.name}: stream read, {n} frames in {time.perf_counter() - t0:.0f} s")
+
+
+def run_key(robot: RobotSource, cfg: MissionConfig, vocab_hash: str) -> str:
+    """What a robot's run is: its stream, settings, vocabulary and code; a changed one trains afresh."""
+    meta = json.dumps({"code": code_version(), "dataset": str(robot.dataset.resolve()), "stream": robot.stream,
+                       "info": (robot.dataset / "dataset.json").read_text(), "robot": cfg.runs.robot.to_dict(),
+                       "vocab": vocab_hash, "max_frames": cfg.runs.max_frames}, sort_keys=True, default=str)
+    return hashlib.sha256(meta.encode()).hexdigest()[:16]
+
+
+def robot_task(robot: RobotSource, out: Path, cfg: MissionConfig, vocab) -> None:
+    """One robot online over its stream (a task: its snapshot stays in its folder)."""
+    key = run_key(robot, cfg, vocab.hash)
+    stamp = out / "RUN_KEY"
+    if stamp.is_file() and stamp.read_text() != key:   # other data, settings or code: not this run's cache
+        for f in sorted(out.rglob("*"), reverse=True):
+            f.unlink() if f.is_file() else f.rmdir()
+    out.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(key)
+    # a robot reads no labels (a bad label file would skip a frame it can use)
+    frames = ProgressFrames(StreamDataset(robot.dataset, robot.stream, load_labels=False), robot.name,
+                            cfg.progress_every_s, cfg.runs.max_frames)
+    train_one(frames, robot.name, out, cfg.runs, vocab)
+
+
+@dataclass
+class Mission:
+    robots: list[RobotSource]
+    snapshots: dict[str, Snapshot]
+    fused: FusedMap                 # one label per world cell (deduplicated)
+    team_labels: dict[str, np.ndarray]
+    report: dict
+
+
+def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionConfig(),
+                progress: Callable[[str], None] = log) -> Mission:
+    """Vocabulary → every robot online → the recommended fusion with the team topics flowing back → OUT files."""
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    robots = mission_robots(datasets)
+    t = time.perf_counter()
+    vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(out / "cache"))
+    seconds["vocabulary"] = time.perf_counter() - t
+    progress(f"vocabulary: {vocab.size} words from the first {cfg.vocab.frames_per_stream} frames of "
+             f"{len(robots)} streams")
+    t = time.perf_counter()
+    todo = [r for r in robots if not (out / "robots" / r.name / "DONE").is_file()
+            or (out / "robots" / r.name / "RUN_KEY").read_text() != run_key(r, cfg, vocab.hash)]
+    run_tasks([Task(f"robot {r.name}", robot_task, (r, out / "robots" / r.name, cfg, vocab)) for r in todo],
+              worker_count(cfg.runs.workers), progress)
+    seconds["robots"] = time.perf_counter() - t
+    snaps = {r.name: Snapshot.load(out / "robots" / r.name / "final_snapshot.npz") for r in robots}
+    t = time.perf_counter()
+    fused, team_labels, team = fuse_mission(snaps, out, cfg)
+    seconds["fusion"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mission = Mission(robots, snaps, fused, team_labels, {})
+    mission.report = mission_report(mission, datasets, team, cfg, seconds)
+    write_outputs(mission, out)
+    mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
+    atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))
+    return mission
+
+
+def fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
+    """(fused map, one label per world cell; each robot's team labels; the team topics) by the mission's method."""
+    method = get(cfg.method)
+    names = sorted(snaps)
+    docs = {n: team_documents(out / "robots" / n, snaps[n], cfg.runs) for n in names} \
+        if "docs" in method.needs else None
+    team_in = TeamInputs(snaps, docs, smoothing=cfg.runs.robot.model.team_label_smoothing)
+    fused = method.map(team_in, names, cfg.fusion)
+    team = team_topics([snaps[n] for n in names], method.matching, cfg.fusion)
+    return fused.deduplicated(), {n: robot_labels(fused, i, snaps[n]) for i, n in enumerate(fused.robots)}, team
+
+
+def robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
+    """Robot i's global label of each of its own cells, in its map's order (−1 where the fusion left one out)."""
+    ids = snap.local_map.cell_ids
+    rows = fused.robot == i
+    order = np.argsort(ids)
+    out = np.full(len(ids), -1, np.int64)
+    out[order[np.searchsorted(ids[order], fused.cell_ids[rows])]] = fused.labels[rows]
+    return out
+
+
+def mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, seconds: dict) -> dict:
+    """report.json: per robot frames used and skipped by reason, cells and topics; the team; bytes; seconds."""
+    method = get(cfg.method)
+    robots = {}
+    for r in m.robots:
+        s = m.snapshots[r.name]
+        robots[r.name] = {"dataset": str(r.dataset), "stream": r.stream,
+                          "frames_used": int(s.extra.get("frames_seen", s.frame_index + 1)),
+                          "frames_skipped": dict(s.extra.get("reader_skipped", {})),
+                          "cells": int(len(s.local_map.cell_ids)),
+                          "topics": int(len(s.descriptor.used_topics(s.local_map)))}
+    snaps = list(m.snapshots.values())
+    report = {"method": cfg.method, "robots": robots, "cells": int(len(m.fused.cell_ids)),
+              "global_labels": int(m.fused.num_labels), "team_topics": int(team.num_topics),
+              "bytes_per_exchange": {"up_per_robot": exchange_bytes(snaps, matching(method.matching).uses_descriptors),
+                                     "down_per_robot": len(encode_team(team, "shoal")) if method.downlink else 0},
+              "seconds": {k: round(v, 2) for k, v in seconds.items()}}
+    labelled = [d for d in datasets if is_labelled(d)]
+    if labelled and len(labelled) == len(datasets):
+        report["ami"] = mission_ami(m, datasets, cfg)
+    return report
+
+
+def mission_ami(m: Mission, datasets: list[Path], cfg: MissionConfig) -> float:
+    """AMI of the fused map against the majority labelled class per cell over every stream."""
+    from eval.metrics import CellGroundTruth
+    cell = cfg.runs.robot.cells.cell_size
+    parts = [ground_truth_from_dataset(d, read_info(d).streams, cell, cfg.runs.max_frames, cfg.runs.gt_stride)
+             for d in datasets]
+    gt = parts[0] if len(parts) == 1 else CellGroundTruth(np.concatenate([p.cell_ids for p in parts]),
+                                                          np.concatenate([p.classes for p in parts]))
+    return float(score_map(m.fused.cell_ids, m.fused.labels, gt).ami)
+
+
+def write_outputs(m: Mission, out: Path) -> None:
+    f = m.fused
+    cell = float(next(iter(m.snapshots.values())).cell_size)
+
+    def save_fused(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, cell_ids=f.cell_ids, labels=f.labels, centres=cell_centres(f.cell_ids, cell))
+    atomic_write(out / "fused.npz", save_fused)
+    for name, s in m.snapshots.items():
+        lm = s.local_map
+        with open(out / "robots" / name / "map.npz", "wb") as fh:
+            np.savez_compressed(fh, cell_ids=lm.cell_ids, own_labels=lm.labels(), centres=lm.coords,
+                                team_labels=m.team_labels.get(name, np.full(len(lm.cell_ids), -1)))
+    ami = m.report.get("ami")
+    plot_fused_map(f, cell, out / "fused.png", f"fused map: {len(m.snapshots)} robots, {len(f.cell_ids)} cells, "
+                   f"{f.num_labels} labels" + ("" if ami is None else f", AMI {ami:.3f}"))
