@@ -35,7 +35,7 @@ from eval.protocol import (
     timeline,
 )
 from eval.runcache import SINGLE, RunConfig, load_runs, robot_tasks, team_documents
-from eval.report import write_results
+from eval.report import provenance, write_results
 from eval.tasks import Task, log, run_tasks, worker_count
 
 
@@ -191,9 +191,9 @@ def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict,
         plot_ami_vs_frames(tl, single_tl, f"{name}: fused AMI vs images per robot", out / f"fig6_{name}.png")
 
 
-def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig) -> dict:
+def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig, command: str = "") -> dict:
     """The whole protocol on these datasets: OUT/config.json, then every task, then results.json, table1.md and the
-    figures. Returns the results."""
+    figures. Returns the results; `command` (what made them) is kept with them, beside the commit and the date."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "config.json", lambda p: p.write_text(config_json(cfg)))
     t0 = time.time()
@@ -202,7 +202,7 @@ def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig) -> di
     log(f"{len(tasks)} tasks for {len(datasets)} dataset(s), {worker_count(cfg.runs.workers)} at a time")
     run_tasks(tasks, worker_count(cfg.runs.workers), log)
     results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},
-               "seconds": round(time.time() - t0, 1)}
+               "seconds": round(time.time() - t0, 1), "provenance": provenance(command)}
     write_results(results, out)
     log(f"wrote {out}/results.json, table1.md and figures in {results['seconds']:.0f}s")
     return results

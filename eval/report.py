@@ -2,10 +2,14 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import time
 from pathlib import Path
 
 from data.atomic_files import atomic_write
 from eval.methods import REGISTRY, FusionConfig, get
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def table1(results: dict) -> str:
@@ -46,3 +50,74 @@ def _n_max(results: dict, name: str) -> int:
 def write_results(results: dict, out: Path) -> None:
     atomic_write(out / "results.json", lambda p: p.write_text(json.dumps(results, indent=1)))
     atomic_write(out / "table1.md", lambda p: p.write_text(table1(results)))
+
+
+def provenance(command: str) -> dict:
+    """What made a results.json: the command, this checkout's commit (+ "-dirty" with uncommitted changes), the date."""
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {"command": command, "commit": commit + ("-dirty" if dirty else ""),
+            "date": time.strftime("%Y-%m-%d", time.gmtime())}
+
+
+# --- results tables for the docs, written from the results ----------------------------------------------------------
+# Table I of Jamieson et al., ICRA 2021 (12 robots, mean AMI): the rows shoal reproduces
+PAPER_TABLE_I = {"id": (0.117, 0.078), "hungarian-l2": (0.313, 0.253), "clear-cos-0.75": (0.384, 0.406),
+                 "single": (0.344, 0.382)}
+
+
+def _at_max(d: dict, name: str, n: int) -> float | None:
+    v = d.get(name) if get(name).single else d["ami"].get(name, {}).get(str(n))
+    return None if v is None else v["mean"]
+
+
+def paper_table(results: dict) -> str:
+    """The paper's Table I rows beside shoal's on its two worlds (env1-paper*, env2-paper*), and shoal's recommended row."""
+    worlds = {e: next((n for n in results["datasets"] if n.startswith(f"env{e}-paper")), None) for e in (1, 2)}
+    head = "| method | " + " | ".join(f"Env {e} paper | Env {e} shoal ({n})" for e, n in worlds.items() if n) + " |"
+    lines = [head, "|---|" + "---|---|" * sum(1 for n in worlds.values() if n)]
+    for name in list(PAPER_TABLE_I) + [results.get("recommended", "flowback")]:
+        cells = []
+        for e, n in worlds.items():
+            if n:
+                v = _at_max(results["datasets"][n], name, _n_max(results, n))
+                paper = PAPER_TABLE_I.get(name, (None, None))[e - 1]
+                cells += ["—" if paper is None else f"{paper:.3f}", "—" if v is None else f"{v:.3f}"]
+        lines.append(f"| {get(name).row.format(variant=describe_variant(FusionConfig()))} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def headed(results: dict, table: str) -> str:
+    p = results.get("provenance", {})
+    return (f"`{p.get('command', '(command not recorded)')}` · commit `{p.get('commit', '?')}` · "
+            f"{p.get('date', '?')}\n\n{table}")
+
+
+def results_page(reports: dict[str, dict]) -> str:
+    """docs/results.md: every report's Table I (and the paper's beside it where both environments are there)."""
+    out = ["# Results", "", "Written by `shoal-results` from `reports/*/results.json`; mean AMI (std over trials) at "
+           "the largest robot count. Do not edit by hand.", ""]
+    for name, res in reports.items():
+        out += [f"## {name}", "", headed(res, table1(res))]
+        if all(any(n.startswith(f"env{e}-paper") for n in res["datasets"]) for e in (1, 2)):
+            out += ["Beside the paper's Table I:", "", paper_table(res)]
+    return "\n".join(out)
+
+
+def fill_blocks(text: str, reports: dict[str, dict]) -> str:
+    """Each `<!-- results NAME KIND -->` … `<!-- /results -->` block filled with report NAME's table (KIND:
+    table1 or paper); a block naming a missing report is an error, not a stale table."""
+    import re
+    kinds = {"table1": table1, "paper": paper_table}
+
+    def fill(m: re.Match) -> str:
+        name, kind = m.group(1), m.group(2)
+        if name not in reports or kind not in kinds:
+            raise ValueError(f"results block {name} {kind}: no reports/{name}/results.json or unknown kind")
+        return f"{m.group(0).split(chr(10))[0]}\n{headed(reports[name], kinds[kind](reports[name]))}<!-- /results -->"
+    return re.sub(r"<!-- results (\S+) (\S+) -->\n.*?<!-- /results -->", fill, text, flags=re.S)

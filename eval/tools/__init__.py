@@ -1,3 +1,3 @@
 """Commands over the library: the experiment and the demo, fusion tuning, model ablation, fusion diagnosis."""
 
-__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "shoal_map", "tune_fusion"]
+__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "results_tables", "shoal_map", "tune_fusion"]

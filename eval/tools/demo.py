@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -32,7 +33,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     t0 = time.time()
     dirs = [ensure_world(env, a.seed, a.datasets) for env in (1, 2)]
-    run_experiment(dirs, a.out, ExperimentConfig(ProtocolConfig(trials=a.trials)))
+    run_experiment(dirs, a.out, ExperimentConfig(ProtocolConfig(trials=a.trials)),
+                   "shoal-demo " + shlex.join(sys.argv[1:] if argv is None else argv))
     print((a.out / "table1.md").read_text())
     print(f"demo finished in {time.time() - t0:.0f}s; figures in {a.out}/")
     return 0

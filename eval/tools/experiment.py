@@ -8,6 +8,7 @@ robot subsets with every method per trial, and writes results.json, table1.md an
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (d / "dataset.json").is_file():
             print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)
             return 2
-    run_experiment(a.dataset, a.out, cfg)
+    run_experiment(a.dataset, a.out, cfg, "shoal-experiment " + shlex.join(sys.argv[1:] if argv is None else argv))
     print((a.out / "table1.md").read_text())
     return 0
 
