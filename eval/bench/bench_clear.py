@@ -129,7 +129,7 @@ def quality_table(flips, seeds: int) -> None:
         print(f"| {flip:.2f} | {cell(acc['input'])} | {cell(acc['greedy'])} | {cell(acc['hungarian'])} |", flush=True)
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reference", help="folder holding the reference's CLEAR.py and util.py (branch python)")
     ap.add_argument("--compare", help="root of another shoal checkout to time beside this one")
@@ -141,7 +141,7 @@ def main() -> None:
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.reference and not args.skip_reference:
         if not (Path(args.reference) / "CLEAR.py").is_file():
             ap.error(f"--reference {args.reference}: no CLEAR.py there (see the module docstring)")

@@ -9,12 +9,12 @@ from data.render import Renderer
 from data.world import WorldConfig, make_world
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--env", type=int, default=1)
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--frames", type=int, default=200)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     world = make_world(WorldConfig(env=a.env, preset=a.preset))
     r = Renderer(world)
     poses = team_plan(world, 12, 250)["r00"].poses

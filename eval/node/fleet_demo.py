@@ -147,3 +147,7 @@ def main(argv=None) -> int:
     print(f"fused map: {node_out / 'fused.png'}; report: {node_out / 'report.json'}; "
           f"took {time.monotonic() - t0:.0f} s")
     return 0 if rep.get("last_fusion") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -31,3 +31,7 @@ def main(argv=None) -> int:
     node = run_node(cfg, args.out, args.duration, gt, args.ready_file)
     print(json.dumps(node.report(), indent=1))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
