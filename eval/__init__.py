@@ -2,5 +2,5 @@
 node in eval/node/, benchmarks in eval/bench/, commands in eval/tools/."""
 
 __all__ = ["bench", "node", "tools", "ami", "bandwidth", "codehash", "experiment", "figures", "fusion",
-           "groundtruth", "interleave", "lda_peer", "matching", "methods", "metrics", "protocol", "report",
-           "runcache", "tasks"]
+           "groundtruth", "interleave", "lda_peer", "matching", "methods", "metrics", "protocol", "recording",
+           "report", "runcache", "tasks"]

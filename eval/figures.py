@@ -14,6 +14,16 @@ from eval.fusion import FusedMap
 from eval.metrics import CellGroundTruth
 from models.cells import cell_centres
 
+LABEL_CMAP = "tab20"   # one colour per global label (label % 20): fused.png, fig 5 and the Rerun recording share it
+
+
+def label_colours(labels) -> np.ndarray:
+    """(n, 3) uint8 colour of each label from the shared table (negative labels: white)."""
+    labels = np.asarray(labels, dtype=np.int64)
+    rgb = np.asarray(plt.get_cmap(LABEL_CMAP)(np.maximum(labels, 0) % 20))[..., :3]
+    rgb[labels < 0] = 1.0
+    return np.round(rgb * 255).astype(np.uint8)
+
 
 def plot_ami_vs_robots(summary: dict, single: dict, title: str, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -91,12 +101,8 @@ def plot_maps(gt: CellGroundTruth, fused: dict[str, FusedMap], cell_size: float,
     cols = min(len(panels), 5)
     rows = int(np.ceil(len(panels) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.0 * rows), squeeze=False)
-    cmap = plt.get_cmap("tab20")
     for ax, (name, img) in zip(axes.ravel(), panels):
-        rgb = np.ones(img.shape + (3,))
-        seen = img >= 0
-        rgb[seen] = np.asarray(cmap(img[seen] % 20))[:, :3]
-        ax.imshow(rgb, origin="lower", interpolation="nearest")
+        ax.imshow(label_colours(img), origin="lower", interpolation="nearest")
         ax.set_title(name, fontsize=8)
         ax.axis("off")
     for ax in axes.ravel()[len(panels):]:

@@ -3,7 +3,9 @@
 Subscribes to every robot's snapshot messages, keeps the newest snapshot per robot (by frame index, never going
 backwards), rejects bad messages with a logged reason and a counter, persists what it accepted under DIR/cache so
 a restarted node recovers the same fused map, and fuses with CLEAR every `fuse_every_s` (or on each update),
-writing DIR/fused.npz, DIR/fused.png, DIR/report.json and one line per fusion in DIR/timeline.jsonl.
+writing DIR/fused.npz, DIR/fused.png, DIR/report.json and one line per fusion in DIR/timeline.jsonl (and, given a
+recorder — eval/recording.py's MissionRecorder, `shoal-fuse --rerun PATH` — the fused map and metrics to a Rerun
+recording at the node's clock, seconds since it started).
 The transport-free core (FusionNode.receive/fuse) is what the fault tests drive byte by byte; admission, the cache
 and the outputs are each their own module (admission.py, cache.py, outputs.py beside this file).
 """
@@ -42,9 +44,11 @@ class FusionNode:
     KEEP_TEAM_ROUNDS = 8  # team topics of this many past delivered rounds: robots' team labels refer to one of them
 
     def __init__(self, cfg: FleetConfig, out_dir: str | Path, clock: Callable[[], float] = time.monotonic,
-                 fuse_fn: Callable | None = None, ground_truth=None, publish_team: Callable[[bytes], None] | None = None):
+                 fuse_fn: Callable | None = None, ground_truth=None, publish_team: Callable[[bytes], None] | None = None,
+                 recorder=None):
         """fuse_fn(snaps, method) → FusedMap replaces the default fusion (tests); the default, with
-        cfg.team_topics, also makes each round's team topics and hands their message to publish_team."""
+        cfg.team_topics, also makes each round's team topics and hands their message to publish_team.
+        recorder (a MissionRecorder) gets every fusion's map and metrics; the node closes it (close_recording)."""
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
         self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start
         self.mission = Mission(vocab_hash=cfg.vocab_hash)
@@ -70,6 +74,8 @@ class FusionNode:
         self._waiting: dict[bytes, int] = {}   # message → round, until the downlink puts it on the wire
         self._team_lock = threading.Lock()
         self.dirty = bool(self.latest)
+        self.recorder, self.t0 = recorder, clock()
+        self._recorded_bytes = (0, 0)   # bytes up / down already counted in the recording
 
     @property
     def robots(self):
@@ -185,9 +191,35 @@ class FusionNode:
             score = score_map(fused.cell_ids, fused.labels, self.gt)
             result.update(ami=score.ami, nmi=score.nmi, scored_cells=score.n_cells)
         write_fusion(self.out, fused, result, self.report())
+        self.record(fused, result, snaps[0].cell_size)
         self.last_result = result
         log.info("fused %s", {k: v for k, v in result.items() if k != "frames"})
         return result
+
+    def record(self, fused, result: dict, cell_size: float) -> None:
+        """This fusion in the recording: the map, cells, bytes up / down since the last fusion, team topics, AMI.
+        A recording that fails is logged and counted, never fatal."""
+        if self.recorder is None:
+            return
+        try:
+            up, down = sum(sum(b) for b in self.bytes_in.values()), sum(self.bytes_out)
+            t = self.clock() - self.t0
+            self.recorder.log_fused(t, fused, cell_size)
+            topics = self.teams[max(self.teams)].num_topics if self.cfg.team_topics and self.teams else result["labels"]
+            metrics = {"cells_mapped": result["cells"], "bytes_up": up - self._recorded_bytes[0],
+                       "bytes_down": down - self._recorded_bytes[1], "team_topics": topics,
+                       **({"ami": result["ami"]} if "ami" in result else {})}
+            for name, value in metrics.items():
+                self.recorder.log_metric(t, name, value)
+            self._recorded_bytes = (up, down)
+        except Exception:
+            log.exception("recording fusion %d failed", self.fusions)
+            self.counters["recording_errors"] += 1
+
+    def close_recording(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
 
     def report(self) -> dict:
         return {"mission": self.cfg.mission, "vocab_hash": self.vocab_hash, "counters": dict(self.counters),
@@ -218,10 +250,10 @@ def close_transport(session, sub) -> None:
 
 def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None, ground_truth=None,
              ready_file: str | Path | None = None, fuse_fn: Callable | None = None,
-             stop: threading.Event | None = None) -> FusionNode:
+             stop: threading.Event | None = None, recorder=None) -> FusionNode:
     """Serve until duration_s elapses, `stop` is set, or SIGINT/SIGTERM (main thread); a final fusion and the
-    report always get written."""
-    node = FusionNode(cfg, out, ground_truth=ground_truth, fuse_fn=fuse_fn)
+    report always get written (and the recorder, if any, closed)."""
+    node = FusionNode(cfg, out, ground_truth=ground_truth, fuse_fn=fuse_fn, recorder=recorder)
     team_pub = None
     inbox: queue.Queue = queue.Queue(maxsize=10000)
     stop = stop or threading.Event()
@@ -272,6 +304,7 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
                 node.fuse()
             write_json(node.out / "report.json", node.report())
         finally:
+            node.close_recording()
             for s, h in old.items():
                 signal.signal(s, h)
     return node

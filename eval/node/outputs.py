@@ -30,10 +30,11 @@ def plot_fused(fused, result: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from eval.figures import label_colours
     d = fused.deduplicated() if hasattr(fused, "deduplicated") else fused
     fig, ax = plt.subplots(figsize=(5, 5))
     if len(d.cell_ids):
-        ax.scatter(d.coords[:, 0], d.coords[:, 1], c=np.asarray(d.labels) % 20, cmap="tab20", vmin=0, vmax=19,
+        ax.scatter(d.coords[:, 0], d.coords[:, 1], c=label_colours(d.labels) / 255.0,
                    s=4, marker="s", linewidths=0)
     ax.set_aspect("equal")
     ami = f", AMI {result['ami']:.3f}" if "ami" in result else ""

@@ -1,4 +1,4 @@
-"""The fusion node's command: `shoal-fuse --fleet CONFIG --out DIR [--duration S] [--gt GT.npz]`
+"""The fusion node's command: `shoal-fuse --fleet CONFIG --out DIR [--duration S] [--gt GT.npz] [--rerun PATH]`
 (`python eval/node/serve.py …`); eval/node/node.py is the node.
 """
 from __future__ import annotations
@@ -13,6 +13,14 @@ from eval.node.node import run_node
 from train.fleet.config import FleetConfig
 
 
+def open_recorder(args, scored: bool):
+    """The Rerun recorder --rerun asks for (rerun loads only then), or None; an AMI plot only when scored."""
+    if not args.rerun:
+        return None
+    from eval.recording import METRICS, MissionRecorder
+    return MissionRecorder(args.rerun, live=args.rerun_live, metrics=[m for m in METRICS if scored or m != "ami"])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fleet", required=True, help="fleet config JSON")
@@ -20,6 +28,10 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--gt", default=None, help="ground truth npz (cell_ids, classes); overrides the config")
     ap.add_argument("--ready-file", default=None, help="touched once subscribed (for scripts and tests)")
+    ap.add_argument("--rerun", default=None, metavar="PATH",
+                    help="also log every fusion (map, metrics) to this Rerun recording (.rrd; open with `rerun PATH`)")
+    ap.add_argument("--rerun-live", action="store_true",
+                    help="with --rerun: also stream to a Rerun viewer on 127.0.0.1:9876 if one is running")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
     try:
@@ -28,6 +40,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"fuse.py: {e}", file=sys.stderr)
         return 2
-    node = run_node(cfg, args.out, args.duration, gt, args.ready_file)
+    recorder = open_recorder(args, scored=gt is not None or bool(cfg.ground_truth))
+    node = run_node(cfg, args.out, args.duration, gt, args.ready_file, recorder=recorder)
     print(json.dumps(node.report(), indent=1))
     return 0
