@@ -14,6 +14,16 @@ from eval.fusion import FusedMap
 from eval.metrics import CellGroundTruth
 from models.cells import cell_centres
 
+LABEL_CMAP = "tab20"   # one colour per global label (label % 20): fused.png, fig 5 and the Rerun recording share it
+
+
+def label_colours(labels) -> np.ndarray:
+    """(n, 3) uint8 colour of each label from the shared table (negative labels: white)."""
+    labels = np.asarray(labels, dtype=np.int64)
+    rgb = np.asarray(plt.get_cmap(LABEL_CMAP)(np.maximum(labels, 0) % 20))[..., :3]
+    rgb[labels < 0] = 1.0
+    return np.round(rgb * 255).astype(np.uint8)
+
 
 def plot_ami_vs_robots(summary: dict, single: dict, title: str, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -91,12 +101,8 @@ def plot_maps(gt: CellGroundTruth, fused: dict[str, FusedMap], cell_size: float,
     cols = min(len(panels), 5)
     rows = int(np.ceil(len(panels) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.0 * rows), squeeze=False)
-    cmap = plt.get_cmap("tab20")
     for ax, (name, img) in zip(axes.ravel(), panels):
-        rgb = np.ones(img.shape + (3,))
-        seen = img >= 0
-        rgb[seen] = np.asarray(cmap(img[seen] % 20))[:, :3]
-        ax.imshow(rgb, origin="lower", interpolation="nearest")
+        ax.imshow(label_colours(img), origin="lower", interpolation="nearest")
         ax.set_title(name, fontsize=8)
         ax.axis("off")
     for ax in axes.ravel()[len(panels):]:
@@ -114,10 +120,6 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def label_colours(labels: np.ndarray) -> np.ndarray:
-    """One colour per global label (RGB in 0..1), the same in every figure, the node's map and the recording."""
-    return np.asarray(plt.get_cmap("tab20")(np.asarray(labels) % 20))[..., :3]
-
 
 def plot_fused_map(fused: FusedMap, cell_size: float, path: Path, title: str, max_legend: int = 20) -> Path:
     """Top view of a map with one label per world cell, one colour per label, a legend with each label's share."""
@@ -126,13 +128,13 @@ def plot_fused_map(fused: FusedMap, cell_size: float, path: Path, title: str, ma
         grid = raster_grid(fused.cell_ids, cell_size)
         img = top_view(fused.cell_ids, fused.labels, cell_size, grid, fused.weights)
         rgb = np.ones(img.shape + (3,))
-        rgb[img >= 0] = label_colours(img[img >= 0])
+        rgb[img >= 0] = label_colours(img[img >= 0]) / 255
         lo = grid[0] * cell_size
         ax.imshow(rgb, origin="lower", interpolation="nearest",
                   extent=(lo[0], lo[0] + img.shape[1] * cell_size, lo[1], lo[1] + img.shape[0] * cell_size))
         labels, counts = np.unique(fused.labels, return_counts=True)
         top = np.argsort(-counts)[:max_legend]
-        handles = [plt.Rectangle((0, 0), 1, 1, color=label_colours(labels[k])) for k in top]
+        handles = [plt.Rectangle((0, 0), 1, 1, color=label_colours([labels[k]])[0] / 255) for k in top]
         ax.legend(handles, [f"label {labels[k]}: {counts[k] / counts.sum():.1%}" for k in top], fontsize=7,
                   loc="upper left", bbox_to_anchor=(1.01, 1.0), title="share of cells", title_fontsize=7)
     ax.set_xlabel("x (m)")
