@@ -8,6 +8,7 @@ with them). Labels are optional: where a dataset has them, the fused map is also
     OUT/fused.png        top view, one colour per global label, a legend with each label's share of the cells
     OUT/robots/<name>/   the robot's run: final_snapshot.npz, map.npz (cell_ids, own labels, team labels, centres)
     OUT/report.json      robots, frames used and skipped by reason, cells, topics, team topics, bytes, seconds
+    OUT/mission.rrd      a Rerun recording of the mission (eval/recording.py's entity paths)
 """
 from __future__ import annotations
 
@@ -19,10 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
+import cv2
 import numpy as np
 
 from data.atomic_files import atomic_write
-from data.dataset import StreamDataset, read_info
+from data.dataset import StreamDataset, read_info, read_poses
 from eval.bandwidth import exchange_bytes
 from eval.codehash import code_version
 from eval.figures import plot_fused_map
@@ -121,6 +123,7 @@ class Mission:
     fused: FusedMap                 # one label per world cell (deduplicated)
     team_labels: dict[str, np.ndarray]
     report: dict
+    every_cell: FusedMap | None = None   # every robot's cells with their global label (before deduplication)
 
 
 def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionConfig(),
@@ -142,10 +145,10 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     seconds["robots"] = time.perf_counter() - t
     snaps = {r.name: Snapshot.load(out / "robots" / r.name / "final_snapshot.npz") for r in robots}
     t = time.perf_counter()
-    fused, team_labels, team = fuse_mission(snaps, out, cfg)
+    every_cell, team_labels, team = fuse_mission(snaps, out, cfg)
     seconds["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
-    mission = Mission(robots, snaps, fused, team_labels, {})
+    mission = Mission(robots, snaps, every_cell.deduplicated(), team_labels, {}, every_cell)
     mission.report = mission_report(mission, datasets, team, cfg, seconds)
     write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
@@ -162,7 +165,7 @@ def fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
     team_in = TeamInputs(snaps, docs, smoothing=cfg.runs.robot.model.team_label_smoothing)
     fused = method.map(team_in, names, cfg.fusion)
     team = team_topics([snaps[n] for n in names], method.matching, cfg.fusion)
-    return fused.deduplicated(), {n: robot_labels(fused, i, snaps[n]) for i, n in enumerate(fused.robots)}, team
+    return fused, {n: robot_labels(fused, i, snaps[n]) for i, n in enumerate(fused.robots)}, team
 
 
 def robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
@@ -223,5 +226,39 @@ def write_outputs(m: Mission, out: Path) -> None:
             np.savez_compressed(fh, cell_ids=lm.cell_ids, own_labels=lm.labels(), centres=lm.coords,
                                 team_labels=m.team_labels.get(name, np.full(len(lm.cell_ids), -1)))
     ami = m.report.get("ami")
+    record(m, out / "mission.rrd", cell)
     plot_fused_map(f, cell, out / "fused.png", f"fused map: {len(m.snapshots)} robots, {len(f.cell_ids)} cells, "
                    f"{f.num_labels} labels" + ("" if ami is None else f", AMI {ami:.3f}"))
+
+
+def robot_track(r: RobotSource, snap: Snapshot, team_labels: np.ndarray, every: int = 10, width: int = 160):
+    """A robot's path (camera positions), every `every`-th colour image shrunk to `width` px, and its cells."""
+    from eval.recording import RobotTrack
+    poses, _ = read_poses(r.dataset / r.stream / "poses.csv")
+    frames = sorted(poses)
+    images = []
+    for i in frames[::every]:
+        bgr = cv2.imread(str(r.dataset / r.stream / "rgb" / f"{i:06d}.png"), cv2.IMREAD_COLOR)
+        if bgr is not None:
+            h = max(1, round(bgr.shape[0] * width / bgr.shape[1]))
+            images.append((poses[i][0], cv2.cvtColor(cv2.resize(bgr, (width, h)), cv2.COLOR_BGR2RGB)))
+    return RobotTrack(r.name, np.array([poses[i][0] for i in frames]),
+                      np.array([poses[i][1][:3, 3] for i in frames]).reshape(-1, 3), images, snap, team_labels)
+
+
+def record(m: Mission, path: Path, cell: float) -> None:
+    """OUT/mission.rrd (a Rerun recording); without rerun-sdk installed, a logged skip, not a failed mission."""
+    try:
+        from eval.recording import record_mission
+    except ImportError as e:
+        log(f"no mission.rrd: rerun-sdk is not installed ({e})")
+        return
+    tracks = [robot_track(r, m.snapshots[r.name], m.team_labels[r.name]) for r in m.robots]
+    end = max((float(t.times[-1]) for t in tracks if len(t.times)), default=0.0)
+    r = m.report
+    series = {"cells_mapped": [(end, r["cells"])], "team_topics": [(end, r["team_topics"])],
+              "bytes_up": [(end, r["bytes_per_exchange"]["up_per_robot"])],
+              "bytes_down": [(end, r["bytes_per_exchange"]["down_per_robot"])]}
+    if "ami" in r:
+        series["ami"] = [(end, r["ami"])]
+    record_mission(path, tracks, m.every_cell, cell, series)

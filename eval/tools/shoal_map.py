@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     r = mission.report
     print(json.dumps({k: r[k] for k in ("cells", "global_labels", "team_topics", "bytes_per_exchange", "seconds")
                       } | ({"ami": r["ami"]} if "ami" in r else {}), indent=1))
-    log(f"wrote {a.out}/fused.npz, fused.png, report.json")
+    log(f"wrote {a.out}/fused.npz, fused.png, mission.rrd, report.json")
     return 0
 
 

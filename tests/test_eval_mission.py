@@ -1,0 +1,75 @@
+"""shoal-map on a tiny labelled world: the fused map, its files, the report, the recording, a resumed rerun."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from data.make_world import make_dataset
+from data.world import WorldConfig
+from eval.tools import shoal_map
+from models.cells import cell_centres
+
+pytestmark = pytest.mark.slow   # trains robots
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mission")
+    make_dataset(WorldConfig(env=2, preset="small", seed=7), root / "ds", n_robots=4, frames=8, quiet=True)
+    argv = ["--dataset", str(root / "ds"), "--out", str(root / "out"), "--workers", "1"]
+    assert shoal_map.main(argv) == 0
+    return root, argv
+
+
+def test_the_fused_map_and_its_files(mission):
+    root, _ = mission
+    out = root / "out"
+    with np.load(out / "fused.npz") as f:
+        ids, labels, centres = f["cell_ids"], f["labels"], f["centres"]
+    assert ids.dtype == np.int64 and len(np.unique(ids)) == len(ids) == len(labels) > 100   # one row per world cell
+    assert np.allclose(centres, cell_centres(ids, 0.8))
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["robots"]) == {"r00", "r01", "r02", "r03"} and report["cells"] == len(ids)
+    r = report["robots"]["r00"]
+    assert r["frames_used"] == 8 and r["frames_skipped"] == {} and r["cells"] > 0 and r["topics"] > 0
+    assert report["team_topics"] >= report["global_labels"] > 1
+    assert report["bytes_per_exchange"]["up_per_robot"] > 0 and report["bytes_per_exchange"]["down_per_robot"] > 0
+    assert set(report["seconds"]) == {"vocabulary", "robots", "fusion", "outputs"}
+    assert 0.2 < report["ami"] <= 1.0            # the world has labels, so the map is scored
+    assert (out / "fused.png").stat().st_size > 5000
+    with np.load(out / "robots" / "r01" / "map.npz") as m:
+        assert len(m["cell_ids"]) == len(m["own_labels"]) == len(m["team_labels"]) and (m["team_labels"] >= 0).all()
+
+
+def test_the_recording_holds_the_fused_map_and_every_robot(mission):
+    pytest.importorskip("rerun")
+    from eval.recording import recorded_entities
+    got = recorded_entities(mission[0] / "out" / "mission.rrd")
+    assert {"world", "world/fused/cells", "world/fused/top", "metrics/ami", "metrics/cells_mapped"} <= set(got)
+    for r in ("r00", "r01", "r02"):
+        assert {f"world/robots/{r}/{e}" for e in ("trajectory", "camera", "cells/own", "cells/team")} <= set(got)
+
+
+def test_a_rerun_resumes_and_unlabelled_data_is_not_scored(mission, capsys, monkeypatch):
+    from eval import mission as lib
+    root, argv = mission
+    bare = root / "bare"
+    shutil.copytree(root / "ds", bare, ignore=shutil.ignore_patterns("rgb", "depth"))
+    for labels in bare.glob("*/labels"):
+        shutil.rmtree(labels)
+    assert lib.is_labelled(root / "ds") and not lib.is_labelled(bare)
+    monkeypatch.setattr(lib, "is_labelled", lambda d: False)   # the same robots, as if the data had no labels
+    assert shoal_map.main(argv) == 0
+    assert "robot r00 done" not in capsys.readouterr().out   # every run cached
+    assert "ami" not in json.loads((root / "out" / "report.json").read_text())
+
+
+def test_bad_input_is_a_message_not_a_traceback(tmp_path, capsys):
+    assert shoal_map.main(["--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        shoal_map.main(["--bag", "r00=x.bag", "--out", str(tmp_path / "o")])   # --bag needs its topics
+    with pytest.raises(SystemExit):
+        shoal_map.main(["--bag", "bad name=x.bag", "--rgb", "a", "--depth", "b", "--pose", "c", "--camera-info", "d",
+                        "--out", str(tmp_path / "o")])
