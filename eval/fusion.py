@@ -201,7 +201,7 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
 
 
 # flowback-auto's grid. On the twelve training worlds the medoid scored 0.855–0.859 on each of five windows of 5–7
-# of its points (README, fusion section): the grid's ends are not a tuned constant.
+# of its points (docs/decisions/flowback-auto.md): the grid's ends are not a tuned constant.
 MEDOID_TAUS = (0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75)
 
 

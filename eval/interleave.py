@@ -3,7 +3,7 @@
 Two topics of one terrain are mixed cell by cell over the same ground (a texture with two looks); two terrains meet
 along a boundary. So the share of a label's neighbour contacts that touch the other label is large for the first
 (≈ its share of the area they cover together) and small for the second (a boundary against an area). Label-free:
-it reads only the map's cells and labels. Defaults chosen on the training worlds (README, fusion section).
+it reads only the map's cells and labels. Defaults: docs/decisions/interleave.md.
 """
 from __future__ import annotations
 

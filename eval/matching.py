@@ -17,7 +17,7 @@ from data.config_dicts import config_from_dict
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults chosen on training worlds (README).
+    """Settings of shoal's variant (clear-corr-<τ|auto>); defaults: docs/decisions/ (tau, lift-weighting, interleave).
 
     merge_own: a robot's own duplicate topics may merge (CLEAR without per-view distinctness).
     weighting: "lift" = descriptors divided by the team's mean word distribution before the similarity, so

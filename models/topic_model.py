@@ -24,21 +24,21 @@ from models.sparse_em import expected_counts_sparse
 
 @dataclass(frozen=True)
 class TopicModelConfig:
-    num_topics: int = 16         # K, chosen by the fused map on training worlds (README: 8 < 12 < 16 ≈ 24)
+    num_topics: int = 16         # K: docs/decisions/num-topics.md
     hidden: int = 100
     dropout: float = 0.2
     alpha: float = 1.0           # symmetric Dirichlet prior concentration
     neighbour_input: bool = True  # use the cross-neighbour counts (encoder input and document: ROST's spatial prior)
-    max_doc_words: float = 3000.0  # reconstruction counts scaled down to at most this many words per cell (measured: 300 < 1000 < 3000 ≈ no cap)
+    max_doc_words: float = 3000.0  # reconstruction counts scaled down to at most this many words per cell (docs/decisions)
     kl_weight: float = 1.0
     input_norm: str = "hellinger"  # encoder input: sqrt of word proportions (length-invariant), or "log1p" counts
     doc_neighbour_weight: float = 0.5  # a cell's document: its words + this × its neighbours' (also in map inference)
     team_neighbour_weight: float = 0.25  # the same, for the re-inference under the team topics (flow-back): pooled
-                                         # topics need less smoothing (0.25 > 0.5 on 8 of 8 training worlds, README)
+                                         # topics need less smoothing (docs/decisions/neighbour-weight.md)
     team_label_smoothing: float = 0.2  # Potts weight on the team labels over the cell grid after that re-inference
-                                       # (0: θ's argmax; 0.2 up on 11 of 12 training worlds, README)
+                                       # (0: θ's argmax; docs/decisions/potts-weight.md)
     background_init: bool = False  # True: every topic starts at the log word frequency of the first cells (+ noise);
-                                   # False: near uniform, better on 12 training worlds with the SQUAREM map θ (README)
+                                   # False: near uniform (docs/decisions/decoder-start.md)
     refine_iters: int = 20        # EM steps of θ under the decoder at map time, SQUAREM-accelerated (0: encoder's θ)
 
     def __post_init__(self):
@@ -109,7 +109,8 @@ class TopicModel(nn.Module):
     def init_decoder(self, counts: torch.Tensor) -> None:
         """With `background_init`: topics start at the observed word frequency plus noise, not near uniform (which
         keeps e.g. 92 % of their mass on visual words where cells hold one third for thousands of Adam steps). Not
-        the default: with the SQUAREM map θ the uniform start maps better on the training worlds (README)."""
+        the default: with the SQUAREM map θ the uniform start maps better on the training worlds
+        (docs/decisions/decoder-start.md)."""
         freq = counts.sum(dim=0) + 0.5
         self.B.copy_(torch.log(freq / freq.sum())[None, :] + 0.5 * torch.randn_like(self.B))
         self.decoder_ready.fill_(True)
@@ -167,7 +168,7 @@ def squarem_point(theta: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor, max_s
     in log θ (so the point stays on the simplex without clipping), its step length α bounded to [−max_step, −1]
     (α = −1 is t2 itself). Unbounded, or clipped in θ, it overshot (scratch, planted mixtures: after 20 or even 99
     steps some cells were behind plain EM's same number of steps); the bound 3 was chosen by the fused map on the
-    training worlds (3 and 4 both meet the leak bound; 3 keeps the map of τ = 0.5, README)."""
+    training worlds (docs/decisions/map-theta.md)."""
     l0, l1, l2 = theta.clamp_min(1e-30).log(), t1.clamp_min(1e-30).log(), t2.clamp_min(1e-30).log()
     r, v = l1 - l0, l2 - 2 * l1 + l0
     norm_r = torch.linalg.vector_norm(r, dim=1, keepdim=True)
@@ -179,7 +180,7 @@ def refine_theta(phi: torch.Tensor, docs: torch.Tensor, theta: torch.Tensor, ite
     """Each document's maximum-likelihood θ under the topics φ, from `theta`, in `iters` EM steps accelerated by
     SQUAREM: cycles of two steps, an extrapolation along them and one step from there, then plain steps for what
     is left. Plain EM creeps to its fixed point, and 20 plain steps stop short of it by how many words a cell
-    holds (README: the viewing leak); 20 accelerated steps get as far as 40–100 plain ones, for the same cost."""
+    holds (the viewing leak: docs/decisions/map-theta.md); 20 accelerated steps get as far as 40–100 plain ones, for the same cost."""
     has_words = docs.sum(dim=1, keepdim=True) > 0
     done = 0
     while done + 3 <= iters:

@@ -1,8 +1,9 @@
 """Shared visual vocabulary: PCA-reduced CNN features quantised by a k-means codebook, plus colour words.
 
 Word ids: [0, Vc) visual words, then hue bins (+1 'grey' bin for unsaturated blocks), then intensity bins.
-The codebook is built deterministically from a *training* world (never evaluation data) and identified by a
-content hash that every descriptor carries. The quantisation functions are TorchScript-able so the onboard
+The codebook is built deterministically from frames it is given — by default the mission's own first frames of
+every stream, before mapping starts (train/vocab.py) — and identified by a content hash that every descriptor
+carries. The quantisation functions are TorchScript-able so the onboard
 export computes exactly the same words.
 """
 from __future__ import annotations
@@ -25,7 +26,7 @@ from models.backbone import FEATURES_VERSION
 
 @dataclass(frozen=True)
 class VocabConfig:
-    num_visual_words: int = 256   # Vc, k-means codebook size (chosen by measurement, see README notes)
+    num_visual_words: int = 256   # Vc, k-means codebook size: docs/decisions/codebook-size.md
     pca_dim: int = 16             # 0 = no reduction
     hue_bins: int = 12
     intensity_bins: int = 8

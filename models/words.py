@@ -27,7 +27,7 @@ class WordsConfig:
     cache_dir: str = "cache/words"   # "" disables the cache
     threads: int = 1                 # 2 threads only pay on a quiet machine: under load torch spin-waits (measured 20x slower)
     border_px: int = 24              # blocks whose centre is this close to the image edge give no words: there the CNN
-                                     # sees zero padding and the view is most oblique (a per-robot viewing leak, README)
+                                     # sees zero padding and the view is most oblique (a per-robot viewing leak: docs/decisions/model-levers.md)
 
 
 @dataclass

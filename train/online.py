@@ -42,8 +42,8 @@ def resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabul
     if vocab is not None:
         return vocab
     if not cfg.vocab_path:
-        raise ValueError("no vocabulary: pass vocab= or set RobotConfig.vocab_path (build one with "
-                         "models.vocabulary.build_vocabulary on a training world)")
+        raise ValueError("no vocabulary: pass vocab= or set RobotConfig.vocab_path (the mission's own: "
+                         "train.vocab.mission_vocabulary, or `shoal-vocab --dataset DIR --out V.npz`)")
     return Vocabulary.load(cfg.vocab_path)
 
 
@@ -142,7 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stream", required=True, help="stream (robot) id, e.g. r00")
     ap.add_argument("--out", default="", help="output folder for snapshots and checkpoints "
                     "(default: runs/online/<dataset folder>/<stream>)")
-    ap.add_argument("--vocab", default="", help="vocabulary .npz (default: built from a training world)")
+    ap.add_argument("--vocab", default="", help="vocabulary .npz (default: the mission's own, built from the first frames of every "
+                    "stream of --dataset and cached; train/vocab.py)")
     ap.add_argument("--export", default="", help="write the TorchScript onboard module here, "
                     "and its torch.export program beside it (suffix .pt2)")
     ap.add_argument("--no-resume", action="store_true")

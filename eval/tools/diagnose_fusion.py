@@ -1,4 +1,4 @@
-"""What limits the fused map? Label-reading diagnostics for the README — they explain, they never choose settings.
+"""What limits the fused map? Label-reading diagnostics — they explain, they never choose settings.
 
     python eval/tools/diagnose_fusion.py --dataset datasets/env1-paper [--robots 12] [--K 16]
 

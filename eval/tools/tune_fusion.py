@@ -14,7 +14,7 @@
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
 weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
-The winner becomes the defaults, by hand, with this table in the README, so the evaluation data's labels never
+The winner becomes the defaults, by hand, with this table on its docs/decisions/ page, so the evaluation data's labels never
 choose anything.
 """
 from __future__ import annotations

@@ -31,7 +31,7 @@ class FleetConfig:
                                               # has been silent this long (then it is a restart and takes over)
     ground_truth: str | None = None           # npz with cell_ids, classes → the node reports AMI
     team_topics: bool = True                  # the node sends the team topics back after each fusion; robots
-                                              # label their cells with them (the flow-back, README)
+                                              # label their cells with them (docs/decisions/flowback.md)
     auth: AuthConfig = field(default_factory=AuthConfig)   # HMAC-signed messages (train/fleet/auth.py)
     downlink_bytes_per_s: float | None = None  # the node's budget for team topics (one broadcast); None = unlimited;
     downlink_burst_bytes: int = 64 * 1024      # the newest round waiting goes out when it allows (policy latest)
