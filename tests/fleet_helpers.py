@@ -6,7 +6,12 @@ import socket
 import numpy as np
 
 from models.cells import cell_centres, pack_cells
+from train.fleet.auth import AuthConfig
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
+
+
+UNSIGNED = AuthConfig(mode="none")   # a test fleet without keys says so (a fleet never runs unsigned by default)
+MISSION = {"vocab_hash": "vocab-A", "vocab_size": 200, "cell_size": 0.8}   # make_snapshot's, for signed nodes
 
 
 def free_port() -> int:
@@ -28,6 +33,33 @@ def make_snapshot(robot="r00", frame_index=10, M=60, K=6, V=200, seed=0, vocab="
     totals = rng.uniform(5, 50, 1000)[:n].astype(np.float32)
     lm = LocalMap(ids, cell_centres(ids, 0.8).astype(np.float32), totals, theta)
     return Snapshot(robot, frame_index, float(frame_index), vocab, 0.8, TopicDescriptor(tw, tw.sum(1)), lm)
+
+
+class FakePublisher:
+    def __init__(self):
+        self.sent = []
+
+    def put(self, data):
+        self.sent.append(bytes(data))
+
+    def undeclare(self):
+        pass
+
+
+class FakeSession:
+    """A transport session stand-in: what a publisher puts is kept in `pub.sent`."""
+
+    def __init__(self):
+        self.pub = FakePublisher()
+
+    def declare_publisher(self, key):
+        return self.pub
+
+    def declare_subscriber(self, key, cb):
+        return FakePublisher()
+
+    def close(self):
+        pass
 
 
 def simple_fuse(snaps, method):

@@ -12,6 +12,7 @@ from eval.recording import (CAMERA, CELLS_OWN, CELLS_TEAM, FUSED_CELLS, FUSED_TO
                             MissionRecorder, RobotTrack, recorded_classes, recorded_entities, record_mission,
                             top_image)
 from fleet_helpers import make_snapshot, simple_fuse
+from train.fleet.auth import AuthConfig
 from train.fleet.config import FleetConfig
 from train.fleet.messages import Encoder
 from train.fleet.transport import snapshot_key
@@ -79,7 +80,7 @@ def test_fusion_node_records_each_fusion(tmp_path):
     snaps = [make_snapshot(r, M=10, K=3, V=40, seed=i) for i, r in enumerate(ROBOTS)]
     ids = np.concatenate([s.local_map.cell_ids for s in snaps])
     gt = CellGroundTruth(ids, np.arange(len(ids)) % 2)
-    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=clock,
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0, auth=AuthConfig(mode="none")), tmp_path / "node", clock=clock,
                       fuse_fn=simple_fuse, ground_truth=gt, recorder=MissionRecorder(tmp_path / "node.rrd"))
     for r, snap in zip(ROBOTS, snaps):
         node.receive(snapshot_key("m", r), Encoder("m").encode(snap))

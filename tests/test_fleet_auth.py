@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from eval.node.node import FusionNode
-from fleet_helpers import make_snapshot, simple_fuse
+from fleet_helpers import MISSION, FakeSession, make_snapshot, simple_fuse
 from train.fleet.auth import TAG_BYTES, AuthConfig, Keyring, key_path, sign, verify, write_keys
 from train.fleet.config import FleetConfig
 from train.fleet.publisher import FleetPublisher
@@ -31,7 +31,7 @@ def keys(tmp_path):
 
 
 def node_for(tmp_path, keys, clock=None, **kw):
-    cfg = FleetConfig(mission="m", fuse_every_s=0.0, team_topics=False, auth=AuthConfig(keys), **kw)
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, team_topics=False, auth=AuthConfig(keys), **{**MISSION, **kw})
     return FusionNode(cfg, tmp_path / "node", clock=clock or Clock(), fuse_fn=simple_fuse)
 
 
@@ -131,38 +131,15 @@ def test_missing_keys_fail_at_start_with_a_clear_error(tmp_path, keys):
 
 
 def test_fusion_settings_come_from_the_fleet_config(tmp_path):
-    cfg = FleetConfig.from_dict({"mission": "m", "fusion": {"weighting": "none", "merge_own": False}})
+    cfg = FleetConfig.from_dict({"mission": "m", "fusion": {"weighting": "none", "merge_own": False},
+                                 "auth": {"mode": "none"}})
     node = FusionNode(cfg, tmp_path / "n", fuse_fn=simple_fuse)
     assert node.fusion.weighting == "none" and not node.fusion.merge_own
     with pytest.raises(ValueError, match="unknown fusion keys"):
-        FusionNode(FleetConfig.from_dict({"fusion": {"tau": 0.3}}), tmp_path / "n2", fuse_fn=simple_fuse)
+        FusionNode(FleetConfig.from_dict({"fusion": {"tau": 0.3}, "auth": {"mode": "none"}}), tmp_path / "n2",
+                   fuse_fn=simple_fuse)
     with pytest.raises(ValueError, match="unknown auth keys"):
         FleetConfig.from_dict({"auth": {"keys": "k"}})
-
-
-class FakePublisher:
-    def __init__(self):
-        self.sent = []
-
-    def put(self, data):
-        self.sent.append(bytes(data))
-
-    def undeclare(self):
-        pass
-
-
-class FakeSession:
-    def __init__(self):
-        self.pub = FakePublisher()
-
-    def declare_publisher(self, key):
-        return self.pub
-
-    def declare_subscriber(self, key, cb):
-        return FakePublisher()
-
-    def close(self):
-        pass
 
 
 def test_the_node_key_cannot_speak_for_a_robot_nor_can_a_robot_named_node(tmp_path, keys):
@@ -173,7 +150,8 @@ def test_the_node_key_cannot_speak_for_a_robot_nor_can_a_robot_named_node(tmp_pa
 
 
 def test_unsigned_messages_never_move_the_replay_state(tmp_path, keys):
-    cfg = FleetConfig(mission="m", fuse_every_s=0.0, team_topics=False, auth=AuthConfig(keys, require=False))
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, team_topics=False, auth=AuthConfig(keys, require=False),
+                      **MISSION)
     node = FusionNode(cfg, tmp_path / "node", clock=Clock(), fuse_fn=simple_fuse)
     enc = Encoder("m", epoch=1_000)
     assert node.receive(snapshot_key("m", "r00"), signed(keys, "r00", enc, 10)).accepted

@@ -7,7 +7,7 @@ import pytest
 
 from eval.node.node import FusionNode
 from eval.fusion import fuse_snapshots
-from fleet_helpers import make_snapshot, simple_fuse
+from fleet_helpers import UNSIGNED, make_snapshot, simple_fuse
 from train.fleet.config import FleetConfig
 from train.fleet.compression import CompressionConfig
 from train.fleet.messages import Encoder, encode_snapshot
@@ -24,7 +24,7 @@ class Clock:
 
 
 def node_for(tmp_path, clock=None, fuse_fn=simple_fuse, **kw):
-    cfg = FleetConfig(mission="m", fuse_every_s=0.0, **kw)
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, auth=UNSIGNED, **kw)
     return FusionNode(cfg, tmp_path / "node", clock=clock or Clock(), fuse_fn=fuse_fn)
 
 
@@ -173,11 +173,11 @@ def test_any_fusion_exception_is_counted_and_the_node_goes_on(tmp_path, caplog):
     assert node.maybe_fuse()["fusion"] == 1
 
 
-def test_header_field_of_wrong_type_is_malformed_not_a_crash(tmp_path):
+def test_header_field_of_wrong_type_is_a_bad_header_not_a_crash(tmp_path):
     node = node_for(tmp_path)
     h, a = unpack_message(Encoder("m").encode(make_snapshot("r00")))
     payload = pack_message(dict(h, kind="delta", base_seq="not a number"), a)
-    assert node.receive(key("r00"), payload).reason == "malformed"
+    assert node.receive(key("r00"), payload).reason == "bad_header"   # its own reason since issue 35
 
 
 def test_deltas_after_a_node_restart_decode_against_the_cached_keyframe(tmp_path):
@@ -195,7 +195,7 @@ def test_deltas_after_a_node_restart_decode_against_the_cached_keyframe(tmp_path
 
 def test_the_downlink_budget_sends_the_newest_team_topics_it_can_afford(tmp_path):
     sent = []
-    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0, auth=UNSIGNED), tmp_path / "node", clock=Clock())
     node.attach_downlink(sent.append, rate=1.0, burst=1, max_delay_s=0.5)
     enc = [Encoder("m") for _ in range(2)]
     for f in (10, 20, 30):   # three fusions, three rounds of team topics
@@ -213,7 +213,7 @@ def test_rounds_robots_hold_outlive_the_rounds_the_downlink_never_delivered(tmp_
     from dataclasses import replace
     from train.fleet.downlink import decode_team
     sent = []
-    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0), tmp_path / "node", clock=Clock())
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0, auth=UNSIGNED), tmp_path / "node", clock=Clock())
     node.attach_downlink(sent.append, rate=1e-6, burst=4000, max_delay_s=0.1)   # one ~2.5 kB round, then none
     enc = [Encoder("m") for _ in range(2)]
     held = None

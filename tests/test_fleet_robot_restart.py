@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from eval.node.node import run_node
-from fleet_helpers import free_port, simple_fuse
+from fleet_helpers import UNSIGNED, free_port, simple_fuse
 from models.backbone import BackboneConfig
 from models.vocabulary import VocabConfig, Vocabulary
 from train.fleet.config import FleetConfig
@@ -55,7 +55,7 @@ def held(cache: Path) -> Snapshot | None:
 
 def test_robot_killed_and_restarted_loses_no_cell(tmp_path):
     cfg = FleetConfig(mission="t", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]),
-                      fuse_every_s=0.5, takeover_after_s=0.5)
+                      fuse_every_s=0.5, takeover_after_s=0.5, auth=UNSIGNED)
     cfg_path = cfg.save(tmp_path / "fleet.json")
     vocab = tiny_vocabulary(tmp_path / "vocab.npz")
     out, robot_out = tmp_path / "node", tmp_path / "r00"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from eval.node.node import run_node
-from fleet_helpers import free_port, make_snapshot, simple_fuse
+from fleet_helpers import UNSIGNED, free_port, make_snapshot, simple_fuse
 from train.fleet.config import FleetConfig
 from train.fleet.publisher import FleetPublisher
 from train.fleet.compression import CompressionConfig
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow   # end to end: `pytest -m 'not slow'` skips it wh
 
 def loopback_cfg(**kw) -> FleetConfig:
     port = free_port()
-    return FleetConfig(mission="t", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), **kw)
+    return FleetConfig(mission="t", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), auth=UNSIGNED, **kw)
 
 
 def wait_until(cond, timeout=10.0):

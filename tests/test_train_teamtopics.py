@@ -191,11 +191,13 @@ class _Stub:
 
 
 def test_robot_keeps_the_newest_valid_team_topics_and_counts_the_downlink():
+    from train.fleet.auth import AuthConfig
     from train.fleet.config import FleetConfig
     from train.fleet.publisher import FleetPublisher
     from train.fleet.transport import team_key
     stub = _Stub()
-    pub = FleetPublisher(FleetConfig(mission="m"), "r01", session=stub)
+    unsigned = AuthConfig(mode="none")
+    pub = FleetPublisher(FleetConfig(mission="m", auth=unsigned), "r01", session=stub)
     assert team_key("m") in stub.subs and pub.latest_team() is None
     t5, t4 = TeamTopics(5, "v", PHI.astype(np.float32)), TeamTopics(4, "v", PHI.astype(np.float32))
     assert pub.receive_team(encode_team(t5, "m"))
@@ -205,5 +207,5 @@ def test_robot_keeps_the_newest_valid_team_topics_and_counts_the_downlink():
     assert pub.latest_team().round == 5
     d = pub.report()["downlink"]
     assert d["received"] == 1 and d["stale"] == 1 and d["rejected"] == 2 and d["bytes"] > 0
-    off = FleetPublisher(FleetConfig(mission="m", team_topics=False), "r02", session=_Stub())
+    off = FleetPublisher(FleetConfig(mission="m", team_topics=False, auth=unsigned), "r02", session=_Stub())
     assert off.sub is None

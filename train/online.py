@@ -149,6 +149,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--snapshot-every", type=int, default=None)
     ap.add_argument("--fleet", default="", help="fleet config JSON: publish every snapshot over Zenoh (train/fleet/publisher.py)")
+    ap.add_argument("--insecure", action="store_true", help="with --fleet: run unsigned when the config names no "
+                    'keys (as "auth": {"mode": "none"}; a trusted network only)')
     add_set_argument(ap, "RobotConfig", "model.num_topics=8, cells.cell_size=0.5; the full config is written to "
                      "OUT/config.json")
     a = ap.parse_args(argv)
@@ -164,7 +166,7 @@ def main(argv=None) -> int:
         fleet = None
         if a.fleet:
             from train.fleet.publisher import fleet_hook
-            fleet = fleet_hook(a.fleet, a.stream, state_dir=out)
+            fleet = fleet_hook(a.fleet, a.stream, state_dir=out, insecure=a.insecure)
         try:
             snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
                              export=a.export or None, resume=not a.no_resume,

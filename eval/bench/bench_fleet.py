@@ -60,6 +60,11 @@ def robot_copies(run: Path, n: int) -> list[Snapshot]:
     return out
 
 
+def snapshot_params(s: Snapshot) -> dict:
+    """The mission parameters a signed node's config states, here those of the robots' snapshots."""
+    return {"vocab_hash": s.vocab_hash, "vocab_size": int(s.descriptor.topic_word.shape[1]), "cell_size": s.cell_size}
+
+
 def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrains: int = 8, seed: int = 0):
     """n robots with k topics each over v words: noisy copies of `terrains` shared word distributions."""
     rng = np.random.default_rng(seed)
@@ -78,7 +83,7 @@ def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrai
 
 def fusion_latency(snaps: list[Snapshot], tmp: Path) -> dict:
     """Every snapshot signed and received by a node, then one fusion with the node's own function."""
-    cfg = replace(demo_config(0, str(tmp / "keys")), fuse_every_s=0.0)
+    cfg = replace(demo_config(0, str(tmp / "keys"), **snapshot_params(snaps[0])), fuse_every_s=0.0)
     write_keys(tmp / "keys", [s.robot for s in snaps])
     keys = Keyring(cfg.auth)
     msgs = [sign(Encoder(cfg.mission, cfg.compression).encode(s), keys.require_robot(s.robot)) for s in snaps]
@@ -116,7 +121,8 @@ def _publisher(cfg_path: str, robots: list[str], run: str, n_total: int, message
 def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10) -> dict:
     port = free_port()
     cfg = FleetConfig(mission="load", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), fuse_every_s=5.0,
-                      team_topics=False, auth=AuthConfig(str(tmp / "keys")), compression=demo_config(0).compression)
+                      team_topics=False, auth=AuthConfig(str(tmp / "keys")), compression=demo_config(0).compression,
+                      **snapshot_params(robot_copies(run, 1)[0]))
     robots = [f"b{i:04d}" for i in range(n)]
     write_keys(tmp / "keys", robots)
     cfg_path = cfg.save(tmp / "fleet.json")

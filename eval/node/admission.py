@@ -14,12 +14,13 @@ import numpy as np
 from train.fleet.auth import TAG_BYTES, Keyring, drop_tag, is_signed, verify
 from train.fleet.config import FleetConfig
 from train.fleet.framing import MessageError, unpack_message
+from train.fleet.limits import check_snapshot_header
 from train.fleet.messages import decode_snapshot
 from train.fleet.transport import robot_from_key
 from train.snapshot import Snapshot
 
 log = logging.getLogger("shoal.fuse")
-REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "wrong_mission",
+REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "bad_header", "wrong_mission",
                   "key_mismatch", "unknown_vocab", "wrong_cell_size", "wrong_vocab_size", "no_topics",
                   "non_finite", "missing_base", "duplicate_robot", "unsigned", "bad_signature", "unknown_key",
                   "replayed")
@@ -45,11 +46,21 @@ class RobotState:
 
 @dataclass
 class Mission:
-    """What every snapshot must share: the vocabulary (fixed by the config or by the first accepted snapshot),
-    the cell size and V (fixed by the first accepted snapshot)."""
+    """What every snapshot must share: the vocabulary (hash and size V) and the cell size, from the fleet config.
+    Only an unsigned node may run without them: it learns what is unset from the first snapshot it accepts."""
     vocab_hash: str | None = None
     cell_size: float | None = None
     vocab_size: int | None = None
+
+    @classmethod
+    def from_config(cls, cfg: FleetConfig) -> "Mission":
+        unset = [k for k, v in cfg.mission_params.items() if v is None]
+        if unset and cfg.auth.enabled:   # else the first key holder to speak would fix them for everyone
+            raise ValueError(f"a signed fleet's config must state the mission's {', '.join(unset)} (train/vocab.py "
+                             f"prints the vocabulary's hash and size; cell_size is the robots' cells.cell_size)")
+        if unset:
+            log.warning("mission %s: %s unset: the first snapshot accepted fixes them", cfg.mission, ", ".join(unset))
+        return cls(cfg.vocab_hash, cfg.cell_size, cfg.vocab_size)
 
     def fix(self, snap: Snapshot) -> None:
         self.vocab_hash = self.vocab_hash or snap.vocab_hash
@@ -58,17 +69,24 @@ class Mission:
         if self.vocab_size is None:
             self.vocab_size = int(snap.descriptor.topic_word.shape[1])
 
+    def stated_misfit(self, vocab_hash: str, cell_size: float, V: int) -> tuple[str, str] | None:
+        """(reason, detail) if a snapshot of this vocabulary, cell size and V cannot be fused with the mission's
+        others (checked on the header, before decoding, and again on what a cache holds)."""
+        if self.vocab_hash is not None and vocab_hash != self.vocab_hash:
+            return "unknown_vocab", f"vocabulary {vocab_hash} is not {self.vocab_hash}"
+        if self.cell_size is not None and not np.isclose(cell_size, self.cell_size, rtol=1e-6, atol=0):
+            return "wrong_cell_size", f"cell size {cell_size} is not the mission's {self.cell_size}"
+        if self.vocab_size is not None and V != self.vocab_size:
+            return "wrong_vocab_size", f"V={V} words is not the mission's {self.vocab_size}"
+        return None
+
     def misfit(self, snap: Snapshot) -> tuple[str, str] | None:
         """(reason, detail) if the snapshot cannot be fused with the mission's others; one such robot would
         otherwise make every later fusion fail."""
-        V = snap.descriptor.topic_word.shape[1]
-        if self.cell_size is not None and not np.isclose(snap.cell_size, self.cell_size, rtol=1e-6, atol=0):
-            return "wrong_cell_size", f"cell size {snap.cell_size} is not the mission's {self.cell_size}"
-        if self.vocab_size is not None and V != self.vocab_size:
-            return "wrong_vocab_size", f"V={V} words is not the mission's {self.vocab_size}"
-        if len(snap.descriptor.used_topics(snap.local_map)) == 0:
+        bad = self.stated_misfit(snap.vocab_hash, snap.cell_size, snap.descriptor.topic_word.shape[1])
+        if bad is None and len(snap.descriptor.used_topics(snap.local_map)) == 0:
             return "no_topics", f"frame {snap.frame_index}: no used topic (no weight on any cell's argmax)"
-        return None
+        return bad
 
 
 @dataclass
@@ -92,42 +110,48 @@ class Admission:
         try:
             signed = is_signed(payload)
             payload = self.authenticate(key, payload)
-            h, arrays = unpack_message(payload, self.cfg.max_message_bytes)
+            h, arrays = unpack_message(payload, self.cfg.max_message_bytes, self.cfg.limits.max_body_bytes)
+            check_snapshot_header(h, self.cfg.limits)   # types and stated sizes, before anything reads them
         except MessageError as e:
             return Judged(Verdict(False, e.reason, robot_from_key(key), str(e)))
-        robot = str(h.get("robot"))
-        if h.get("mission") != self.cfg.mission:
-            return Judged(Verdict(False, "wrong_mission", robot, f"mission {h.get('mission')!r}"))
-        if robot_from_key(key) != robot:
-            return Judged(Verdict(False, "key_mismatch", robot, f"key {key} carries robot {robot}"))
-        vocab = self.mission.vocab_hash
-        if vocab is not None and h.get("vocab_hash") != vocab:
-            return Judged(Verdict(False, "unknown_vocab", robot, f"vocabulary {h.get('vocab_hash')} is not {vocab}"))
+        robot = h["robot"]
+        bad = self.belongs(key, h)
+        if bad is not None:
+            return Judged(Verdict(False, bad[0], robot, bad[1]))
         verified = self.keys is not None and signed   # unsigned ones (auth.require false) never move replay state
         replay = self.replayed(robot, h) if verified else None
         if replay is not None:
             return Judged(Verdict(False, "replayed", robot, replay))
-        state = self.owner(robot, str(h.get("instance")), now)
+        state = self.owner(robot, h["instance"], now)
         if state is None:
             return Judged(Verdict(False, "duplicate_robot", robot,
-                                  f"instance {h.get('instance')} while {self.robots[robot].instance} is live"))
+                                  f"instance {h['instance']} while {self.robots[robot].instance} is live"))
         if verified:
-            state.epoch, state.seq = int(h.get("epoch", -1)), int(h["seq"])
-        base = state.keyframes.get(int(h.get("base_seq", -1))) if h.get("kind") == "delta" else None
+            state.epoch, state.seq = h["epoch"], h["seq"]
+        base = state.keyframes.get(h["base_seq"]) if h["kind"] == "delta" else None
         try:
-            snap = decode_snapshot(h, arrays, base)
+            snap = decode_snapshot(h, arrays, base, self.cfg.limits)
         except MessageError as e:
             return Judged(Verdict(False, e.reason, robot, str(e)))
         bad = self.mission.misfit(snap)
         if bad is not None:
             return Judged(Verdict(False, bad[0], robot, bad[1]))
         state.last_seen = now
-        keyframe = int(h["seq"]) if h["kind"] == "key" else None
+        keyframe = h["seq"] if h["kind"] == "key" else None
         cur = latest.get(robot)
         if cur is not None and snap.frame_index <= cur.frame_index:
             return Judged(Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}"),
                           snap, keyframe, len(payload))
         return Judged(Verdict(True, "accepted", robot), snap, keyframe, len(payload))
+
+    def belongs(self, key: str, h: dict) -> tuple[str, str] | None:
+        """(reason, detail) unless the header is of this mission, of the robot the key expression names, and
+        states the mission's vocabulary, cell size and V (checked before anything is decoded)."""
+        if h["mission"] != self.cfg.mission:
+            return "wrong_mission", f"mission {h['mission']!r}"
+        if robot_from_key(key) != h["robot"]:
+            return "key_mismatch", f"key {key} carries robot {h['robot']}"
+        return self.mission.stated_misfit(h["vocab_hash"], h["cell_size"], h["V"])
 
     def authenticate(self, key: str, payload: bytes) -> bytes:
         """The message without its tag, verified with the key of the robot named by the key expression (the
@@ -144,10 +168,10 @@ class Admission:
         st = self.robots.get(robot)
         if st is None or st.epoch < 0:
             return None
-        epoch, seq = int(h.get("epoch", -1)), int(h["seq"])
-        if str(h.get("instance")) == st.instance:
+        epoch, seq = h["epoch"], h["seq"]
+        if h["instance"] == st.instance:
             return None if seq > st.seq else f"seq {seq} <= {st.seq} already seen from instance {st.instance}"
-        return None if epoch > st.epoch else f"instance {h.get('instance')} started at {epoch}, not after {st.epoch}"
+        return None if epoch > st.epoch else f"instance {h['instance']} started at {epoch}, not after {st.epoch}"
 
     def owner(self, robot: str, instance: str, now: float) -> RobotState | None:
         """The robot's state if `instance` may speak for it: same instance, first one, or a restart (takeover)."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.atomic_files import atomic_write
+from data.atomic_files import atomic_write, atomic_write_bytes
 from eval.node.admission import Mission, RobotState
 from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics
@@ -33,6 +33,13 @@ class NodeCache:
     def __init__(self, folder: Path):
         self.dir = Path(folder)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._encoded: tuple[Snapshot, bytes] | None = None
+
+    def snapshot_bytes(self, snap: Snapshot) -> bytes:
+        """A snapshot's file, compressed once when it is written both as a keyframe and as the newest."""
+        if self._encoded is None or self._encoded[0] is not snap:
+            self._encoded = (snap, snap.to_bytes())
+        return self._encoded[1]
 
     def save_state(self, mission: Mission, robots: dict[str, RobotState]) -> None:
         state = {"vocab_hash": mission.vocab_hash, "cell_size": mission.cell_size, "vocab_size": mission.vocab_size,
@@ -41,10 +48,10 @@ class NodeCache:
         atomic_write(self.dir / "state.json", lambda p: p.write_text(json.dumps(state)))
 
     def save_snapshot(self, snap: Snapshot) -> None:
-        snap.save(self.dir / f"{snap.robot}.npz")
+        atomic_write_bytes(self.dir / f"{snap.robot}.npz", self.snapshot_bytes(snap))
 
     def save_keyframe(self, robot: str, snap: Snapshot) -> None:
-        snap.save(self.dir / f"{robot}.key.npz")
+        atomic_write_bytes(self.dir / f"{robot}.key.npz", self.snapshot_bytes(snap))
 
     def save_team(self, team: TeamTopics) -> None:
         np.savez(self.dir / f"team-{team.round}.npz", topic_word=team.topic_word, vocab_hash=np.array(team.vocab_hash))
@@ -67,8 +74,10 @@ class NodeCache:
         except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
             log.warning("cache state %s unreadable (%s); starting empty", p, e)
             return out
+        # the config's parameters win; a node without them (unsigned) takes back what it had learnt
         mission.vocab_hash = mission.vocab_hash or state.get("vocab_hash")
-        mission.cell_size, mission.vocab_size = cell_size, vocab_size
+        mission.cell_size = mission.cell_size if mission.cell_size is not None else cell_size
+        mission.vocab_size = mission.vocab_size if mission.vocab_size is not None else vocab_size
         for robot, (instance, key_seq, epoch, seq) in robots.items():
             st = out.robots[robot] = RobotState(instance, now, epoch=epoch, seq=seq)
             self.recover_keyframe(robot, st, key_seq)

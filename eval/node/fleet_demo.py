@@ -18,7 +18,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from eval.node.localfleet import ROOT, demo_config, ensure_dataset, ensure_ground_truth, ensure_vocabulary, free_port
+from eval.node.localfleet import (ROOT, demo_config, ensure_dataset, ensure_ground_truth, ensure_vocabulary, free_port,
+                                  mission_params)
 from train.fleet.auth import write_keys
 
 
@@ -78,9 +79,9 @@ def main(argv=None) -> int:
     streams = [f"r{i:02d}" for i in range(a.robots)]
     vocab = ensure_vocabulary(dataset, out / f"vocab-{dataset.name}.npz")
     gt = ensure_ground_truth(dataset, [f"r{i:02d}" for i in range(12)], out / "ground_truth.npz")
-    if not a.unsigned:   # demo keys, one per robot and the node's, beside the config (kept between runs)
+    if not a.unsigned:   # step 1: demo keys, one per robot and the node's, beside the config (kept between runs)
         write_keys(out / "keys", [f"r{i:02d}" for i in range(12)])
-    cfg = demo_config(free_port(), None if a.unsigned else "keys")
+    cfg = demo_config(free_port(), None if a.unsigned else "keys", **mission_params(vocab))
     cfg = replace(cfg, budget_bytes_per_s=a.budget, burst_bytes=a.burst, budget_policy=a.policy,
                   downlink_bytes_per_s=a.downlink_budget, downlink_burst_bytes=a.downlink_burst,
                   max_delay_s=max(cfg.max_delay_s, 4 * a.burst / a.budget) if a.policy == "latest" else cfg.max_delay_s,

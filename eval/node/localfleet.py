@@ -49,12 +49,22 @@ def ensure_ground_truth(dataset: Path, streams: list[str], path: Path) -> Path:
     return path
 
 
-def demo_config(port: int, key_dir: str | None = "keys") -> FleetConfig:
+def mission_params(vocab: Path) -> dict:
+    """The mission's parameters a fleet config states: the vocabulary's hash and size, the robots' cell size
+    (their default cells.cell_size)."""
+    from models.cell_counts import CellConfig
+    from models.vocabulary import Vocabulary
+    voc = Vocabulary.load(vocab)
+    return {"vocab_hash": voc.hash, "vocab_size": voc.size, "cell_size": CellConfig().cell_size}
+
+
+def demo_config(port: int, key_dir: str | None = "keys", **mission) -> FleetConfig:
     """The compressed setting the bandwidth study recommends, under a per-robot budget, signed with the keys in
-    `key_dir` (relative to the config file)."""
+    `key_dir` (relative to the config file; None: unsigned, auth mode none); `mission`: vocab_hash, vocab_size,
+    cell_size (mission_params)."""
     return FleetConfig(mission="demo", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]),
                        budget_bytes_per_s=20_000, burst_bytes=64_000, fuse_every_s=5.0,
                        compression=CompressionConfig(theta_top=1, map_coding="sorted", descriptor_coding="log8",
                                                      deflate=True, codec="lzma", keyframe_every=5,
                                                      send_extra=False),
-                       auth=AuthConfig(key_dir))
+                       auth=AuthConfig(key_dir) if key_dir else AuthConfig(mode="none"), **mission)

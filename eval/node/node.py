@@ -28,7 +28,7 @@ from eval.metrics import load_ground_truth, score_map
 from eval.node.admission import REJECT_REASONS, Admission, Mission, Verdict
 from eval.node.cache import NodeCache
 from eval.node.outputs import write_fusion, write_json
-from train.fleet.auth import sign
+from train.fleet.auth import check_keys, sign
 from train.fleet.config import FleetConfig
 from train.fleet.downlink import encode_team
 from train.fleet.transport import BudgetedPublisher, fleet_key, open_session, robot_from_key, team_key
@@ -51,7 +51,8 @@ class FusionNode:
         recorder (a MissionRecorder) gets every fusion's map and metrics; the node closes it (close_recording)."""
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
         self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start
-        self.mission = Mission(vocab_hash=cfg.vocab_hash)
+        check_keys(cfg.auth, "the fusion node")             # so do missing keys and mission parameters
+        self.mission = Mission.from_config(cfg)
         self.admission = Admission(cfg, self.mission, clock)
         keys = self.admission.keys
         self.node_key = keys.node_private() if keys is not None and cfg.team_topics else None

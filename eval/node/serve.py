@@ -32,16 +32,25 @@ def main(argv=None) -> int:
                     help="also log every fusion (map, metrics) to this Rerun recording (.rrd; open with `rerun PATH`)")
     ap.add_argument("--rerun-live", action="store_true",
                     help="with --rerun: also stream to a Rerun viewer on 127.0.0.1:9876 if one is running")
+    ap.add_argument("--insecure", action="store_true",
+                    help='run unsigned when the config names no keys (as "auth": {"mode": "none"}; a trusted network only)')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
     try:
         cfg = FleetConfig.load(args.fleet)
+        cfg = cfg.allowing_insecure() if args.insecure else cfg
         gt = load_ground_truth(args.gt) if args.gt else None
     except ValueError as e:
         print(f"fuse.py: {e}", file=sys.stderr)
         return 2
     recorder = open_recorder(args, scored=gt is not None or bool(cfg.ground_truth))
-    node = run_node(cfg, args.out, args.duration, gt, args.ready_file, recorder=recorder)
+    try:
+        node = run_node(cfg, args.out, args.duration, gt, args.ready_file, recorder=recorder)
+    except ValueError as e:   # refused at start: no keys, no mission parameters
+        if recorder is not None:
+            recorder.close()
+        print(f"fuse.py: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(node.report(), indent=1))
     return 0
 

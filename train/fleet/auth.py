@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import hmac
+import logging
 import os
 import re
 import secrets
@@ -37,12 +38,22 @@ TAG_BYTES = 32        # HMAC-SHA256 (uplink)
 SIG_BYTES = 64        # Ed25519 (downlink)
 KEY_BYTES = 32
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+log = logging.getLogger("shoal.fleet")
 
 
 @dataclass(frozen=True)
 class AuthConfig:
-    key_dir: str | None = None   # None: nothing is signed and nothing is checked (trusted network only)
-    require: bool = True         # with keys: an unsigned message is rejected (False: accepted, to migrate a fleet)
+    key_dir: str | None = None   # the keys shoal-keys wrote (relative to the fleet config)
+    require: bool = True         # uplink only: False accepts unsigned snapshots too (to migrate a fleet); team
+                                 # topics are always checked
+    mode: str = "hmac"           # "hmac": every message signed and checked (needs key_dir); "none": nothing is
+                                 # (a trusted network only; it must be asked for: a fleet without keys never starts)
+
+    def __post_init__(self):
+        if self.mode not in ("hmac", "none"):
+            raise ValueError(f"auth mode must be hmac or none, got {self.mode!r}")
+        if self.mode == "none" and self.key_dir is not None:
+            raise ValueError("auth mode none signs nothing: drop its key_dir (or use mode hmac)")
 
     @classmethod
     def from_dict(cls, d: dict) -> "AuthConfig":
@@ -50,7 +61,20 @@ class AuthConfig:
 
     @property
     def enabled(self) -> bool:
-        return self.key_dir is not None
+        return self.mode == "hmac"
+
+
+def check_keys(cfg: AuthConfig, who: str) -> None:
+    """At the start of a node or robot: keys, or an explicit "auth": {"mode": "none"} (then a warning)."""
+    if cfg.mode == "none":
+        log.warning("%s: auth mode none: nothing is signed or checked, anyone on the network can speak for any "
+                    "robot or the node (a trusted network only)", who)
+    elif cfg.key_dir is None:
+        raise ValueError(f"{who}: the fleet config names no keys: run `shoal-keys --key-dir keys --robots ...` and "
+                         f'set "auth": {{"key_dir": "keys"}}, or say "auth": {{"mode": "none"}} (or --insecure) to '
+                         "run unsigned on a trusted network")
+    elif not cfg.require:
+        log.warning("%s: auth.require false: unsigned snapshots are accepted (migrating a fleet only)", who)
 
 
 def key_path(key_dir: str | Path, robot: str) -> Path:

@@ -8,7 +8,8 @@ from pathlib import Path
 from data.config_dicts import config_from_dict
 from train.fleet.auth import AuthConfig
 from train.fleet.compression import CompressionConfig
-from train.fleet.framing import DEFAULT_MAX_BYTES
+from train.fleet.framing import DEFAULT_MAX_BYTES, is_int
+from train.fleet.limits import FleetLimits, is_number
 from train.fleet.transport import TransportConfig
 
 
@@ -23,7 +24,12 @@ class FleetConfig:
     max_delay_s: float = 2.0
     max_message_bytes: int = DEFAULT_MAX_BYTES
     compression: CompressionConfig = field(default_factory=CompressionConfig)
-    vocab_hash: str | None = None             # None: the first accepted message fixes the mission's vocabulary
+    # the mission's parameters: every snapshot must match them (a signed node refuses to start without them; an
+    # unsigned one learns what is unset from the first snapshot it accepts)
+    vocab_hash: str | None = None             # the vocabulary's content hash (train/vocab.py prints it)
+    vocab_size: int | None = None             # its V words
+    cell_size: float | None = None            # metres (the robots' cells.cell_size)
+    limits: FleetLimits = field(default_factory=FleetLimits)   # what one message may state (train/fleet/limits.py)
     fuse_every_s: float = 2.0                 # 0 = fuse on every accepted update
     fusion_method: str = "clear-corr-0.65"   # eval.methods.RECOMMENDED (train/ cannot import eval/)
     fusion: dict = field(default_factory=dict)  # eval.methods.FusionConfig fields; the node refuses unknown ones
@@ -54,6 +60,21 @@ class FleetConfig:
         for name in ("max_delay_s", "fuse_every_s", "takeover_after_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        self.check_mission_params()
+
+    def check_mission_params(self) -> None:
+        if self.vocab_hash is not None and not isinstance(self.vocab_hash, str):
+            raise ValueError(f"vocab_hash must be a string or null, got {self.vocab_hash!r}")
+        if self.vocab_size is not None and not (is_int(self.vocab_size) and self.vocab_size > 0):
+            raise ValueError(f"vocab_size must be a positive integer or null, got {self.vocab_size!r}")
+        if self.cell_size is not None:
+            if not (is_number(self.cell_size) and self.cell_size > 0):
+                raise ValueError(f"cell_size must be a positive number or null, got {self.cell_size!r}")
+            object.__setattr__(self, "cell_size", float(self.cell_size))
+
+    @property
+    def mission_params(self) -> dict:
+        return {"vocab_hash": self.vocab_hash, "vocab_size": self.vocab_size, "cell_size": self.cell_size}
 
     @classmethod
     def load(cls, path: str | Path) -> "FleetConfig":
@@ -69,6 +90,10 @@ class FleetConfig:
         if cfg.auth.key_dir is not None and not Path(cfg.auth.key_dir).is_absolute():   # beside the config
             cfg = replace(cfg, auth=replace(cfg.auth, key_dir=str(path.parent / cfg.auth.key_dir)))
         return cfg
+
+    def allowing_insecure(self) -> "FleetConfig":
+        """--insecure: a config that names no keys runs unsigned (as "auth": {"mode": "none"}); keys it names stay."""
+        return self if self.auth.key_dir is not None else replace(self, auth=replace(self.auth, mode="none"))
 
     def to_dict(self) -> dict:
         return asdict(self)

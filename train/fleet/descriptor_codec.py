@@ -47,46 +47,88 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
     return out
 
 
+CHUNK = 1 << 20   # values decoded at a time: float64 temporaries stay at 8 MiB whatever K × V
+
+
 def row_values(a: np.ndarray) -> np.ndarray:
     """Descriptor values of a message array: log8 codes (uint8) or floats."""
     return log8_decode(a) if a.dtype == np.uint8 else a.astype(np.float64)
 
 
-def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
-    """Write the rows a message carries into `tw` (K, V) in place."""
-    rows, scale = a["tw_rows"].astype(np.int64), a["tw_scale"].astype(np.float64)
-    if rows.size and rows.max() >= tw.shape[0]:
-        raise ValueError(f"topic row {rows.max()} out of range K={tw.shape[0]}")
-    if "tw_log4_t" in a:
-        tw[rows] = log4_decode(log4_unpack(a["tw_log4_t"], tw.shape[1], len(rows))).T * scale[:, None]
-        return
-    if "tw_dense" in a or "tw_log8_t" in a:
-        dense = row_values(a["tw_dense"]) if "tw_dense" in a else log8_decode(a["tw_log8_t"]).T
-        tw[rows] = dense * scale[:, None]
-        return
-    nnz = a["tw_nnz"].astype(np.int64)
-    if len(nnz) != len(rows) or nnz.sum() != len(a["tw_idx"]):
-        raise ValueError("sparse descriptor counts do not add up")
+def need(ok: bool, what: str) -> None:
+    if not ok:
+        raise ValueError(what)
+
+
+def topic_list(a: dict[str, np.ndarray], name: str, K: int) -> np.ndarray:
+    """A message's list of topics (`topic_rows`, `tw_rows`): 1-D unsigned, below K, none listed twice (a repeated
+    row would be decoded once per listing: work unbounded by the message's size)."""
+    r = a[name]
+    need(r.ndim == 1 and r.dtype.kind == "u" and len(r) <= K, f"{name} must be at most K={K} unsigned topics, "
+         f"got {r.dtype} {r.shape}")
+    r = r.astype(np.int64)
+    need(not r.size or r.max() < K, f"{name}: topic {r.max(initial=0)} out of range K={K}")
+    need(len(np.unique(r)) == len(r), f"{name} lists a topic twice")
+    return r
+
+
+def write_rows(tw: np.ndarray, rows: np.ndarray, scale: np.ndarray, word_major: np.ndarray, decode) -> None:
+    """tw[rows] = decode(word_major).T × scale, a few rows at a time (word_major: V × rows codes or values)."""
+    step = max(1, CHUNK // tw.shape[1])
+    for i in range(0, len(rows), step):
+        tw[rows[i:i + step]] = decode(word_major[:, i:i + step]).T * scale[i:i + step, None]
+
+
+def write_sparse(a: dict[str, np.ndarray], tw: np.ndarray, rows: np.ndarray, scale: np.ndarray) -> None:
+    """Sparse rows: tw_nnz words per row, their indices tw_idx and values tw_val, in row order."""
+    V = tw.shape[1]
+    nnz, idx, val = a["tw_nnz"], a["tw_idx"], a["tw_val"]
+    need(nnz.shape == rows.shape and nnz.dtype.kind == "u" and idx.ndim == 1 and idx.dtype.kind == "u"
+         and val.shape == idx.shape and nnz.max(initial=0) <= V, "sparse descriptor arrays do not fit its rows")
+    nnz = nnz.astype(np.int64)
+    need(nnz.sum() == len(idx) and idx.max(initial=0) < V, "sparse descriptor counts do not add up")
     starts = np.concatenate([[0], np.cumsum(nnz)])
     tw[rows] = 0.0
-    for i, r in enumerate(rows):
-        sl = slice(starts[i], starts[i + 1])
-        tw[r, a["tw_idx"][sl].astype(np.int64)] = row_values(a["tw_val"][sl]) * scale[i]
+    step = max(1, CHUNK // V)
+    for i in range(0, len(rows), step):
+        sl = slice(starts[i], starts[min(i + step, len(rows))])
+        at = (np.repeat(rows[i:i + step], nnz[i:i + step]), idx[sl].astype(np.int64))
+        tw[at] = row_values(val[sl]) * np.repeat(scale[i:i + step], nnz[i:i + step])
+
+
+def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
+    """Write the rows a message carries into `tw` (K, V) in place; every array's shape is checked first."""
+    V = tw.shape[1]
+    rows = topic_list(a, "tw_rows", tw.shape[0])
+    scale = a["tw_scale"]
+    need(scale.shape == rows.shape and scale.dtype.kind == "f", f"tw_scale must be {len(rows)} floats")
+    scale = scale.astype(np.float64)
+    if "tw_log4_t" in a:
+        write_rows(tw, rows, scale, log4_unpack(a["tw_log4_t"], V, len(rows)), log4_decode)
+    elif "tw_log8_t" in a:
+        codes = a["tw_log8_t"]
+        need(codes.dtype == np.uint8 and codes.shape == (V, len(rows)), f"tw_log8_t must be {V}×{len(rows)} uint8")
+        write_rows(tw, rows, scale, codes, log8_decode)
+    elif "tw_dense" in a:
+        dense = a["tw_dense"]
+        need(dense.shape == (len(rows), V) and dense.dtype.kind in "uf", f"tw_dense must be {len(rows)}×{V}")
+        write_rows(tw, rows, scale, dense.T, row_values)
+    else:
+        write_sparse(a, tw, rows, scale)
 
 
 def used_topic_weights(a: dict[str, np.ndarray], tw: np.ndarray) -> np.ndarray:
     """(K,) weights from the used topics a message lists; every other topic gets weight 0 and a zero row
     (also one a delta's keyframe still held, since the robot stopped using it)."""
-    used = a["topic_rows"].astype(np.int64)
-    if used.size and (used.max() >= tw.shape[0] or used.min() < 0):
-        raise ValueError(f"used topic {used.max()} out of range K={tw.shape[0]}")
-    if len(a["topic_weights"]) != len(used):
+    K = tw.shape[0]
+    used = topic_list(a, "topic_rows", K)
+    if a["topic_weights"].shape != used.shape:
         raise ValueError(f"{len(a['topic_weights'])} topic weights for {len(used)} used topics")
     if not np.isin(a["tw_rows"].astype(np.int64), used).all():
         raise ValueError("a topic row is sent for a topic not listed as used")
-    weights = np.zeros(tw.shape[0], np.float32)
+    weights = np.zeros(K, np.float32)
     weights[used] = a["topic_weights"].astype(np.float32)
-    unused = np.ones(tw.shape[0], bool)
+    unused = np.ones(K, bool)
     unused[used] = False
     tw[unused] = 0.0
     return weights

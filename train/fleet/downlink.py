@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from train.fleet.framing import MessageError, pack_message, unpack_message
+from train.fleet.limits import TEAM_FIELDS, FleetLimits, bounded, check_types
 from train.fleet.values import log8_decode, log8_encode
 from train.teamtopics import TeamTopics, floored_distributions
 
@@ -37,14 +38,21 @@ def encode_team(team: TeamTopics, mission: str) -> bytes:
     return pack_message(header, team_codes(team), deflate=True)
 
 
-def decode_team(data: bytes, mission: str) -> TeamTopics:
-    """MessageError (with its counter reason) for anything a robot must not use."""
-    header, arrays = unpack_message(data, schemas=(TEAM_SCHEMA, None))
-    if header.get("mission") != mission:
-        raise MessageError("wrong_mission", f"mission {header.get('mission')!r} is not {mission!r}")
+def decode_team(data: bytes, mission: str, limits: FleetLimits = FleetLimits(),
+                vocab_size: int | None = None) -> TeamTopics:
+    """MessageError (with its counter reason) for anything a robot must not use; V must be the mission's
+    (`vocab_size`, when known) and the round's size within `limits`."""
+    header, arrays = unpack_message(data, max_body=limits.max_body_bytes, schemas=(TEAM_SCHEMA, None))
+    check_types(header, TEAM_FIELDS)
+    if header["mission"] != mission:
+        raise MessageError("wrong_mission", f"mission {header['mission']!r} is not {mission!r}")
     codes, scale = arrays.get("tw_log8_t"), arrays.get("tw_scale")
     if (codes is None or scale is None or codes.dtype != np.uint8 or codes.ndim != 2 or codes.shape[1] == 0
             or scale.shape != (codes.shape[1],) or not np.isfinite(scale).all() or (scale <= 0).any()
             or not codes.any(axis=0).all()):
         raise MessageError("malformed", "team topics must be V×m log8 codes (no empty topic) with m positive scales")
-    return TeamTopics(int(header.get("round", 0)), str(header.get("vocab_hash", "")), topics_from_codes(codes, scale))
+    bounded("team topics", codes.shape[1], 1, limits.max_team_topics)
+    bounded("V", codes.shape[0], 1, limits.max_vocab)
+    if vocab_size is not None and codes.shape[0] != vocab_size:
+        raise MessageError("wrong_vocab_size", f"team topics over {codes.shape[0]} words, not the mission's {vocab_size}")
+    return TeamTopics(header["round"], header["vocab_hash"], topics_from_codes(codes, scale))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import lzma
+import math
 import struct
 import sys
 import zlib
@@ -50,6 +51,12 @@ DEFAULT_MAX_BYTES = 4 << 20
 
 
 INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
+
+
+MAX_ARRAYS = 32            # arrays one message may list (a snapshot has at most 16)
+
+
+DTYPES = {np.dtype(k + str(n)).str for k in "uif" for n in (1, 2, 4, 8) if k + str(n) != "f1"}   # '<f4', '|u1', …
 
 
 class MessageError(ValueError):
@@ -99,6 +106,36 @@ def inflate(body: bytes, limit: int) -> bytes:
     return out
 
 
+def array_rows(header: dict, per_array: bool) -> list[tuple[str, np.dtype, list[int], int | None]]:
+    """The header's [name, dtype, shape(, compressed bytes)] rows, checked: bad_header for a wrong type,
+    oversized past MAX_ARRAYS, malformed for a dtype that is not a plain number, a negative size or a repeated
+    name. Each row: (name, dtype, shape, compressed bytes or None)."""
+    rows = header.get("arrays")
+    if not isinstance(rows, list):
+        raise MessageError("bad_header", f"header field 'arrays' must be a list, got {rows!r:.60}")
+    if len(rows) > MAX_ARRAYS:
+        raise MessageError("oversized", f"{len(rows)} arrays (at most {MAX_ARRAYS})")
+    out = []
+    for row in rows:
+        if not (isinstance(row, list) and len(row) == 3 + per_array and all(isinstance(x, str) for x in row[:2])
+                and isinstance(row[2], list) and all(is_int(x) for x in row[2] + row[3:])):
+            raise MessageError("bad_header", f"array row {row!r:.80} is not [name, dtype, [ints]"
+                               + (", compressed bytes]" if per_array else "]"))
+        name, dt, shape = row[:3]
+        if dt not in DTYPES:
+            raise ValueError(f"array {name} has dtype {dt!r}, not a plain number")
+        if any(x < 0 for x in shape) or any(x < 0 for x in row[3:]):   # a negative size would lift the bounds
+            raise ValueError(f"array {name} has a negative size {row[2:]}")
+        out.append((name, np.dtype(dt), shape, row[3] if per_array else None))
+    if len({r[0] for r in out}) != len(out):
+        raise ValueError("an array name is repeated")
+    return out
+
+
+def is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: int | None = None,
                    schemas: tuple = (MSG_SCHEMA, SNAPSHOT_SCHEMA)) -> tuple[dict, dict[str, np.ndarray]]:
     """Check size, magic, version, lengths, checksum and schema; return (header, arrays).
@@ -129,17 +166,13 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
         if (header.get("schema"), header.get("snapshot_schema")) != tuple(schemas):
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
         arrays, off, total = {}, 0, 0
-        for row in header["arrays"]:
-            name, dt, shape = row[:3]
-            dt = np.dtype(dt)
-            if any(int(x) < 0 for x in shape):   # a negative size would also lift the bounds below
-                raise ValueError(f"array {name} has a negative dimension {shape}")
-            n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        for name, dt, shape, m in array_rows(header, per_array):
+            n = math.prod(shape) * dt.itemsize   # Python ints: a product of huge dimensions cannot wrap
             total += n
             if total > bound:
                 raise MessageError("oversized", f"arrays announce more than the {bound}-byte bound")
-            m = int(row[3]) if per_array else n   # bytes this array takes in the body
-            if dt.hasobject or m < 0 or off + m > len(body):
+            m = n if m is None else m   # bytes this array takes in the body
+            if off + m > len(body):
                 raise ValueError(f"array {name} runs past the body")
             raw = unlzma(body[off:off + m], n) if per_array else body
             arrays[name] = np.frombuffer(raw, dtype=dt, count=n // dt.itemsize,

@@ -17,6 +17,7 @@ import numpy as np
 from train.fleet.compression import CompressionConfig
 from train.fleet.descriptor_codec import decode_rows, encode_rows, used_topic_weights
 from train.fleet.framing import MSG_SCHEMA, MessageError, pack_message, unpack_message
+from train.fleet.limits import FleetLimits, check_snapshot_header
 from train.fleet.map_codec import decode_cells, encode_cells, map_blocks, overlay_map
 from train.fleet.values import wt_log4
 from train.snapshot import Snapshot, TopicDescriptor
@@ -33,6 +34,7 @@ class Encoder:
     seq: int = 0
     base: Snapshot | None = None      # what a receiver reconstructed from our last keyframe
     base_seq: int = -1
+    limits: FleetLimits = field(default_factory=FleetLimits)   # a snapshot over them fails here, not at the node
 
     def encode(self, snap: Snapshot) -> bytes:
         snap.validate()
@@ -41,7 +43,7 @@ class Encoder:
                                base=self.base if delta else None, base_seq=self.base_seq, epoch=self.epoch)
         if not delta:  # the receiver's view of a keyframe is its decode, lossy parts included
             own = unpack_message(data, max(len(data), 1), max_body=sys.maxsize)
-            self.base, self.base_seq = decode_snapshot(*own), self.seq
+            self.base, self.base_seq = decode_snapshot(*own, limits=self.limits), self.seq
         self.seq += 1
         return data
 
@@ -116,26 +118,33 @@ def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: 
     return pack_message(header, arrays, deflate=cfg.deflate, codec=cfg.codec)
 
 
-def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot | None = None) -> Snapshot:
-    """Rebuild a Snapshot; a delta needs the keyframe it names. Raises MessageError."""
+def start_descriptor(h: dict, base: Snapshot | None) -> np.ndarray:
+    """The (K, V) descriptor the message's rows are written into: zeros, or a copy of a delta's keyframe."""
+    if h["kind"] == "key":
+        return np.zeros((h["K"], h["V"]), np.float32)
+    if base is None:
+        raise MessageError("missing_base", f"delta {h['seq']} needs keyframe {h['base_seq']}")
+    if base.descriptor.topic_word.shape != (h["K"], h["V"]):
+        raise ValueError(f"delta of K×V {h['K']}×{h['V']} against a keyframe of {base.descriptor.topic_word.shape}")
+    return base.descriptor.topic_word.astype(np.float32)
+
+
+def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot | None = None,
+                    limits: FleetLimits = FleetLimits()) -> Snapshot:
+    """Rebuild a Snapshot; a delta needs the keyframe it names. Every size the message states is checked against
+    `limits` before anything is allocated from it. Raises MessageError."""
     h = header
+    check_snapshot_header(h, limits)
     try:
-        K, V = int(h["K"]), int(h["V"])
-        if h["kind"] == "delta":
-            if base is None:
-                raise MessageError("missing_base", f"delta {h['seq']} needs keyframe {h['base_seq']}")
-            tw = base.descriptor.topic_word.astype(np.float64).copy()
-        else:
-            tw = np.zeros((K, V), np.float64)
+        tw = start_descriptor(h, base)
         decode_rows(arrays, tw)
         weights = used_topic_weights(arrays, tw)
-        cells = decode_cells(h, arrays, K, float(h["cell_size"]))
+        cells = decode_cells(h, arrays, h["K"], float(h["cell_size"]), limits)
         if h["kind"] == "delta":
-            cells = overlay_map(base.local_map, cells)
-        snap = Snapshot(robot=str(h["robot"]), frame_index=int(h["frame_index"]), t=float(h["t"]),
-                        vocab_hash=str(h["vocab_hash"]), cell_size=float(h["cell_size"]),
-                        descriptor=TopicDescriptor(tw.astype(np.float32), weights),
-                        local_map=cells, schema=str(h["snapshot_schema"]), extra=dict(h.get("extra") or {}))
+            cells = overlay_map(base.local_map, cells, limits)
+        snap = Snapshot(robot=h["robot"], frame_index=h["frame_index"], t=float(h["t"]), vocab_hash=h["vocab_hash"],
+                        cell_size=float(h["cell_size"]), descriptor=TopicDescriptor(tw, weights),
+                        local_map=cells, schema=h["snapshot_schema"], extra=dict(h.get("extra") or {}))
     except MessageError:
         raise
     except Exception as e:

@@ -6,7 +6,7 @@ import threading
 from pathlib import Path
 
 from data.atomic_files import atomic_write
-from train.fleet.auth import SIG_BYTES, Keyring, drop_tag, sign, verify
+from train.fleet.auth import SIG_BYTES, Keyring, check_keys, drop_tag, sign, verify
 from train.fleet.config import FleetConfig
 from train.fleet.downlink import decode_team
 from train.fleet.framing import MessageError
@@ -25,7 +25,11 @@ class FleetPublisher:
         """state_dir (the robot's run folder): where the last instance's epoch is kept, so a restart always
         starts a later instance, even when the robot's clock went backwards (the node's replay check)."""
         self.cfg, self.robot = cfg, robot
-        key = snapshot_key(cfg.mission, robot)  # a bad robot id fails before any session is opened
+        key = snapshot_key(cfg.mission, robot)  # a bad robot id or missing keys fail before any session is opened
+        check_keys(cfg.auth, f"robot {robot}")
+        keys = Keyring(cfg.auth) if cfg.auth.enabled else None
+        self.key = keys.require_robot(robot) if keys is not None else None
+        self.node_key = keys.node_public() if keys is not None and cfg.team_topics else None   # verify only
         self.session = session if session is not None else open_session(cfg.transport, "robot")
         self._own_session = session is None
         try:
@@ -33,12 +37,9 @@ class FleetPublisher:
         except BaseException:
             self._close_session()
             raise
-        self.encoder = Encoder(cfg.mission, cfg.compression)
+        self.encoder = Encoder(cfg.mission, cfg.compression, limits=cfg.limits)
         if state_dir is not None:
             self.encoder.epoch = next_epoch(Path(state_dir), self.encoder.epoch)
-        keys = Keyring(cfg.auth) if cfg.auth.enabled else None   # missing keys fail here, before any traffic
-        self.key = keys.require_robot(robot) if keys is not None else None
-        self.node_key = keys.node_public() if keys is not None and cfg.team_topics else None   # verify only
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
         self._team: TeamTopics | None = None
@@ -61,9 +62,8 @@ class FleetPublisher:
         with self._team_lock:
             self.downlink["bytes"] += len(data)
             try:
-                data = verify(data, self.node_key, self.cfg.auth.require) if self.cfg.auth.enabled \
-                    else drop_tag(data, SIG_BYTES)
-                team = decode_team(data, self.cfg.mission)
+                data = verify(data, self.node_key) if self.cfg.auth.enabled else drop_tag(data, SIG_BYTES)
+                team = decode_team(data, self.cfg.mission, self.cfg.limits, self.cfg.vocab_size)
             except MessageError as e:
                 self.downlink["rejected"] += 1
                 log.warning("robot %s: team topics rejected (%s)", self.robot, e)
@@ -86,7 +86,12 @@ class FleetPublisher:
         if snap.robot != self.robot:
             raise ValueError(f"fleet publisher for {self.robot} was handed a snapshot of robot {snap.robot}")
         was_key_base = self.encoder.base_seq
-        data = self.encoder.encode(snap)
+        try:
+            data = self.encoder.encode(snap)
+        except MessageError as e:   # a snapshot over the fleet's limits: the node would refuse it
+            log.warning("robot %s: snapshot not sent (%s)", self.robot, e)
+            self.out.stats.dropped += 1
+            return False
         data = sign(data, self.key) if self.key is not None else data
         if len(data) > self.cfg.max_message_bytes:
             log.warning("robot %s: %d-byte message over the %d limit, not sent (compress more)", self.robot,
@@ -132,7 +137,10 @@ def next_epoch(state_dir: Path, now_ms: int) -> int:
     return epoch
 
 
-def fleet_hook(config: str | Path | FleetConfig, robot_id: str, state_dir: str | Path | None = None) -> FleetPublisher:
-    """What train/online.py calls for `--fleet CONFIG`: an object with on_snapshot(snapshot) and close()."""
+def fleet_hook(config: str | Path | FleetConfig, robot_id: str, state_dir: str | Path | None = None,
+               insecure: bool = False) -> FleetPublisher:
+    """What train/online.py calls for `--fleet CONFIG [--insecure]`: an object with on_snapshot(snapshot) and
+    close(). insecure: a config that names no keys runs unsigned instead of refusing to start."""
     cfg = config if isinstance(config, FleetConfig) else FleetConfig.load(config)
+    cfg = cfg.allowing_insecure() if insecure else cfg
     return FleetPublisher(cfg, robot_id, state_dir=state_dir)
