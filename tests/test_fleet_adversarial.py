@@ -214,3 +214,10 @@ def test_team_header_fields_of_the_wrong_type_are_refused():
     with pytest.raises(MessageError, match="oversized"):
         decode_team(pack_message({"schema": TEAM_SCHEMA, "mission": "m", "round": 1, "vocab_hash": "v"}, codes),
                     "m", FleetLimits(max_team_topics=1))
+
+
+def test_a_robot_does_not_send_what_the_mission_refuses(caplog):
+    pub = FleetPublisher(FleetConfig(mission="m", auth=UNSIGNED, **MISSION), "r00", session=FakeSession())
+    assert not pub.on_snapshot(make_snapshot("r00", V=150)) and "wrong_vocab_size" in caplog.text
+    assert not pub.on_snapshot(make_snapshot("r00", vocab="vocab-B")) and "unknown_vocab" in caplog.text
+    assert pub.on_snapshot(make_snapshot("r00")) and len(pub.session.pub.sent) == 1

@@ -9,10 +9,9 @@ import logging
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
 
 from train.fleet.auth import TAG_BYTES, Keyring, drop_tag, is_signed, verify
-from train.fleet.config import FleetConfig
+from train.fleet.config import FleetConfig, mission_misfit
 from train.fleet.framing import MessageError, unpack_message
 from train.fleet.limits import check_snapshot_header
 from train.fleet.messages import decode_snapshot
@@ -72,13 +71,7 @@ class Mission:
     def stated_misfit(self, vocab_hash: str, cell_size: float, V: int) -> tuple[str, str] | None:
         """(reason, detail) if a snapshot of this vocabulary, cell size and V cannot be fused with the mission's
         others (checked on the header, before decoding, and again on what a cache holds)."""
-        if self.vocab_hash is not None and vocab_hash != self.vocab_hash:
-            return "unknown_vocab", f"vocabulary {vocab_hash} is not {self.vocab_hash}"
-        if self.cell_size is not None and not np.isclose(cell_size, self.cell_size, rtol=1e-6, atol=0):
-            return "wrong_cell_size", f"cell size {cell_size} is not the mission's {self.cell_size}"
-        if self.vocab_size is not None and V != self.vocab_size:
-            return "wrong_vocab_size", f"V={V} words is not the mission's {self.vocab_size}"
-        return None
+        return mission_misfit(vars(self), vocab_hash, cell_size, V)
 
     def misfit(self, snap: Snapshot) -> tuple[str, str] | None:
         """(reason, detail) if the snapshot cannot be fused with the mission's others; one such robot would

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -11,6 +12,18 @@ from train.fleet.compression import CompressionConfig
 from train.fleet.framing import DEFAULT_MAX_BYTES, is_int
 from train.fleet.limits import FleetLimits, is_number
 from train.fleet.transport import TransportConfig
+
+
+def mission_misfit(mission: dict, vocab_hash: str, cell_size: float, V: int) -> tuple[str, str] | None:
+    """(reason, detail) if a snapshot of this vocabulary, cell size and V is not of the mission (`mission`:
+    vocab_hash, vocab_size, cell_size, each None when unknown)."""
+    if mission["vocab_hash"] is not None and vocab_hash != mission["vocab_hash"]:
+        return "unknown_vocab", f"vocabulary {vocab_hash} is not {mission['vocab_hash']}"
+    if mission["cell_size"] is not None and not math.isclose(cell_size, mission["cell_size"], rel_tol=1e-6):
+        return "wrong_cell_size", f"cell size {cell_size} is not the mission's {mission['cell_size']}"
+    if mission["vocab_size"] is not None and V != mission["vocab_size"]:
+        return "wrong_vocab_size", f"V={V} words is not the mission's {mission['vocab_size']}"
+    return None
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ from train.fleet.framing import MessageError, is_int
 
 @dataclass(frozen=True)
 class FleetLimits:
-    """Per message. Defaults: ~10× the largest honest maps measured (102k cells, K = 16, V = 277) and within the
-    wire's own integer widths; a message at every limit decodes in ~0.3 GB."""
+    """Per message. Defaults: ~10× the largest honest maps measured (102k cells, K = 16; V = 277 by 59×) and
+    within the wire's own integer widths; a message at every limit costs ~0.2 GB and < 1 s to decode and cache."""
     max_topics: int = 256            # K (θ indices travel as uint8 up to 256)
     max_vocab: int = 1 << 14         # V: 59 × the default 277 words (K × V ≤ 4M: 16 MiB of float32)
     max_cells: int = 1 << 20         # cells of one decoded map (a coarse map's masks included)

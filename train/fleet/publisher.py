@@ -7,7 +7,7 @@ from pathlib import Path
 
 from data.atomic_files import atomic_write
 from train.fleet.auth import SIG_BYTES, Keyring, check_keys, drop_tag, sign, verify
-from train.fleet.config import FleetConfig
+from train.fleet.config import FleetConfig, mission_misfit
 from train.fleet.downlink import decode_team
 from train.fleet.framing import MessageError
 from train.fleet.messages import Encoder
@@ -85,6 +85,12 @@ class FleetPublisher:
     def on_snapshot(self, snap: Snapshot) -> bool:
         if snap.robot != self.robot:
             raise ValueError(f"fleet publisher for {self.robot} was handed a snapshot of robot {snap.robot}")
+        bad = mission_misfit(self.cfg.mission_params, snap.vocab_hash, snap.cell_size,
+                             snap.descriptor.topic_word.shape[1])
+        if bad is not None:   # the node would refuse it: say so here, and spare the bandwidth
+            log.warning("robot %s: snapshot not sent (%s: %s)", self.robot, *bad)
+            self.out.stats.dropped += 1
+            return False
         was_key_base = self.encoder.base_seq
         try:
             data = self.encoder.encode(snap)
