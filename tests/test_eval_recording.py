@@ -80,7 +80,8 @@ def test_fusion_node_records_each_fusion(tmp_path):
     snaps = [make_snapshot(r, M=10, K=3, V=40, seed=i) for i, r in enumerate(ROBOTS)]
     ids = np.concatenate([s.local_map.cell_ids for s in snaps])
     gt = CellGroundTruth(ids, np.arange(len(ids)) % 2)
-    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0, auth=AuthConfig(mode="none")), tmp_path / "node", clock=clock,
+    cfg = FleetConfig(mission="m", fuse_every_s=0.0, auth=AuthConfig(mode="none"))
+    node = FusionNode(cfg, tmp_path / "node", clock=clock,
                       fuse_fn=simple_fuse, ground_truth=gt, recorder=MissionRecorder(tmp_path / "node.rrd"))
     for r, snap in zip(ROBOTS, snaps):
         node.receive(snapshot_key("m", r), Encoder("m").encode(snap))

@@ -33,7 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rerun-live", action="store_true",
                     help="with --rerun: also stream to a Rerun viewer on 127.0.0.1:9876 if one is running")
     ap.add_argument("--insecure", action="store_true",
-                    help='run unsigned when the config names no keys (as "auth": {"mode": "none"}; a trusted network only)')
+                    help='run unsigned when the config names no keys (as "auth": {"mode": "none"}; a trusted '
+                    'network only)')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
     try:

@@ -54,5 +54,6 @@ def decode_team(data: bytes, mission: str, limits: FleetLimits = FleetLimits(),
     bounded("team topics", codes.shape[1], 1, limits.max_team_topics)
     bounded("V", codes.shape[0], 1, limits.max_vocab)
     if vocab_size is not None and codes.shape[0] != vocab_size:
-        raise MessageError("wrong_vocab_size", f"team topics over {codes.shape[0]} words, not the mission's {vocab_size}")
+        raise MessageError("wrong_vocab_size", f"team topics over {codes.shape[0]} words, not the mission's "
+                           f"{vocab_size}")
     return TeamTopics(header["round"], header["vocab_hash"], topics_from_codes(codes, scale))

@@ -43,8 +43,8 @@ def is_key(v) -> bool:
     return isinstance(v, list) and len(v) == 3 and all(is_int(x) for x in v)
 
 
-TYPES = {"int": is_int, "number": is_number, "str": lambda v: isinstance(v, str), "object": lambda v: isinstance(v, dict),
-         "3 ints": is_key}
+TYPES = {"int": is_int, "number": is_number, "str": lambda v: isinstance(v, str),
+         "object": lambda v: isinstance(v, dict), "3 ints": is_key}
 SNAPSHOT_FIELDS = {"schema": "str", "snapshot_schema": "str", "mission": "str", "robot": "str", "instance": "str",
                    "epoch": "int", "seq": "int", "kind": "str", "base_seq": "int", "frame_index": "int",
                    "t": "number", "vocab_hash": "str", "cell_size": "number", "K": "int", "V": "int"}
