@@ -25,13 +25,13 @@ import argparse
 import logging
 import sys
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from data.bag_files import deserialize, open_reader, read_errors, unreadable_part
+from data.bag_files import bag_paths, deserialize, open_reader, read_errors, unreadable_part
 from data.bag_messages import (POSE_TYPES, BagError, UnsupportedEncoding, body_frame_of, camera_from_info,
                                decode_depth, decode_rgb, frame_name, pose_matrix, short_type, stamp_of)
 from data.bag_tf import StaticTransforms, body_to_camera, parse_body_to_camera
@@ -248,6 +248,26 @@ def import_bag(bag, out, cfg: BagImportConfig, name: str = "") -> tuple[DatasetI
     except read_errors() as e:   # truncated, corrupt or unsupported file: an error naming it, not a traceback
         raise BagError(f"{unreadable_part(bag)}: cannot read bag (truncated or corrupt?): {e}") from None
     return info, skipped
+
+
+def import_robot_bags(bags: list[tuple[str, Path]], root: Path, base: BagImportConfig,
+                      progress: Callable[[str], None] = print) -> list[Path]:
+    """Each (robot, bag) as a one-stream dataset ROOT/<robot>/, its stream named for the robot; an import
+    already finished is kept (a rerun resumes), a half-written one (interrupted) starts again."""
+    for _, bag in bags:   # a missing bag is named before any import starts
+        bag_paths(Path(bag))
+    datasets = []
+    for name, bag in bags:
+        ds = Path(root) / name
+        if not (ds / "dataset.json").is_file():
+            if ds.exists():
+                for f in sorted(ds.rglob("*"), reverse=True):
+                    f.unlink() if f.is_file() else f.rmdir()
+            progress(f"importing {bag} as robot {name}")
+            info, skipped = import_bag(bag, ds, replace(base, stream=name))
+            progress(f"robot {name}: imported, skipped {dict(skipped) or 'nothing'}")
+        datasets.append(ds)
+    return datasets
 
 
 def main(argv=None) -> None:

@@ -14,12 +14,11 @@ import json
 import logging
 import re
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from data.bag_tf import parse_body_to_camera
 from data.config_dicts import add_set_argument, config_json, overridden
-from data.import_bag import BagImportConfig, import_bag
+from data.import_bag import BagImportConfig, import_robot_bags
 from eval.mission import MissionConfig, run_mission
 from eval.runcache import RunConfig
 from eval.tasks import log
@@ -30,22 +29,6 @@ def robot_bag(text: str) -> tuple[str, Path]:
     if not sep or not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or not path:
         raise argparse.ArgumentTypeError(f"--bag wants NAME=PATH (name: letters, digits, _ . -), got {text!r}")
     return name, Path(path)
-
-
-def imported(bags: list[tuple[str, Path]], out: Path, base: BagImportConfig) -> list[Path]:
-    """Each robot's bag as a one-stream dataset under OUT/imported/ (an import already finished is kept)."""
-    datasets = []
-    for name, bag in bags:
-        ds = out / "imported" / name
-        if not (ds / "dataset.json").is_file():
-            if ds.exists():   # a half-written import (interrupted): start that robot's import again
-                for f in sorted(ds.rglob("*"), reverse=True):
-                    f.unlink() if f.is_file() else f.rmdir()
-            log(f"importing {bag} as robot {name}")
-            info, skipped = import_bag(bag, ds, replace(base, stream=name))
-            log(f"robot {name}: imported, skipped {dict(skipped) or 'nothing'}")
-        datasets.append(ds)
-    return datasets
 
 
 def main(argv=None) -> int:
@@ -74,7 +57,7 @@ def main(argv=None) -> int:
             extr = None if a.body_to_camera is None else parse_body_to_camera(a.body_to_camera)
             base = BagImportConfig(a.rgb, a.depth, a.pose, a.camera_info, max_dt=a.max_dt, body_to_camera=extr,
                                    tf_static=a.tf_static)
-            datasets = imported(a.bag, a.out, base)
+            datasets = import_robot_bags(a.bag, a.out / "imported", base, log)
         else:
             datasets = a.dataset
             for d in datasets:
