@@ -6,7 +6,7 @@ import socket
 import numpy as np
 
 from models.cells import cell_centres, pack_cells
-from train.fleet.auth import AuthConfig
+from train.fleet.auth import AuthConfig, write_keys
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 
 
@@ -71,3 +71,21 @@ def simple_fuse(snaps, method):
                            robot=cat(lambda s: np.full(len(s.local_map.cell_ids), snaps.index(s))),
                            weights=cat(lambda s: s.local_map.word_totals), robots=[s.robot for s in snaps],
                            method=method)
+
+
+ROBOTS = ["r00", "r01", "r02"]
+
+
+class Clock:
+    """A node's clock the test moves by hand."""
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def robot_keys(tmp_path, robots=ROBOTS) -> str:
+    """A key folder for `robots` (and the node's pair) under tmp_path."""
+    write_keys(tmp_path / "keys", robots)
+    return str(tmp_path / "keys")

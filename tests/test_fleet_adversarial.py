@@ -12,8 +12,8 @@ import pytest
 
 from eval.node.node import FusionNode
 from eval.node.serve import main as serve_main
-from fleet_helpers import MISSION, UNSIGNED, FakeSession, make_snapshot, simple_fuse
-from train.fleet.auth import AuthConfig, Keyring, sign, write_keys
+from fleet_helpers import MISSION, UNSIGNED, Clock, FakeSession, make_snapshot, robot_keys, simple_fuse
+from train.fleet.auth import AuthConfig, Keyring, sign
 from train.fleet.config import FleetConfig
 from train.fleet.downlink import encode_team
 from train.fleet.framing import MessageError, pack_message
@@ -24,21 +24,9 @@ from train.fleet.transport import snapshot_key
 from train.teamtopics import TeamTopics
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = ["r00", "r01", "r02"]
-
-
-class Clock:
-    def __init__(self):
-        self.t = 100.0
-
-    def __call__(self):
-        return self.t
-
-
 @pytest.fixture
 def keys(tmp_path):
-    write_keys(tmp_path / "keys", ROBOTS)
-    return str(tmp_path / "keys")
+    return robot_keys(tmp_path)
 
 
 def signed_node(tmp_path, keys, **kw):

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from eval.node.node import FusionNode
-from fleet_helpers import MISSION, FakeSession, make_snapshot, simple_fuse
-from train.fleet.auth import TAG_BYTES, AuthConfig, Keyring, key_path, sign, verify, write_keys
+from fleet_helpers import MISSION, ROBOTS, Clock, FakeSession, make_snapshot, robot_keys, simple_fuse
+from train.fleet.auth import TAG_BYTES, AuthConfig, Keyring, key_path, sign, verify
 from train.fleet.config import FleetConfig
 from train.fleet.publisher import FleetPublisher
 from train.fleet.messages import Encoder
@@ -13,21 +13,9 @@ from train.teamtopics import TeamTopics
 from train.fleet.downlink import encode_team
 from train.fleet.transport import snapshot_key
 
-ROBOTS = ["r00", "r01", "r02"]
-
-
-class Clock:
-    def __init__(self):
-        self.t = 100.0
-
-    def __call__(self):
-        return self.t
-
-
 @pytest.fixture
 def keys(tmp_path):
-    write_keys(tmp_path / "keys", ROBOTS)
-    return str(tmp_path / "keys")
+    return robot_keys(tmp_path)
 
 
 def node_for(tmp_path, keys, clock=None, **kw):
