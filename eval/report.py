@@ -77,7 +77,8 @@ def _at_max(d: dict, name: str, n: int) -> float | None:
 
 
 def paper_table(results: dict) -> str:
-    """The paper's Table I rows beside shoal's on its two worlds (env1-paper*, env2-paper*), and shoal's recommended row."""
+    """The paper's Table I rows beside shoal's on its two worlds (env1-paper*, env2-paper*), and shoal's recommended
+    row."""
     worlds = {e: next((n for n in results["datasets"] if n.startswith(f"env{e}-paper")), None) for e in (1, 2)}
     head = "| method | " + " | ".join(f"Env {e} paper | Env {e} shoal ({n})" for e, n in worlds.items() if n) + " |"
     lines = [head, "|---|" + "---|---|" * sum(1 for n in worlds.values() if n)]
@@ -88,13 +89,15 @@ def paper_table(results: dict) -> str:
                 v = _at_max(results["datasets"][n], name, _n_max(results, n))
                 paper = PAPER_TABLE_I.get(name, (None, None))[e - 1]
                 cells += ["—" if paper is None else f"{paper:.3f}", "—" if v is None else f"{v:.3f}"]
-        lines.append(f"| {get(name).row.format(variant=describe_variant(FusionConfig()))} | " + " | ".join(cells) + " |")
+        m = get(name)
+        label = m.row.format(variant=describe_variant(FusionConfig())) + ("" if m.measure == "—" else f", {m.measure}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def headed(results: dict, table: str) -> str:
     p = results.get("provenance", {})
-    return (f"`{p.get('command', '(command not recorded)')}` · commit `{p.get('commit', '?')}` · "
+    return (f"`{p.get('command', '(command not recorded)').strip()}` · commit `{p.get('commit', '?')}` · "
             f"{p.get('date', '?')}\n\n{table}")
 
 

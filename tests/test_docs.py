@@ -56,7 +56,8 @@ def test_every_command_shown_answers_help():
                    | {line.split()[1][:-3].replace("/", ".") + ":main" for _, line in commands()
                       if line.startswith("python")})
     probe = ("import importlib, sys, contextlib, io\nbad = []\nfor spec in sys.argv[1:]:\n"
-             "    mod, fn = spec.split(':')\n    try:\n        with contextlib.redirect_stdout(io.StringIO()):\n"
+             "    mod, fn = spec.split(':')\n    try:\n"
+             "        with contextlib.redirect_stdout(io.StringIO()):\n"
              "            getattr(importlib.import_module(mod), fn)(['--help'])\n        bad.append(spec + ': no exit')\n"
              "    except SystemExit as e:\n        bad.append(spec + f': exit {e.code}') if e.code else None\n"
              "print('\\n'.join(bad))\n")
