@@ -29,6 +29,12 @@ def maps(node: FusionNode) -> dict:
     return {"latest": {r: id(s) for r, s in node.latest.items()}, "cache": files}
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM): unlike getrusage's ru_maxrss, which Linux carries over execve, it
+    does not count the parent's (a pytest process that has loaded the whole suite) from before the exec."""
+    return int(Path("/proc/self/status").read_text().split("VmHWM:")[1].split()[0]) / 1024
+
+
 def main():
     out, extra_mib = Path(sys.argv[1]), int(sys.argv[2])
     write_keys(out / "keys", ["r00", "r01"])
@@ -47,7 +53,7 @@ def main():
         v = node.receive(snapshot_key("m", "r00"), payload)
         cpu = time.process_time() - c0
         print(json.dumps({"message": name, "bytes": len(payload), "want": want, "got": v.reason, "cpu_s": cpu,
-                          "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                          "rss_mb": peak_rss_mb(),
                           "maps_unchanged": maps(node) == before, "detail": v.detail[:120]}), flush=True)
 
 
