@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from collections import Counter
 from dataclasses import dataclass, field, replace
@@ -260,9 +261,8 @@ def import_robot_bags(bags: list[tuple[str, Path]], root: Path, base: BagImportC
     for name, bag in bags:
         ds = Path(root) / name
         if not (ds / "dataset.json").is_file():
-            if ds.exists():
-                for f in sorted(ds.rglob("*"), reverse=True):
-                    f.unlink() if f.is_file() else f.rmdir()
+            if ds.exists():   # a half-written import (interrupted): that robot's import starts again
+                shutil.rmtree(ds)
             progress(f"importing {bag} as robot {name}")
             info, skipped = import_bag(bag, ds, replace(base, stream=name))
             progress(f"robot {name}: imported, skipped {dict(skipped) or 'nothing'}")

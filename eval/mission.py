@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,8 +107,7 @@ def robot_task(robot: RobotSource, out: Path, cfg: MissionConfig, vocab) -> None
     key = run_key(robot, cfg, vocab.hash)
     stamp = out / "RUN_KEY"
     if stamp.is_file() and stamp.read_text() != key:   # other data, settings or code: not this run's cache
-        for f in sorted(out.rglob("*"), reverse=True):
-            f.unlink() if f.is_file() else f.rmdir()
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     stamp.write_text(key)
     # a robot reads no labels (a bad label file would skip a frame it can use)
