@@ -17,8 +17,9 @@ from pathlib import Path
 from eval.node.node import FusionNode
 from fleet_bombs import at_limits, bombs
 from fleet_helpers import MISSION, make_snapshot, simple_fuse
-from train.fleet.auth import AuthConfig, Keyring, sign, write_keys
+from train.fleet.auth import AuthConfig, Keyring, sign
 from train.fleet.config import FleetConfig
+from train.fleet.keyfiles import write_keys
 from train.fleet.messages import Encoder
 from train.fleet.transport import snapshot_key
 

@@ -1,4 +1,4 @@
-"""Shared helpers for the fleet tests: tiny synthetic snapshots and free loopback ports."""
+"""Shared helpers for the fleet tests: tiny synthetic snapshots, free loopback ports, a key folder, the node's maps."""
 from __future__ import annotations
 
 import socket
@@ -6,7 +6,8 @@ import socket
 import numpy as np
 
 from models.cells import cell_centres, pack_cells
-from train.fleet.auth import AuthConfig, write_keys
+from train.fleet.auth import AuthConfig
+from train.fleet.keyfiles import write_keys
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 
 
@@ -89,3 +90,16 @@ def robot_keys(tmp_path, robots=ROBOTS) -> str:
     """A key folder for `robots` (and the node's pair) under tmp_path."""
     write_keys(tmp_path / "keys", robots)
     return str(tmp_path / "keys")
+
+
+def held(node) -> dict:
+    """The node's maps: each robot's newest frame, descriptor and cells, and the bytes of every cache file."""
+    snaps = {r: (s.frame_index, s.descriptor.topic_word.copy(), s.local_map.cell_ids.copy())
+             for r, s in node.latest.items()}
+    return {"snaps": snaps, "cache": {f.name: f.read_bytes() for f in sorted((node.out / "cache").iterdir())}}
+
+
+def same(a: dict, b: dict) -> bool:
+    return a["cache"] == b["cache"] and a["snaps"].keys() == b["snaps"].keys() and all(
+        x[0] == y[0] and np.array_equal(x[1], y[1]) and np.array_equal(x[2], y[2])
+        for x, y in zip(a["snaps"].values(), b["snaps"].values()))

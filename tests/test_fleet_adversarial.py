@@ -12,7 +12,8 @@ import pytest
 
 from eval.node.node import FusionNode
 from eval.node.serve import main as serve_main
-from fleet_helpers import MISSION, UNSIGNED, Clock, FakeSession, make_snapshot, robot_keys, simple_fuse
+from fleet_helpers import (MISSION, UNSIGNED, Clock, FakeSession, held, make_snapshot, robot_keys, same,
+                           simple_fuse)
 from train.fleet.auth import AuthConfig, Keyring, sign
 from train.fleet.config import FleetConfig
 from train.fleet.downlink import encode_team
@@ -24,6 +25,8 @@ from train.fleet.transport import snapshot_key
 from train.teamtopics import TeamTopics
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
 @pytest.fixture
 def keys(tmp_path):
     return robot_keys(tmp_path)
@@ -36,19 +39,6 @@ def signed_node(tmp_path, keys, **kw):
 
 def key_of(keys, robot):
     return Keyring(AuthConfig(keys)).require_robot(robot)
-
-
-def held(node) -> dict:
-    """The node's maps: each robot's newest frame, descriptor and cells, and the bytes of every cache file."""
-    snaps = {r: (s.frame_index, s.descriptor.topic_word.copy(), s.local_map.cell_ids.copy())
-             for r, s in node.latest.items()}
-    return {"snaps": snaps, "cache": {f.name: f.read_bytes() for f in sorted((node.out / "cache").iterdir())}}
-
-
-def same(a: dict, b: dict) -> bool:
-    return a["cache"] == b["cache"] and a["snaps"].keys() == b["snaps"].keys() and all(
-        x[0] == y[0] and np.array_equal(x[1], y[1]) and np.array_equal(x[2], y[2])
-        for x, y in zip(a["snaps"].values(), b["snaps"].values()))
 
 
 def test_every_bomb_is_refused_under_a_memory_cap_in_bounded_cpu(tmp_path):

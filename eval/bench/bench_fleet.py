@@ -30,8 +30,9 @@ import numpy as np
 from eval.node.node import FusionNode, run_node
 from eval.node.localfleet import demo_config, free_port
 from models.cells import pack_cells, unpack_cells
-from train.fleet.auth import AuthConfig, Keyring, sign, write_keys
+from train.fleet.auth import AuthConfig, Keyring, sign
 from train.fleet.config import FleetConfig
+from train.fleet.keyfiles import write_keys
 from train.fleet.messages import Encoder
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
 from train.fleet.transport import TransportConfig, open_session, snapshot_key

@@ -9,7 +9,6 @@ import logging
 from dataclasses import dataclass, field
 from typing import Callable
 
-
 from train.fleet.auth import TAG_BYTES, Keyring, drop_tag, is_signed, verify
 from train.fleet.config import FleetConfig, mission_misfit
 from train.fleet.framing import MessageError, unpack_message
@@ -22,7 +21,7 @@ log = logging.getLogger("shoal.fuse")
 REJECT_REASONS = ("oversized", "truncated", "wrong_schema", "checksum", "malformed", "bad_header", "wrong_mission",
                   "key_mismatch", "unknown_vocab", "wrong_cell_size", "wrong_vocab_size", "no_topics",
                   "non_finite", "missing_base", "duplicate_robot", "unsigned", "bad_signature", "unknown_key",
-                  "replayed")
+                  "revoked", "replayed")
 
 
 @dataclass
@@ -148,7 +147,9 @@ class Admission:
 
     def authenticate(self, key: str, payload: bytes) -> bytes:
         """The message without its tag, verified with the key of the robot named by the key expression (the
-        header must then name the same robot: key_mismatch). Without keys a tag is dropped unchecked."""
+        header must then name the same robot: key_mismatch) as the key folder holds it now (a rotated key's
+        predecessor no longer verifies; a revoked robot is refused, signed or not). Without keys a tag is dropped
+        unchecked."""
         if self.keys is None:
             return drop_tag(payload)
         if len(payload) > self.cfg.max_message_bytes + TAG_BYTES:   # before hashing it

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from eval.node.localfleet import (ROOT, demo_config, ensure_dataset, ensure_ground_truth, ensure_vocabulary, free_port,
                                   mission_params)
-from train.fleet.auth import write_keys
+from train.fleet.keyfiles import write_keys
 
 
 def print_timeline(path: Path, seen: int, t0: float) -> int:

@@ -54,8 +54,9 @@ class FusionNode:
         check_keys(cfg.auth, "the fusion node")             # so do missing keys and mission parameters
         self.mission = Mission.from_config(cfg)
         self.admission = Admission(cfg, self.mission, clock)
-        keys = self.admission.keys
-        self.node_key = keys.node_private() if keys is not None and cfg.team_topics else None
+        self.keys = self.admission.keys
+        if self.keys is not None and cfg.team_topics:
+            self.keys.node_private()   # a missing node key fails here, at start; each round reads it anew
         self.publish_team = publish_team
         self.downlink: BudgetedPublisher | None = None   # run_node's budgeted team-topics sender (counted)
         self.bytes_out: list[int] = []
@@ -99,6 +100,13 @@ class FusionNode:
         if v.reason in REJECT_REASONS:
             log.warning("rejected message on %s: %s (%s)", key, v.reason, v.detail)
         return v
+
+    def reload_keys(self) -> None:
+        """Read every key file again at its next use (SIGHUP; a changed file is read again anyway)."""
+        if self.keys is not None:
+            self.keys.forget()
+            self.counters["key_reloads"] += 1
+            log.info("key files will be read again (SIGHUP)")
 
     def store(self, j) -> None:
         """A decoded message's keyframe (for later deltas) and, if accepted, its snapshot: in memory and on disk."""
@@ -148,7 +156,7 @@ class FusionNode:
         self.cache.save_team(team)
         if self.publish_team is not None:
             data = encode_team(team, self.cfg.mission)
-            data = sign(data, self.node_key) if self.node_key is not None else data
+            data = sign(data, self.keys.node_private()) if self.keys is not None else data   # the newest pair
             if self.downlink is None:
                 self.delivered.append(round_)   # an unbudgeted publisher sends at once
             else:
@@ -252,8 +260,8 @@ def close_transport(session, sub) -> None:
 def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None, ground_truth=None,
              ready_file: str | Path | None = None, fuse_fn: Callable | None = None,
              stop: threading.Event | None = None, recorder=None) -> FusionNode:
-    """Serve until duration_s elapses, `stop` is set, or SIGINT/SIGTERM (main thread); a final fusion and the
-    report always get written (and the recorder, if any, closed)."""
+    """Serve until duration_s elapses, `stop` is set, or SIGINT/SIGTERM (main thread; SIGHUP re-reads the key
+    files); a final fusion and the report always get written (and the recorder, if any, closed)."""
     node = FusionNode(cfg, out, ground_truth=ground_truth, fuse_fn=fuse_fn, recorder=recorder)
     team_pub = None
     inbox: queue.Queue = queue.Queue(maxsize=10000)
@@ -268,12 +276,14 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
     def on_signal(*_):
         stop.set()
 
+    handlers = {signal.SIGINT: on_signal, signal.SIGTERM: on_signal, signal.SIGHUP: lambda *_: node.reload_keys()}
+
     main_thread = threading.current_thread() is threading.main_thread()
     old: dict = {}
     session = sub = None
     try:
-        for s in (signal.SIGINT, signal.SIGTERM) if main_thread else ():
-            old[s] = signal.signal(s, on_signal)
+        for s, handler in handlers.items() if main_thread else ():
+            old[s] = signal.signal(s, handler)
         session = open_session(cfg.transport, "node")
         sub = session.declare_subscriber(fleet_key(cfg.mission), on_sample)
         if cfg.team_topics:

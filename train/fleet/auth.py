@@ -8,23 +8,21 @@ to its key: a message for robot A verifies only with A's key, and the header mus
 signed with the node's private key and every robot holds only the public half, so a robot (or its stolen key) can
 speak for itself and nobody else: it can neither sign team topics nor pass as another robot.
 Keys never travel; they live in files under the fleet config's `auth.key_dir`: `robots/<id>.key` (64 hex digits,
-shared by that robot and the node), `node.key` (the node's Ed25519 private key, hex) and `node.pub` (its public key).
+shared by that robot and the node), `node.key` (the node's Ed25519 private key, hex), `node.pub` (its public key) and
+`revoked` (the robots whose messages the node refuses). train/fleet/keyfiles.py (`shoal-keys`) writes them; the
+Keyring here reads each again once it changed, so rotation and revocation need no restart.
 
-Replay protection lives in the node (eval/node/serve.py): each robot's instance (its process start, `epoch` in the
-header) and sequence number must move forward, and the node keeps them in its cache across restarts.
-
-python train/fleet/auth.py --key-dir DIR --robots r00 r01 ...   # a fresh key per robot and the node's key pair
+Replay protection lives in the node (eval/node/admission.py): each robot's instance (its process start, `epoch` in
+the header) and sequence number must move forward, and the node keeps them in its cache across restarts; a robot
+keeps the newest team round it accepted in its run folder (train/fleet/publisher.py).
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import hmac
 import logging
 import os
 import re
-import secrets
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,37 +97,112 @@ def load_hex(path: str | Path, n: int = KEY_BYTES) -> bytes:
     return key
 
 
+def revoked_path(key_dir: str | Path) -> Path:
+    """The revocation list: one robot id a line, read by the node on every message (shoal-keys --revoke)."""
+    return Path(key_dir) / "revoked"
+
+
+def read_revoked(path: str | Path) -> frozenset[str]:
+    try:
+        text = Path(path).read_text(errors="replace")
+    except OSError as e:
+        raise ValueError(f"cannot read the revocation list {path}: {e}") from None
+    return frozenset(x.split("#")[0].strip() for x in text.splitlines()) - {""}
+
+
+def file_stamp(path: str) -> tuple | None:
+    """What changes when a file is replaced (another inode) or edited in place (size, mtime, ctime); None if gone."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+KEEP = object()    # _read's `missing`: a file that has gone keeps the value read before
+UNREAD = object()  # a stamp no file has: the next use reads the file again (forget)
+
+
 class Keyring:
-    """The keys under `key_dir`, read on first use. A robot key that is missing is looked up again next time (a
-    robot added later needs no node restart), so only keys that exist are cached."""
+    """The keys under `key_dir`, each read again at its next use once its file changed (a stat per use, a few µs:
+    a rotated, deleted or revoked key takes effect at the next message, with no restart and no watcher thread;
+    forget(), on SIGHUP, re-reads them all). The node's view of a robot is what the files say now: a key file that
+    has gone is an unknown key, a robot on the revocation list is revoked. A robot's own key and the node's pair
+    keep the last key read when their file goes missing or cannot be read (logged), so a botched copy stops
+    neither a robot nor the downlink. Only files that exist are cached: robot ids sprayed by an attacker add
+    nothing."""
 
     def __init__(self, cfg: AuthConfig):
-        self.cfg, self._keys = cfg, {}
+        self.cfg = cfg
+        root = str(cfg.key_dir)   # string paths: pathlib would cost more than the stat on every message
+        self._robots = os.path.join(root, "robots")
+        self._revoked = str(revoked_path(root))
+        self._node = tuple(map(str, node_key_paths(root)))
+        self._files: dict[str, tuple] = {}   # path → (stamp, value)
+
+    def _read(self, path: str, parse, missing):
+        """parse(path), cached until the file's stamp changes; `missing` when the file is gone (KEEP: the last
+        value); ValueError when it cannot be parsed (KEEP: the last value, if any)."""
+        stamp = file_stamp(path)
+        hit = self._files.get(path)
+        if hit is not None and hit[0] == stamp:
+            return hit[1]
+        if stamp is None and missing is not KEEP:
+            self._files.pop(path, None)
+            return missing
+        try:
+            value = parse(path)   # a file that has gone (KEEP): parse's error names it
+        except ValueError as e:
+            if missing is not KEEP or hit is None:
+                self._files.pop(path, None)
+                raise
+            log.warning("%s: keeping the key read before", e)
+            value = hit[1]
+        else:
+            if hit is not None:
+                log.info("auth: %s changed: read again", path)
+        self._files[path] = (stamp, value)
+        return value
+
+    def forget(self) -> None:
+        """Read every file again at its next use (SIGHUP: an edit that a file system's timestamps did not show)."""
+        self._files = {p: (UNREAD, v) for p, (_, v) in self._files.items()}
+
+    def revoked(self, robot: str) -> bool:
+        try:
+            return robot in self._read(self._revoked, read_revoked, frozenset())
+        except ValueError as e:   # an unreadable list refuses every robot rather than let a revoked one in
+            log.error("%s: every robot refused until it can be read", e)
+            return True
 
     def robot(self, robot: str) -> bytes | None:
-        if robot not in self._keys:
-            try:
-                p = key_path(self.cfg.key_dir, robot)
-            except ValueError:
-                return None
-            if not p.is_file():
-                return None
-            self._keys[robot] = load_hex(p)
-        return self._keys[robot]
+        """The node's key for `robot` now: None when it has no key file (or one that cannot be read); MessageError
+        `revoked` when it is on the revocation list."""
+        if self.revoked(robot):
+            raise MessageError("revoked", f"robot {robot} is on the revocation list")
+        if not ROBOT_ID.match(robot):
+            return None
+        try:
+            return self._read(os.path.join(self._robots, f"{robot}.key"), load_hex, None)
+        except ValueError as e:
+            log.warning("auth: %s", e)
+            return None
 
     def require_robot(self, robot: str) -> bytes:
-        """The key this robot signs with: a clear error at start-up when it is missing."""
-        key = self.robot(robot)
-        if key is None:
-            raise ValueError(f"auth: no key for robot {robot!r} at {key_path(self.cfg.key_dir, robot)} "
-                             f"(python train/fleet/auth.py --key-dir {self.cfg.key_dir} --robots ...)")
-        return key
+        """The key this robot signs with (re-read when its file changes): a clear error at start-up when missing."""
+        p = key_path(self.cfg.key_dir, robot)
+        try:
+            return self._read(str(p), load_hex, KEEP)
+        except ValueError:
+            raise ValueError(f"auth: no key for robot {robot!r} at {p} "
+                             f"(shoal-keys --key-dir {self.cfg.key_dir} --robots {robot})") from None
 
     def node_private(self) -> Ed25519PrivateKey:
-        return Ed25519PrivateKey.from_private_bytes(load_hex(node_key_paths(self.cfg.key_dir)[0])[:KEY_BYTES])
+        return self._read(self._node[0], lambda p: Ed25519PrivateKey.from_private_bytes(load_hex(p)[:KEY_BYTES]),
+                          KEEP)
 
     def node_public(self) -> Ed25519PublicKey:
-        return Ed25519PublicKey.from_public_bytes(load_hex(node_key_paths(self.cfg.key_dir)[1])[:KEY_BYTES])
+        return self._read(self._node[1], lambda p: Ed25519PublicKey.from_public_bytes(load_hex(p)[:KEY_BYTES]), KEEP)
 
 
 def tag(key: bytes, data: bytes) -> bytes:
@@ -175,45 +248,3 @@ def verify(data: bytes, key: bytes | Ed25519PublicKey | None, require: bool = Tr
 def drop_tag(data: bytes, n: int = TAG_BYTES) -> bytes:
     """A process without keys reads a signed message by dropping its (n-byte) tag, unchecked."""
     return data[:-n] if is_signed(data) else data
-
-
-def _write_private(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text + "\n")
-
-
-def write_keys(key_dir: str | Path, robots: list[str], overwrite: bool = False) -> list[Path]:
-    """A fresh random key per robot and the node's key pair, readable by this user only; existing keys are kept."""
-    out = []
-    priv, pub = node_key_paths(key_dir)
-    if overwrite or not priv.exists():
-        k = Ed25519PrivateKey.generate()
-        _write_private(priv, k.private_bytes_raw().hex())
-        pub.write_text(k.public_key().public_bytes_raw().hex() + "\n")
-        out += [priv, pub]
-    for robot in dict.fromkeys(robots):
-        p = key_path(key_dir, robot)
-        if overwrite or not p.exists():
-            _write_private(p, secrets.token_hex(KEY_BYTES))
-            out.append(p)
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="Write fleet keys: one per robot and the node's.")
-    ap.add_argument("--key-dir", required=True, type=Path)
-    ap.add_argument("--robots", nargs="+", required=True)
-    ap.add_argument("--overwrite", action="store_true", help="replace existing keys (every holder needs the new one)")
-    a = ap.parse_args(argv)
-    try:
-        written = write_keys(a.key_dir, a.robots, a.overwrite)
-    except ValueError as e:
-        ap.error(str(e))
-    print(f"wrote {len(written)} keys under {a.key_dir} (existing ones kept)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -16,6 +16,7 @@ from train.snapshot import Snapshot
 from train.teamtopics import TeamTopics
 
 log = logging.getLogger("shoal.fleet")
+TEAM_ROUND = "fleet_team_round"   # in the run folder: the newest team round this robot accepted
 
 
 class FleetPublisher:
@@ -23,13 +24,16 @@ class FleetPublisher:
 
     def __init__(self, cfg: FleetConfig, robot: str, session=None, state_dir: str | Path | None = None):
         """state_dir (the robot's run folder): where the last instance's epoch is kept, so a restart always
-        starts a later instance, even when the robot's clock went backwards (the node's replay check)."""
+        starts a later instance, even when the robot's clock went backwards (the node's replay check), and the
+        newest team round seen, so a restarted robot still refuses older rounds (a replayed downlink)."""
         self.cfg, self.robot = cfg, robot
         key = snapshot_key(cfg.mission, robot)  # a bad robot id or missing keys fail before any session is opened
         check_keys(cfg.auth, f"robot {robot}")
-        keys = Keyring(cfg.auth) if cfg.auth.enabled else None
-        self.key = keys.require_robot(robot) if keys is not None else None
-        self.node_key = keys.node_public() if keys is not None and cfg.team_topics else None   # verify only
+        self.keys = Keyring(cfg.auth) if cfg.auth.enabled else None   # read again when a file changes (rotation)
+        if self.keys is not None:
+            self.keys.require_robot(robot)
+            if cfg.team_topics:
+                self.keys.node_public()   # verify only
         self.session = session if session is not None else open_session(cfg.transport, "robot")
         self._own_session = session is None
         try:
@@ -38,11 +42,13 @@ class FleetPublisher:
             self._close_session()
             raise
         self.encoder = Encoder(cfg.mission, cfg.compression, limits=cfg.limits)
-        if state_dir is not None:
-            self.encoder.epoch = next_epoch(Path(state_dir), self.encoder.epoch)
+        self.state_dir = Path(state_dir) if state_dir is not None else None
+        if self.state_dir is not None:
+            self.encoder.epoch = next_epoch(self.state_dir, self.encoder.epoch)
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
         self._team: TeamTopics | None = None
+        self._round = read_int(self.state_dir / TEAM_ROUND) if self.state_dir is not None else -1   # newest seen
         self._team_lock = threading.Lock()
         self.downlink = {"received": 0, "bytes": 0, "rejected": 0, "stale": 0}
         self.sub = None
@@ -58,20 +64,23 @@ class FleetPublisher:
         self.receive_team(sample.payload.to_bytes())
 
     def receive_team(self, data: bytes) -> bool:
-        """Keep the newest valid team topics (a bad or older message is counted and dropped)."""
+        """Keep the newest valid team topics (a bad message, or a round not after the newest seen — also before
+        a restart — is counted and dropped)."""
         with self._team_lock:
             self.downlink["bytes"] += len(data)
             try:
-                data = verify(data, self.node_key) if self.cfg.auth.enabled else drop_tag(data, SIG_BYTES)
+                data = verify(data, self.keys.node_public()) if self.keys is not None else drop_tag(data, SIG_BYTES)
                 team = decode_team(data, self.cfg.mission, self.cfg.limits, self.cfg.vocab_size)
             except MessageError as e:
                 self.downlink["rejected"] += 1
                 log.warning("robot %s: team topics rejected (%s)", self.robot, e)
                 return False
-            if self._team is not None and team.round <= self._team.round:
+            if team.round <= self._round:
                 self.downlink["stale"] += 1
                 return False
-            self._team = team
+            self._team, self._round = team, team.round
+            if self.state_dir is not None:
+                write_int(self.state_dir / TEAM_ROUND, team.round)
             self.downlink["received"] += 1
             return True
 
@@ -98,7 +107,7 @@ class FleetPublisher:
             log.warning("robot %s: snapshot not sent (%s)", self.robot, e)
             self.out.stats.dropped += 1
             return False
-        data = sign(data, self.key) if self.key is not None else data
+        data = sign(data, self.keys.require_robot(self.robot)) if self.keys is not None else data   # newest key
         if len(data) > self.cfg.max_message_bytes:
             log.warning("robot %s: %d-byte message over the %d limit, not sent (compress more)", self.robot,
                         len(data), self.cfg.max_message_bytes)
@@ -131,15 +140,22 @@ class FleetPublisher:
             self.session.close()
 
 
+def read_int(f: Path) -> int:
+    """The number a run-folder file holds; -1 when there is none (a first start)."""
+    try:
+        return int(f.read_text().strip())
+    except (OSError, ValueError):
+        return -1
+
+
+def write_int(f: Path, n: int) -> None:
+    atomic_write(f, lambda p: p.write_text(f"{n}\n"))
+
+
 def next_epoch(state_dir: Path, now_ms: int) -> int:
     """This instance's epoch: the clock, or one past the last instance's when the clock is behind it."""
-    f = state_dir / "fleet_epoch"
-    try:
-        last = int(f.read_text().strip())
-    except (OSError, ValueError):
-        last = -1
-    epoch = max(int(now_ms), last + 1)
-    atomic_write(f, lambda p: p.write_text(f"{epoch}\n"))
+    epoch = max(int(now_ms), read_int(state_dir / "fleet_epoch") + 1)
+    write_int(state_dir / "fleet_epoch", epoch)
     return epoch
 
 
