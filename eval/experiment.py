@@ -34,7 +34,7 @@ from eval.protocol import (
     summarise_trials,
     timeline,
 )
-from eval.runcache import SINGLE, RunConfig, load_runs, robot_tasks, team_documents
+from eval.runcache import SINGLE, RunConfig, at_a_time, load_runs, robot_tasks, team_documents
 from eval.report import provenance, write_results
 from eval.tasks import Task, log, run_tasks, worker_count
 
@@ -49,7 +49,7 @@ class ExperimentConfig:
 def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
                      ) -> tuple[list[Task], list[str]]:
     """(every dataset's tasks in one list, the datasets' names). Each dataset's tasks are followed by its summary
-    task (results.json entry and figures, into `entries` by name), so one pool keeps both cores busy across
+    task (results.json entry and figures, into `entries` by name), so one cluster keeps both cores busy across
     datasets: the next one's robots start while this one's last trials, fit and summary run."""
     tasks: list[Task] = []
     names: list[str] = []
@@ -199,8 +199,8 @@ def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig, comma
     t0 = time.time()
     entries: dict = {}
     tasks, names = experiment_tasks(datasets, out, cfg, entries)
-    log(f"{len(tasks)} tasks for {len(datasets)} dataset(s), {worker_count(cfg.runs.workers)} at a time")
-    run_tasks(tasks, worker_count(cfg.runs.workers), log)
+    log(f"{len(tasks)} tasks for {len(datasets)} dataset(s), {at_a_time(cfg.runs)}")
+    run_tasks(tasks, worker_count(cfg.runs.workers), log, cfg.runs.scheduler)
     results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},
                "seconds": round(time.time() - t0, 1), "provenance": provenance(command)}
     write_results(results, out)

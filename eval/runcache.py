@@ -36,8 +36,11 @@ class RunConfig:
     max_frames: int | None = None     # first N frames of each stream (quick runs); None = all
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(train=TrainConfig(progress=False)))
     gt_stride: int = 4                # label pixels sampled every `gt_stride` pixels for per-cell ground truth
-    workers: int = 0                  # tasks (robot runs, LDA fits, trials) side by side in spawned processes;
-                                      # 0 = one per CPU core (a script calling these needs the __main__ guard)
+    workers: int = 0                  # tasks (robot runs, LDA fits, trials) side by side on a LocalCluster of this
+                                      # many single-threaded Dask worker processes; 0 = one per CPU core, 1 = in
+                                      # this process (a script calling these needs the __main__ guard)
+    scheduler: str | None = None      # tcp://HOST:PORT: the tasks go to that Dask cluster instead (its workers
+                                      # see these paths); not in any cache key: any worker reuses any result
     lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
 
     def with_topics(self, k: int | None) -> "RunConfig":
@@ -94,6 +97,11 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels
     """The single robot's stream: every part in sequence, as the paper's single-robot baseline. rgb=False: depth,
     pose and labels only (the ground truth; a frame with a bad colour image still counts there)."""
     return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels, rgb) for s in streams)
+
+
+def at_a_time(cfg: RunConfig) -> str:
+    """How the tasks run, for the log."""
+    return f"on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else f"{worker_count(cfg.workers)} at a time"
 
 
 def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
@@ -155,6 +163,6 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
                   with_single: bool = True) -> DatasetRuns:
     """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time."""
     root, tasks = robot_tasks(dataset, cfg, with_single)
-    progress(f"{root.name}: training {len(tasks)} runs not cached ({worker_count(cfg.workers)} at a time) under {root}")
-    run_tasks(tasks, worker_count(cfg.workers), progress)
+    progress(f"{root.name}: training {len(tasks)} runs not cached ({at_a_time(cfg)}) under {root}")
+    run_tasks(tasks, worker_count(cfg.workers), progress, cfg.scheduler)
     return load_runs(dataset, root, with_single)

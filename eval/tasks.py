@@ -1,15 +1,21 @@
-"""The experiment's task graph: tasks with dependencies, run side by side on one thread each."""
+"""The experiment's task graph: tasks with dependencies, run on a Dask cluster (a LocalCluster of this machine's
+cores by default, or an existing one), each on one thread."""
 from __future__ import annotations
 
-import multiprocessing
+import logging
 import os
+import re
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import torch
 from threadpoolctl import threadpool_limits
+
+if TYPE_CHECKING:
+    from distributed import Client, LocalCluster
 
 
 def worker_count(workers: int) -> int:
@@ -19,13 +25,17 @@ def worker_count(workers: int) -> int:
 @dataclass(frozen=True)
 class Task:
     """One unit of an experiment's work: fn(*args) once the tasks at the indices `after` have finished. `args` may
-    be a callable returning them, called when the task starts (inputs that earlier tasks write to disk); `done`
-    gets the result in the calling process (e.g. to save it)."""
+    be a callable returning them, called (in the calling process) when the task starts: inputs that earlier tasks
+    write to disk; `done` gets the result in the calling process (e.g. to save it)."""
     name: str
     fn: Callable
     args: tuple | Callable[[], tuple] = ()
     after: tuple[int, ...] = ()
     done: Callable[[object], None] | None = None
+
+
+class TaskFailed(RuntimeError):
+    """A task raised: the message names it, the error it raised is the cause."""
 
 
 def one_thread(fn: Callable, *args):
@@ -42,15 +52,61 @@ def one_thread(fn: Callable, *args):
         torch.set_num_threads(prev)
 
 
-def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] = print) -> list:
-    """Every task once those it comes after have finished, `workers` spawned processes at a time (in this process,
-    in list order, when 1); ready tasks start in list order. Results in task order."""
+def _on_worker(cwd: str, fn: Callable, *args):
+    """A task on a Dask worker: in the client's working directory (the run and word caches may be relative
+    paths: runs/, cache/), on one thread. The worker must see the client's files at the same paths."""
+    if os.getcwd() != cwd:
+        os.chdir(cwd)
+    return one_thread(fn, *args)
+
+
+@contextmanager
+def local_cluster(workers: int) -> Iterator["LocalCluster"]:
+    """A Dask LocalCluster on this machine of `workers` worker processes of one thread each (loopback only, no
+    dashboard, quiet logs), closed on exit, its processes ended (on an error or Ctrl-C too)."""
+    import dask
+    import distributed   # here: an in-process run (a test, a small rerun) never starts it
+    environ = dict(os.environ)   # the nannies set their workers' variables in this process too: put back after
+    try:
+        # the nannies' MALLOC_TRIM_THRESHOLD_ (glibc then maps and unmaps every large array afresh) made an LDA
+        # fit 2-3x slower in a worker than in this process; the thread counts they set (1) are ours anyway
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+                distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                         dashboard_address=None, silence_logs=logging.ERROR, memory_limit=0,
+                                         # its HTTP server (health, metrics) on a free port: two clusters at once
+                                         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
+            yield cluster
+    finally:
+        os.environ.clear()
+        os.environ.update(environ)
+
+
+@contextmanager
+def dask_client(workers: int, scheduler: str | None = None) -> Iterator["Client"]:
+    """A Dask client, closed on exit: of the cluster whose scheduler is at `scheduler` (tcp://HOST:PORT), or of a
+    local_cluster(workers) of its own. An existing cluster's workers are best started without Dask's
+    MALLOC_TRIM_THRESHOLD_ (`distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null` in their Dask
+    config; see local_cluster)."""
+    from distributed import Client
+    if scheduler:
+        with Client(scheduler, set_as_default=False) as client:
+            yield client
+        return
+    with local_cluster(workers) as cluster, Client(cluster, set_as_default=False) as client:
+        yield client
+
+
+def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] = print,
+              scheduler: str | None = None) -> list:
+    """Every task once those it comes after have finished; results in task order. On a Dask cluster: the one at
+    `scheduler`, else a LocalCluster of `workers` single-threaded processes; in this process, in list order, when
+    `workers` <= 1 or there is one task (and no `scheduler`). Ready tasks start in list order."""
     for i, t in enumerate(tasks):
         if any(not 0 <= j < i for j in t.after):
             raise ValueError(f"task {t.name!r} must come after tasks listed before it, got {t.after}")
     out: list = [None] * len(tasks)
     finished: set[int] = set()
-    began: dict[int, float] = {}   # wall clock at hand-over: with at most `workers` in flight, when it starts
+    began: dict[int, float] = {}   # wall clock at hand-over: with a task per worker thread, when it starts
 
     def finish(i: int, result) -> None:
         out[i] = result
@@ -59,26 +115,54 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
             tasks[i].done(result)
         progress(f"{tasks[i].name} done in {time.perf_counter() - began[i]:.1f} s ({len(finished)}/{len(tasks)})")
 
+    def failed(t: Task, e: Exception) -> TaskFailed:
+        return TaskFailed(f"task {t.name!r} failed: {type(e).__name__}: {e}")
+
     def call(t: Task) -> tuple:
-        return (t.fn, *(t.args() if callable(t.args) else t.args))
-    if workers <= 1 or len(tasks) <= 1:
+        try:
+            return (t.fn, *(t.args() if callable(t.args) else t.args))
+        except Exception as e:   # its inputs, read in this process
+            raise failed(t, e) from e
+    if not tasks:
+        return out
+    if scheduler is None and (workers <= 1 or len(tasks) <= 1):
         for i, t in enumerate(tasks):
             began[i] = time.perf_counter()
-            finish(i, one_thread(*call(t)))
+            job = call(t)
+            try:
+                result = one_thread(*job)
+            except Exception as e:
+                raise failed(t, e) from e
+            finish(i, result)
         return out
-    waiting, running = list(range(len(tasks))), {}
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        while waiting or running:
-            # at most `workers` in flight: the pool runs what it is given first come first served, so a task
-            # handed over early (the next dataset's robots) would go ahead of one listed before it that is
-            # ready later (this dataset's LDA fits)
-            for i in [i for i in waiting if finished.issuperset(tasks[i].after)][:workers - len(running)]:
-                waiting.remove(i)
-                began[i] = time.perf_counter()
-                running[pool.submit(one_thread, *call(tasks[i]))] = i
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in done:
-                finish(running.pop(f), f.result())
+    from distributed import as_completed
+    with dask_client(min(workers, len(tasks)), scheduler) as client:
+        cwd, running, arrived = os.getcwd(), {}, as_completed(loop=client.loop)
+        waiting = list(range(len(tasks)))
+        try:
+            while waiting or running:
+                # a task per worker thread in flight: a worker starts what it holds as soon as it is free, so a task
+                # handed over early (the next dataset's robots) would go ahead of one listed before it that is
+                # ready later (this dataset's LDA fits)
+                slots = max(1, sum(client.nthreads().values())) - len(running)
+                for i in [i for i in waiting if finished.issuperset(tasks[i].after)][:slots]:
+                    waiting.remove(i)
+                    began[i] = time.perf_counter()
+                    key = f"{re.sub(r'[^A-Za-z0-9_.]+', '_', tasks[i].name)}-{uuid.uuid4().hex}"
+                    f = client.submit(_on_worker, cwd, *call(tasks[i]), key=key, pure=False,
+                                      priority=len(tasks) - i)
+                    running[f] = i
+                    arrived.add(f)
+                f = next(arrived)
+                i = running.pop(f)
+                try:
+                    result = f.result()
+                except Exception as e:
+                    raise failed(tasks[i], e) from e
+                finish(i, result)
+        finally:
+            for f in running:
+                f.cancel()
     return out
 
 

@@ -45,8 +45,11 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]",
                     help="a name and RobotConfig overrides as --set takes them, e.g. no-border words.border_px=0")
     ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
+                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
     a = ap.parse_args(argv)
-    base = RunConfig(run_root=a.runs)
+    base = RunConfig(run_root=a.runs, scheduler=a.scheduler)
     variants = []
     for name, *sets in a.variant:
         try:

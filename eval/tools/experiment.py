@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
+                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
     add_set_argument(ap, "ExperimentConfig", "runs.robot.model.num_topics=8, protocol.fusion.merge_own=false; "
                      "the full config is written to OUT/config.json")
     a = ap.parse_args(argv)
@@ -41,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             ap.error(str(e))
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
-                           RunConfig(run_root=a.runs, max_frames=a.max_frames))
+                           RunConfig(run_root=a.runs, max_frames=a.max_frames, scheduler=a.scheduler))
     cfg = overridden(ap, cfg, a.set)
     for d in a.dataset:
         if not (d / "dataset.json").is_file():

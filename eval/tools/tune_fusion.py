@@ -69,6 +69,9 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--robots", nargs="+", type=int, default=[3, 6, 12])
     ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
+                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
     ap.add_argument("--single", action="store_true", help="also train the single robot, for reference")
     ap.add_argument("--K", type=int, nargs="+", default=[RunConfig().robot.model.num_topics],
                     help="topics per robot: each K trains its own robots, and its candidates are scored apart")
@@ -117,7 +120,7 @@ def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionC
     """Adds each (index, candidate, team weight, smoothing)'s mean AMI per robot count into scores[index, robot
     count], for robots with K topics; logs the paper's references at all robots (and the single robot with
     --single)."""
-    cfg = RunConfig(run_root=a.runs).with_topics(K)
+    cfg = RunConfig(run_root=a.runs, scheduler=a.scheduler).with_topics(K)
     runs = train_dataset(ds, cfg, progress=log, with_single=a.single)
     gt = ground_truth_for(ds, runs, cfg, progress=log)
     streams = sorted(runs.final)
