@@ -141,7 +141,7 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     todo = [r for r in robots if not (out / "robots" / r.name / "DONE").is_file()
             or (out / "robots" / r.name / "RUN_KEY").read_text() != run_key(r, cfg, vocab.hash)]
     run_tasks([Task(f"robot {r.name}", robot_task, (r, out / "robots" / r.name, cfg, vocab)) for r in todo],
-              worker_count(cfg.runs.workers), progress)
+              worker_count(cfg.runs.workers), progress, cfg.runs.scheduler)
     seconds["robots"] = time.perf_counter() - t
     snaps = {r.name: Snapshot.load(out / "robots" / r.name / "final_snapshot.npz") for r in robots}
     t = time.perf_counter()

@@ -63,20 +63,25 @@ def _on_worker(cwd: str, fn: Callable, *args):
 @contextmanager
 def local_cluster(workers: int) -> Iterator["LocalCluster"]:
     """A Dask LocalCluster on this machine of `workers` worker processes of one thread each (loopback only, no
-    dashboard, quiet logs), closed on exit, its processes ended (on an error or Ctrl-C too)."""
+    dashboard, no logs: a failed task's error reaches the caller as TaskFailed), closed on exit, its processes
+    ended (on an error or Ctrl-C too)."""
     import dask
     import distributed   # here: an in-process run (a test, a small rerun) never starts it
     environ = dict(os.environ)   # the nannies set their workers' variables in this process too: put back after
+    quiet = logging.getLogger("distributed")   # its scheduler logs here at INFO, whatever the CLI's own level
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
     try:
         # the nannies' MALLOC_TRIM_THRESHOLD_ (glibc then maps and unmaps every large array afresh) made an LDA
         # fit 2-3x slower in a worker than in this process; the thread counts they set (1) are ours anyway
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
                 distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                         dashboard_address=None, silence_logs=logging.ERROR, memory_limit=0,
+                                         dashboard_address=None, silence_logs=logging.CRITICAL, memory_limit=0,
                                          # its HTTP server (health, metrics) on a free port: two clusters at once
                                          scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
             yield cluster
     finally:
+        quiet.setLevel(level)
         os.environ.clear()
         os.environ.update(environ)
 
@@ -164,6 +169,13 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
             for f in running:
                 f.cancel()
     return out
+
+
+def add_scheduler_argument(ap) -> None:
+    """--scheduler, the same on every CLI that runs a task graph."""
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
+                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
 
 
 def log(msg: str) -> None:

@@ -73,3 +73,14 @@ def test_bad_input_is_a_message_not_a_traceback(tmp_path, capsys):
     with pytest.raises(SystemExit):
         shoal_map.main(["--bag", "bad name=x.bag", "--rgb", "a", "--depth", "b", "--pose", "c", "--camera-info", "d",
                         "--out", str(tmp_path / "o")])
+
+
+def test_a_robot_failing_on_a_worker_is_a_message_naming_it(mission, tmp_path, capsys):
+    root, _ = mission
+    shutil.copytree(root / "ds", tmp_path / "ds")
+    for f in (tmp_path / "ds" / "r01" / "rgb").iterdir():
+        f.write_bytes(b"not a png")   # every frame a counted skip: the robot has nothing to learn from
+    argv = ["--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--workers", "2", "--max-frames", "3"]
+    assert shoal_map.main(argv) == 2   # on a 2-worker LocalCluster
+    err = capsys.readouterr().err
+    assert "robot r01" in err and "no frames" in err and "Traceback" not in err

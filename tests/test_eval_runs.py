@@ -134,6 +134,7 @@ def test_a_small_experiment_on_a_local_cluster_matches_one_in_process(tmp_path):
         assert experiment.main(argv) == 0
         results[workers] = json.loads((out / "results.json").read_text())
         assert results[workers].pop("seconds") > 0
+        assert f"runs.workers={workers}" in results[workers].pop("provenance")["command"]   # how it was run
     assert results[1] == results[2]
     # the run cache is content-addressed: where the tasks ran is not part of a run folder's name
     from eval.runcache import RunConfig, run_folder

@@ -23,7 +23,7 @@ from eval.methods import FLOWBACK, RECOMMENDED, FusionConfig, TeamInputs
 from eval.metrics import leak_summary, score_map
 from eval.protocol import score_method
 from eval.runcache import RunConfig, team_documents, train_dataset
-from eval.tasks import log
+from eval.tasks import add_scheduler_argument, log
 
 
 def score_variant(ds: Path, cfg: RunConfig) -> list[float]:
@@ -45,9 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]",
                     help="a name and RobotConfig overrides as --set takes them, e.g. no-border words.border_px=0")
     ap.add_argument("--runs", type=Path, default=Path("runs"))
-    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
-                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
+    add_scheduler_argument(ap)
     a = ap.parse_args(argv)
     base = RunConfig(run_root=a.runs, scheduler=a.scheduler)
     variants = []

@@ -17,6 +17,7 @@ from eval.experiment import ExperimentConfig, run_experiment
 from eval.methods import MEDOID, PROTOCOL_METHODS, get
 from eval.protocol import ProtocolConfig
 from eval.runcache import RunConfig
+from eval.tasks import TaskFailed, add_scheduler_argument
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,9 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-robots", type=int, default=None)
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
-    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
-                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
+    add_scheduler_argument(ap)
     add_set_argument(ap, "ExperimentConfig", "runs.robot.model.num_topics=8, protocol.fusion.merge_own=false; "
                      "the full config is written to OUT/config.json")
     a = ap.parse_args(argv)
@@ -50,7 +49,11 @@ def main(argv: list[str] | None = None) -> int:
         if not (d / "dataset.json").is_file():
             print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)
             return 2
-    run_experiment(a.dataset, a.out, cfg, "shoal-experiment " + shlex.join(sys.argv[1:] if argv is None else argv))
+    try:
+        run_experiment(a.dataset, a.out, cfg, "shoal-experiment " + shlex.join(sys.argv[1:] if argv is None else argv))
+    except TaskFailed as e:   # its message names the task and the error; finished runs stay cached for a rerun
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print((a.out / "table1.md").read_text())
     return 0
 

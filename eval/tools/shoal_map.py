@@ -21,7 +21,7 @@ from data.config_dicts import add_set_argument, config_json, overridden
 from data.import_bag import BagImportConfig, import_robot_bags
 from eval.mission import MissionConfig, run_mission
 from eval.runcache import RunConfig
-from eval.tasks import log
+from eval.tasks import TaskFailed, add_scheduler_argument, log
 
 
 def robot_bag(text: str) -> tuple[str, Path]:
@@ -45,10 +45,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-dt", type=float, default=0.05, help="with --bag: s between paired colour/depth/pose")
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each robot")
     ap.add_argument("--workers", type=int, default=0, help="robots trained side by side (0 = one per core)")
+    add_scheduler_argument(ap)
     add_set_argument(ap, "MissionConfig", "runs.robot.model.num_topics=8, method=clear-corr-0.65")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    cfg = overridden(ap, MissionConfig(runs=RunConfig(max_frames=a.max_frames, workers=a.workers)), a.set)
+    cfg = overridden(ap, MissionConfig(runs=RunConfig(max_frames=a.max_frames, workers=a.workers, scheduler=a.scheduler)), a.set)
     try:
         if a.bag:
             missing = [t for t in ("rgb", "depth", "pose", "camera_info") if not getattr(a, t)]
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "config.json").write_text(config_json(cfg))
         mission = run_mission(datasets, a.out, cfg)
-    except ValueError as e:   # a bad bag, dataset or stream: a message naming it, not a traceback
+    except (ValueError, TaskFailed) as e:   # a bad bag, dataset or stream (in a robot's task): a message naming it
         print(f"error: {e}", file=sys.stderr)
         return 2
     r = mission.report

@@ -31,7 +31,7 @@ from eval.methods import MEDOID, RECOMMENDED, FusionConfig, TeamInputs, flowback
 from eval.metrics import score_map
 from eval.protocol import robot_subset, score_method, single_scores
 from eval.runcache import RunConfig, team_documents, train_dataset
-from eval.tasks import log
+from eval.tasks import add_scheduler_argument, log
 
 TAUS = (None, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 
@@ -69,9 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--robots", nargs="+", type=int, default=[3, 6, 12])
     ap.add_argument("--runs", type=Path, default=Path("runs"))
-    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="run the tasks on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:PORT; its "
-                         "workers must see these paths) instead of a LocalCluster of this machine's cores")
+    add_scheduler_argument(ap)
     ap.add_argument("--single", action="store_true", help="also train the single robot, for reference")
     ap.add_argument("--K", type=int, nargs="+", default=[RunConfig().robot.model.num_topics],
                     help="topics per robot: each K trains its own robots, and its candidates are scored apart")
