@@ -136,12 +136,14 @@ def weighted_ari(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> float:
 
 
 def stable_threshold(sim, view_sizes, weights=None, step: float = 0.02, upper: float = 0.85, reach: int = 2,
-                     max_unlike: float = 0.02, distinct: bool = False) -> ThresholdChoice:
+                     max_unlike: float = 0.02, distinct: bool = False, device=None) -> ThresholdChoice:
     """The most stable admissible τ for CLEAR on this similarity matrix (see the module docstring).
 
     weights: per item (e.g. a topic's word mass), so the matching of heavy items counts more; default all 1.
+    device: where CLEAR runs at each τ (default: the similarity's device; the CPU for arrays).
     """
     s_t = _as_square(sim)
+    dev = s_t.device if device is None else torch.device(device)
     sizes = check_view_sizes(view_sizes, s_t.shape[0])
     if len(s_t) < 3:
         raise ValueError("a stable τ needs at least three items")
@@ -152,7 +154,8 @@ def stable_threshold(sim, view_sizes, weights=None, step: float = 0.02, upper: f
     pairs = pair_mask(sizes)
     cut = otsu_threshold(s[pairs])
     grid = np.round(np.arange(cut, max(upper, cut + step) + 1e-9, step), 6)
-    labels = [match(association_graph(s, float(t)), sizes, distinct=distinct).labels.cpu().numpy() for t in grid]
+    labels = [match(association_graph(s, float(t)), sizes, distinct=distinct, device=dev).labels.cpu().numpy()
+              for t in grid]
     ww = w[:, None] * w[None, :] * pairs
     unlike = np.array([share_unlike(l, s, ww, cut) for l in labels])
     n = len(grid)

@@ -2,6 +2,7 @@
 in a config is an error), used by every CLI (`--set model.num_topics=8`)."""
 from __future__ import annotations
 
+import argparse
 import json
 from dataclasses import asdict, fields, is_dataclass, replace
 from pathlib import Path
@@ -88,6 +89,18 @@ def add_set_argument(ap, what: str, example: str) -> None:
     """Every CLI's `--set KEY=VALUE` (dotted, repeatable) over its stage's config dataclass `what`."""
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help=f"override a {what} setting, dotted, repeatable (e.g. {example})")
+
+
+def add_device_argument(ap, settings: Sequence[str]) -> None:
+    """`--device D`: the same as `--set S=D` for each of `settings` (the stage configs' device fields), in its
+    place among the --set arguments (a later one wins)."""
+    class SetDevices(argparse.Action):
+        def __call__(self, parser, namespace, value, option_string=None):
+            namespace.set = list(getattr(namespace, "set", None) or []) + [f"{s}={value}" for s in settings]
+
+    ap.add_argument("--device", action=SetDevices, metavar="DEVICE",
+                    help="where the tensors live: auto (the GPU where torch sees one, else the CPU; the default), "
+                         f"cpu, cuda or cuda:N; sets {', '.join(settings)}")
 
 
 def overridden(ap, cfg, assignments: Sequence[str]):

@@ -37,6 +37,10 @@ from eval.protocol import (
 from eval.runcache import SINGLE, RunConfig, load_runs, robot_tasks, team_documents
 from eval.report import provenance, write_results
 from eval.tasks import Task, log, run_tasks, worker_count
+from models.device import resolve_devices
+
+
+DEVICES = ("runs.robot.device", "protocol.fusion.device")   # the experiment's device settings (--device sets both)
 
 
 @dataclass(frozen=True)
@@ -194,6 +198,7 @@ def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict,
 def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig, command: str = "") -> dict:
     """The whole protocol on these datasets: OUT/config.json, then every task, then results.json, table1.md and the
     figures. Returns the results; `command` (what made them) is kept with them, beside the commit and the date."""
+    resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: an error now, not after the robots' runs
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "config.json", lambda p: p.write_text(config_json(cfg)))
     t0 = time.time()

@@ -11,9 +11,11 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+import torch
 
 import clear
 from data.config_dicts import config_from_dict
+from models.device import check_device_setting, resolve_device
 
 @dataclass(frozen=True)
 class FusionConfig:
@@ -26,6 +28,8 @@ class FusionConfig:
     interleave_threshold, interleave_min_share: after the matching, global labels that each hold at least that
     share of the map's cells and interleave cell by cell by at least the threshold are one terrain and merge
     (eval/interleave.py; 0 = off). clear-corr methods only, and so flowback, lda and single-merged.
+    device: where CLEAR's tensors live (the clear-* matchings, the τ search included): auto (the GPU where torch
+    sees one, else the CPU), cpu, cuda or cuda:N (models/device.py).
     """
     merge_own: bool = True
     weighting: str = "lift"
@@ -34,8 +38,10 @@ class FusionConfig:
     hungarian_max_distance: float | None = None
     interleave_threshold: float = 0.35
     interleave_min_share: float = 0.02
+    device: str = "auto"
 
     def __post_init__(self):
+        check_device_setting(self.device, "fusion.device")
         if self.weighting not in ("lift", "none"):
             raise ValueError(f"fusion weighting must be lift or none, got {self.weighting!r}")
         if not (0 < self.tau_step < 1 and 0 < self.tau_upper <= 1):
@@ -71,11 +77,12 @@ def similarity_matrix(p: np.ndarray, metric: str, q: np.ndarray | None = None) -
     return sim.cpu().numpy() if hasattr(sim, "cpu") else np.asarray(sim)
 
 
-def choose_tau(sim: np.ndarray, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
-    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold), each topic
-    weighted by its word mass. Too few topics to judge (< 3) → every topic apart (τ above any similarity)."""
+def choose_tau(sim, sizes: Sequence[int], weights: np.ndarray, distinct: bool, cfg: FusionConfig) -> float:
+    """Label-free τ for this mission: the most stable τ of CLEAR's matching (clear.stable_threshold, on the
+    similarity's device), each topic weighted by its word mass. Too few topics to judge (< 3) → every topic apart
+    (τ above any similarity)."""
     if len(sim) < 3:
-        return float(np.max(sim)) + 1.0
+        return float(sim.max()) + 1.0
     return clear.stable_threshold(sim, sizes, weights=weights, step=cfg.tau_step, upper=cfg.tau_upper,
                                   distinct=distinct).tau
 
@@ -92,10 +99,12 @@ def match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matchi
 
 def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
     """The paper's CLEAR on raw distributions (one topic per robot each), or shoal's variant (`corr`: lifted
-    descriptors, own-topic merge per cfg); τ fixed or chosen per mission."""
+    descriptors, own-topic merge per cfg); τ fixed or chosen per mission. It runs on cfg.device."""
     ours = method.variant
     p = distributions(x)
-    sim = similarity_matrix(reweight(p, cfg.weighting) if ours else p, method.metric)
+    dev = resolve_device(cfg.device, "fusion.device")
+    rows = torch.as_tensor(reweight(p, cfg.weighting) if ours else p, device=dev)
+    sim = clear.similarity(rows, metric=method.metric)   # on the device: so are the graph and every CLEAR run
     distinct = not (ours and cfg.merge_own)
     tau = choose_tau(sim, sizes, x.sum(axis=1), distinct, cfg) if method.tau == "auto" else float(method.tau)
     return clear.match(clear.association_graph(sim, tau), sizes, distinct=distinct).labels.cpu().numpy()

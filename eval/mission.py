@@ -37,6 +37,7 @@ from eval.metrics import score_map
 from eval.runcache import RunConfig, team_documents, train_one
 from eval.tasks import Task, log, run_tasks, worker_count
 from models.cells import cell_centres
+from models.device import resolve_devices
 from train.fleet.downlink import encode_team
 from train.snapshot import Snapshot
 from train.vocab import MissionVocabConfig, mission_vocabulary
@@ -49,6 +50,9 @@ class MissionConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     method: str = FLOWBACK                                  # any registered method; its needs are met from the runs
     progress_every_s: float = 30.0                          # a robot's progress line at most this often
+
+
+DEVICES = ("runs.robot.device", "fusion.device")   # the mission's device settings (shoal-map --device sets both)
 
 
 @dataclass(frozen=True)
@@ -97,8 +101,9 @@ class ProgressFrames:
 def run_key(robot: RobotSource, cfg: MissionConfig, vocab_hash: str) -> str:
     """What a robot's run is: its stream, settings, vocabulary and code; a changed one trains afresh."""
     meta = json.dumps({"code": code_version(), "dataset": str(robot.dataset.resolve()), "stream": robot.stream,
-                       "info": (robot.dataset / "dataset.json").read_text(), "robot": cfg.runs.robot.to_dict(),
-                       "vocab": vocab_hash, "max_frames": cfg.runs.max_frames}, sort_keys=True, default=str)
+                       "info": (robot.dataset / "dataset.json").read_text(),
+                       "robot": cfg.runs.robot.result_settings("runs.robot.device"), "vocab": vocab_hash,
+                       "max_frames": cfg.runs.max_frames}, sort_keys=True, default=str)
     return hashlib.sha256(meta.encode()).hexdigest()[:16]
 
 
@@ -129,6 +134,7 @@ class Mission:
 def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionConfig(),
                 progress: Callable[[str], None] = log) -> Mission:
     """Vocabulary → every robot online → the recommended fusion with the team topics flowing back → OUT files."""
+    resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: an error now, not after the robots' runs
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     robots = mission_robots(datasets)

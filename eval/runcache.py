@@ -99,7 +99,7 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels
 def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
     info = read_info(dataset)
     meta = json.dumps({"code": code_version(), "dataset": str(Path(dataset).resolve()), "info": (Path(dataset) / "dataset.json").read_text(),
-                       "robot": replace(cfg.robot, robot="").to_dict(), "vocab": vocab_hash,
+                       "robot": replace(cfg.robot, robot="").result_settings("runs.robot.device"), "vocab": vocab_hash,
                        "max_frames": cfg.max_frames}, sort_keys=True, default=str)
     return cfg.run_root / f"{info.name or Path(dataset).name}-{hashlib.sha256(meta.encode()).hexdigest()[:10]}"
 

@@ -124,7 +124,8 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path, 
     """Script and save the onboard module at `path` and, unless program=False, its torch.export program at
     program_path(path); cfg is a train.config.RobotConfig (cells settings). Returns `path`."""
     c = cfg.cells
-    model = copy.deepcopy(model).eval()   # the onboard module shares layers with it: never flip the caller's mode
+    model = copy.deepcopy(model).cpu().eval()   # shares layers with the onboard module, a CPU program: never flip
+                                                # the caller's mode or device
     onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth,
                               cfg.words.border_px)
     for p in onboard.parameters():

@@ -197,12 +197,12 @@ def expected_topic_word_counts(model: TopicModel, counts, theta: torch.Tensor, c
     """K×V expected word counts: each observed word split over topics by its posterior responsibility.
     `counts`: a dense (M, V) tensor, or a scipy CSR (a robot's sparse map; only stored words are visited)."""
     phi = model.topic_word()
-    if sp.issparse(counts):
-        return torch.from_numpy(expected_counts_sparse(phi.detach().numpy().astype(np.float64), counts,
-                                                       theta.numpy()).astype(np.float32))
+    if sp.issparse(counts):   # host arithmetic (scipy): φ and θ come to the CPU, the result stays there
+        return torch.from_numpy(expected_counts_sparse(phi.detach().cpu().numpy().astype(np.float64), counts,
+                                                       theta.cpu().numpy()).astype(np.float32))
     out = torch.zeros_like(phi)
     for s in range(0, counts.shape[0], chunk):
-        x, th = counts[s: s + chunk], theta[s: s + chunk]
+        x, th = counts[s: s + chunk].to(phi.device), theta[s: s + chunk].to(phi.device)
         p_w = (th @ phi).clamp_min(1e-12)                 # (m, V)
         out += phi * (th.t() @ (x / p_w))                 # Σ_c θ_ck φ_kv x_cv / p_cv
     return out

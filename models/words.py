@@ -64,25 +64,33 @@ def inside_border(pixels: np.ndarray, width: int, height: int, border: int) -> n
 class WordExtractor:
     """Frames → Words with the shared vocabulary; batches backbone calls and caches results on disk."""
 
-    def __init__(self, vocab: Vocabulary, cfg: WordsConfig = WordsConfig(), backbone: Optional[Backbone] = None):
+    def __init__(self, vocab: Vocabulary, cfg: WordsConfig = WordsConfig(), backbone: Optional[Backbone] = None,
+                 device: torch.device | str = "cpu"):
         self.vocab, self.cfg = vocab, cfg
-        self._backbone = backbone
+        self.device = torch.device(device)   # where the CNN and the codebook run (models/device.py resolves it)
+        self._backbone = None if backbone is None else backbone.to(self.device)
         self.stride = BackboneConfig(cut=vocab.cfg.backbone_cut).stride
-        self._mean, self._comps, self._centres = vocab.tensors()
+        self._mean, self._comps, self._centres = (t.to(self.device) for t in vocab.tensors())
         self.cache_hits = 0
 
     @property
     def backbone(self) -> Backbone:
         if self._backbone is None:  # lazy: a fully cached run never loads the CNN
-            self._backbone = load_backbone(BackboneConfig(cut=self.vocab.cfg.backbone_cut))
+            self._backbone = load_backbone(BackboneConfig(cut=self.vocab.cfg.backbone_cut)).to(self.device)
         return self._backbone
+
+    @property
+    def features_version(self) -> str:
+        """The cache's name for this arithmetic: another device's kernels (a GPU's convolutions) round otherwise,
+        so their words are cached apart; the CPU keeps the folder it always had."""
+        return FEATURES_VERSION if self.device.type == "cpu" else f"{FEATURES_VERSION}-{self.device.type}"
 
     def _cache_path(self, frame: Frame) -> Optional[Path]:
         if not self.cfg.cache_dir:
             return None
         rgb = np.ascontiguousarray(frame.rgb)
         key = hashlib.blake2b(rgb.tobytes() + str(rgb.shape).encode(), digest_size=16).hexdigest()
-        return Path(self.cfg.cache_dir) / FEATURES_VERSION / self.vocab.hash / key[:2] / f"{key}.npy"
+        return Path(self.cfg.cache_dir) / self.features_version / self.vocab.hash / key[:2] / f"{key}.npy"
 
     def _compute(self, frames: Sequence[Frame]) -> List[np.ndarray]:
         for fr in frames:
@@ -94,13 +102,14 @@ class WordExtractor:
             return [a for fr in frames for a in self._compute([fr])]
         prev = torch.get_num_threads()
         torch.set_num_threads(self.cfg.threads)   # the CNN gains from 2 threads; the topic model does not
-        x = torch.from_numpy(np.stack([np.ascontiguousarray(fr.rgb) for fr in frames])).permute(0, 3, 1, 2).float()
+        rgb = torch.from_numpy(np.stack([np.ascontiguousarray(fr.rgb) for fr in frames])).to(self.device)
+        x = rgb.permute(0, 3, 1, 2).float()   # bytes cross to the device, 4x fewer than floats
         c = self.vocab.cfg
         with torch.inference_mode():
             ids = frame_words_tensor(self.backbone(x), x, self._mean, self._comps, self._centres, self.stride,
-                                     c.hue_bins, c.intensity_bins, c.sat_threshold)
+                                     c.hue_bins, c.intensity_bins, c.sat_threshold).to(torch.int16).cpu()
         torch.set_num_threads(prev)
-        return [a.numpy().astype(np.int16) for a in ids]
+        return [a.numpy() for a in ids]
 
     def grid_ids(self, frames: Sequence[Frame]) -> List[np.ndarray]:
         """(3, h*w) int16 word ids per frame (row-major blocks), from the cache where possible."""

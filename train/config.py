@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from models.cell_counts import CellConfig
+from models.device import check_device_setting, resolve_device
 from models.topic_model import TopicModelConfig
 from models.words import WordsConfig
 
@@ -35,6 +36,17 @@ class RobotConfig:
     cells: CellConfig = field(default_factory=CellConfig)
     model: TopicModelConfig = field(default_factory=TopicModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    device: str = "auto"            # the Trainer, the CNN and the topic model: auto (the GPU where torch sees one,
+                                    # else the CPU), cpu, cuda or cuda:N (models/device.py)
+
+    def __post_init__(self):
+        check_device_setting(self.device, "device")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def result_settings(self, name: str = "device") -> dict:
+        """What a run's result depends on, for cache keys: the settings, with the device as the kind it resolves
+        to on this machine (auto and cpu compute the same on a CPU; a GPU rounds otherwise). `name`: the setting
+        as its command spells it, for the error when this machine lacks the device."""
+        return dict(self.to_dict(), device=resolve_device(self.device, name).type)

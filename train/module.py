@@ -100,8 +100,10 @@ class OnlineTopicModule(L.LightningModule):
         return sample_replay(self.rng, newest_rows, len(self.cell_map), self.cfg.train)
 
     def batch_tensors(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.from_numpy(self.cell_map.dense(rows))
-        nb = torch.from_numpy(self.cell_map.neighbour_counts(rows, self.cfg.cells.neighbour_radius))
+        """The rows' counts and neighbour counts, dense, on the model's device (the map itself stays in host
+        memory: sparse, and as large as the mission)."""
+        x = torch.from_numpy(self.cell_map.dense(rows)).to(self.device)
+        nb = torch.from_numpy(self.cell_map.neighbour_counts(rows, self.cfg.cells.neighbour_radius)).to(self.device)
         return x, nb
 
     def keep_good_state(self) -> None:
@@ -129,7 +131,7 @@ class OnlineTopicModule(L.LightningModule):
             self.model.train()
         x, nb = self.batch_tensors(rows)
         if not bool(self.model.decoder_ready):
-            self.model.init_decoder(torch.from_numpy(self.cell_map.word_frequency())[None, :])
+            self.model.init_decoder(torch.from_numpy(self.cell_map.word_frequency())[None, :].to(self.device))
         out = self.model.loss(x, nb)
         if not torch.isfinite(out["loss"]):
             return self.rollback("loss", reset_optimiser=False)   # no update happened: Adam moments are intact
@@ -158,11 +160,12 @@ class OnlineTopicModule(L.LightningModule):
     @torch.no_grad()
     def cell_theta(self, rows: np.ndarray | None = None, chunk: int = 4096) -> torch.Tensor:
         """θ (len(rows), K) of these mapped cells (default: all) with the current model (eval mode: BN running
-        stats)."""
+        stats), on the CPU."""
         rows = np.arange(len(self.cell_map)) if rows is None else rows
         was = self.model.training
         self.model.eval()
-        out = [self.model.map_theta(*self.batch_tensors(rows[s: s + chunk])) for s in range(0, len(rows), chunk)]
+        out = [self.model.map_theta(*self.batch_tensors(rows[s: s + chunk])).cpu()
+               for s in range(0, len(rows), chunk)]
         self.model.train(was)
         return torch.cat(out) if out else torch.zeros(0, self.model.K)
 

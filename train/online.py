@@ -19,7 +19,8 @@ from typing import Callable, Optional, Sequence
 import lightning as L
 import torch
 
-from data.config_dicts import add_set_argument, overridden
+from data.config_dicts import add_device_argument, add_set_argument, overridden
+from models.device import resolve_device, resolve_devices
 from models.vocabulary import Vocabulary
 from models.words import WordExtractor
 from train.callbacks import ResumeCheckpoint, SnapshotCallback
@@ -47,17 +48,27 @@ def resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabul
     return Vocabulary.load(cfg.vocab_path)
 
 
-def lightning_trainer(progress: bool, callbacks=(), root: Path | None = None) -> L.Trainer:
-    """One pass over the stream on the CPU: no logger, validation or Lightning checkpoints (ours are incremental)."""
-    return L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, callbacks=list(callbacks),
+def trainer_devices(dev: torch.device) -> tuple[str, list[int] | int]:
+    """Lightning's (accelerator, devices) for one torch.device: one process on that one device."""
+    if dev.type == "cuda":
+        return "cuda", [dev.index if dev.index is not None else torch.cuda.current_device()]
+    return "cpu", 1
+
+
+def lightning_trainer(progress: bool, callbacks=(), root: Path | None = None,
+                      device: torch.device = torch.device("cpu")) -> L.Trainer:
+    """One pass over the stream on `device`: no logger, validation or Lightning checkpoints (ours are
+    incremental)."""
+    accelerator, devices = trainer_devices(device)
+    return L.Trainer(max_epochs=1, accelerator=accelerator, devices=devices, logger=False, callbacks=list(callbacks),
                      enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
                      num_sanity_val_steps=0, limit_val_batches=0, log_every_n_steps=1,
                      default_root_dir=str(root) if root is not None else None)
 
 
-def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback) -> L.Trainer:
+def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback, device: torch.device) -> L.Trainer:
     ckpt = ResumeCheckpoint(cfg.train.checkpoint_every, checkpoint_path(out))
-    return lightning_trainer(cfg.train.progress, [snap_cb, ckpt], out)
+    return lightning_trainer(cfg.train.progress, [snap_cb, ckpt], out, device)
 
 
 def reader_stats(frames: FrameSource) -> dict:
@@ -80,6 +91,7 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
         from models.export import program_path
         if program_path(export) == Path(export):   # found now, not after the whole run
             raise ValueError(f"export {export}: the TorchScript path must not end in .pt2 (its program's suffix)")
+    device = resolve_device(cfg.device, "device")   # a GPU this machine lacks: an error before any work
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     voc = resolve_vocabulary(cfg, vocab)
@@ -88,12 +100,12 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     ckpt_path = checkpoint_path(out)
     module.journal = MapJournal(ckpt_path.parent / MAP_DIR)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
-    stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
+    stream = RobotStream(frames, WordExtractor(voc, cfg.words, device=device), cfg.cells, start=start)
     snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: reader_stats(frames))
     (out / "config.json").write_text(json.dumps(dict(cfg.to_dict(), vocab_hash=voc.hash), indent=1))
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    trainer = make_trainer(cfg, out, snap_cb)
+    trainer = make_trainer(cfg, out, snap_cb, device)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*(does not have many workers|IterableDataset|"
                                 "that has `__len__`|Total length of|checkpoint callback).*")
@@ -122,7 +134,7 @@ def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_h
     module = OnlineTopicModule(vocab_size, vocab_hash, cfg)
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    trainer = lightning_trainer(progress=False)
+    trainer = lightning_trainer(progress=False, device=resolve_device(cfg.device, "device"))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")
         trainer.fit(module, train_dataloaders=stream_loader(payloads))
@@ -153,6 +165,7 @@ def main(argv=None) -> int:
                     'keys (as "auth": {"mode": "none"}; a trusted network only)')
     add_set_argument(ap, "RobotConfig", "model.num_topics=8, cells.cell_size=0.5; the full config is written to "
                      "OUT/config.json")
+    add_device_argument(ap, ["device"])
     a = ap.parse_args(argv)
     out = a.out or str(Path("runs") / "online" / Path(a.dataset).resolve().name / a.stream)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -162,6 +175,7 @@ def main(argv=None) -> int:
     cfg = overridden(ap, cfg, a.set)
     from train.vocab import vocabulary_for_dataset
     try:
+        resolve_devices(cfg, ["device"])   # before the vocabulary, which may take a while
         voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
         fleet = None
         if a.fleet:

@@ -28,6 +28,7 @@ from eval.metrics import load_ground_truth, score_map
 from eval.node.admission import REJECT_REASONS, Admission, Mission, Verdict
 from eval.node.cache import NodeCache
 from eval.node.outputs import write_fusion, write_json
+from models.device import resolve_device
 from train.fleet.auth import check_keys, sign
 from train.fleet.config import FleetConfig
 from train.fleet.downlink import encode_team
@@ -50,7 +51,8 @@ class FusionNode:
         cfg.team_topics, also makes each round's team topics and hands their message to publish_team.
         recorder (a MissionRecorder) gets every fusion's map and metrics; the node closes it (close_recording)."""
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
-        self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start
+        self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start,
+        resolve_device(self.fusion.device, "fusion.device")   # as does a GPU this machine lacks
         check_keys(cfg.auth, "the fusion node")             # so do missing keys and mission parameters
         self.mission = Mission.from_config(cfg)
         self.admission = Admission(cfg, self.mission, clock)

@@ -1,5 +1,7 @@
-"""The fusion node's command: `shoal-fuse --fleet CONFIG --out DIR [--duration S] [--gt GT.npz] [--rerun PATH]`
-(`python eval/node/serve.py …`); eval/node/node.py is the node.
+"""The fusion node's command (eval/node/node.py is the node):
+
+    shoal-fuse --fleet CONFIG --out DIR [--duration S] [--gt GT.npz] [--rerun PATH] [--device D]
+    python eval/node/serve.py …
 """
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import replace
 
 from eval.metrics import load_ground_truth
 from eval.node.node import run_node
@@ -35,11 +38,14 @@ def main(argv=None) -> int:
     ap.add_argument("--insecure", action="store_true",
                     help='run unsigned when the config names no keys (as "auth": {"mode": "none"}; a trusted '
                     'network only)')
+    ap.add_argument("--device", default=None, help="where CLEAR runs: auto (the GPU where torch sees one, else the "
+                    'CPU), cpu, cuda or cuda:N; overrides the config\'s "fusion": {"device": ...} (default auto)')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s fuse %(levelname)s %(message)s")
     try:
         cfg = FleetConfig.load(args.fleet)
         cfg = cfg.allowing_insecure() if args.insecure else cfg
+        cfg = cfg if args.device is None else replace(cfg, fusion=dict(cfg.fusion, device=args.device))
         gt = load_ground_truth(args.gt) if args.gt else None
     except ValueError as e:
         print(f"fuse.py: {e}", file=sys.stderr)

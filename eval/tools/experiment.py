@@ -12,11 +12,12 @@ import shlex
 import sys
 from pathlib import Path
 
-from data.config_dicts import add_set_argument, overridden
-from eval.experiment import ExperimentConfig, run_experiment
+from data.config_dicts import add_device_argument, add_set_argument, overridden
+from eval.experiment import DEVICES, ExperimentConfig, run_experiment
 from eval.methods import MEDOID, PROTOCOL_METHODS, get
 from eval.protocol import ProtocolConfig
 from eval.runcache import RunConfig
+from models.device import resolve_devices
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where trained robot runs are cached")
     add_set_argument(ap, "ExperimentConfig", "runs.robot.model.num_topics=8, protocol.fusion.merge_own=false; "
                      "the full config is written to OUT/config.json")
+    add_device_argument(ap, DEVICES)
     a = ap.parse_args(argv)
     a.methods += [m for m in a.add_methods if m not in a.methods]
     for m in a.methods:  # refuse a typo before hours of training, not after
@@ -43,6 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ExperimentConfig(ProtocolConfig(trials=a.trials, methods=tuple(a.methods), max_robots=a.max_robots),
                            RunConfig(run_root=a.runs, max_frames=a.max_frames))
     cfg = overridden(ap, cfg, a.set)
+    try:
+        resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: refused before hours of training
+    except ValueError as e:
+        ap.error(str(e))
     for d in a.dataset:
         if not (d / "dataset.json").is_file():
             print(f"error: {d} is not a shoal-rgbd dataset (no dataset.json)", file=sys.stderr)

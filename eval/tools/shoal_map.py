@@ -17,11 +17,12 @@ import sys
 from pathlib import Path
 
 from data.bag_tf import parse_body_to_camera
-from data.config_dicts import add_set_argument, config_json, overridden
+from data.config_dicts import add_device_argument, add_set_argument, config_json, overridden
 from data.import_bag import BagImportConfig, import_robot_bags
-from eval.mission import MissionConfig, run_mission
+from eval.mission import DEVICES, MissionConfig, run_mission
 from eval.runcache import RunConfig
 from eval.tasks import log
+from models.device import resolve_devices
 
 
 def robot_bag(text: str) -> tuple[str, Path]:
@@ -46,10 +47,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each robot")
     ap.add_argument("--workers", type=int, default=0, help="robots trained side by side (0 = one per core)")
     add_set_argument(ap, "MissionConfig", "runs.robot.model.num_topics=8, method=clear-corr-0.65")
+    add_device_argument(ap, DEVICES)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     cfg = overridden(ap, MissionConfig(runs=RunConfig(max_frames=a.max_frames, workers=a.workers)), a.set)
     try:
+        resolve_devices(cfg, DEVICES)   # before the bags' import
         if a.bag:
             missing = [t for t in ("rgb", "depth", "pose", "camera_info") if not getattr(a, t)]
             if missing:
