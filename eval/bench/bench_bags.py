@@ -1,13 +1,14 @@
 """Bags vs datasets: does a mission recorded as robot bags map as well as the same mission read as a dataset?
 
     python eval/bench/bench_bags.py [--envs 1 2] [--robots 12] [--frames 70] [--max-frames N]
-        [--storage mcap [sqlite3 ros1]] [--dataset DIR ...] [--out reports/bench-bags]
+        [--storage mcap [sqlite3 ros1]] [--dataset DIR ...] [--seeds 0 1 2] [--out reports/bench-bags]
 
 Per labelled world (built with data/make_world.py's `small` preset, seed 0, unless --dataset gives them): the
 mission on the dataset (eval/mission.py); every robot's stream exported as a bag (data/export_bag.py: jpeg colour,
 compressedDepth, Odometry + /tf_static), imported back (data/import_bag.py) and the same mission on the imports.
 Both fused maps are scored against the ORIGINAL dataset's ground truth (bags carry no labels). Prints a markdown
-table; the issue's bar is |AMI via bags − AMI via dataset| ≤ 0.03. Each run starts from empty run folders (the
+table (and, with several --seeds of the robots' training, each path's mean ± std); the issue's bar is |AMI via
+bags − AMI via dataset| ≤ 0.03. Each run starts from empty run folders (the
 worlds under OUT/worlds are kept), so its seconds are a fresh mission's.
 """
 from __future__ import annotations
@@ -16,9 +17,12 @@ import argparse
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
+from data.config_dicts import add_set_argument, overridden
 from data.dataset import read_info
 from data.export_bag import ExportConfig, export_bag, topics
 from data.import_bag import BagImportConfig, import_robot_bags
@@ -39,6 +43,7 @@ class Row:
     frames: int           # frames the mission could use (imported, for bags)
     skipped: int          # frames exported but not imported
     seconds: dict
+    seed: int = 0         # the robots' training seed
 
 
 def world(env: int, root: Path, robots: int, frames: int) -> Path:
@@ -95,14 +100,30 @@ def via_bags(dataset: Path, out: Path, cfg: MissionConfig, gt, export: ExportCon
 
 
 def table(rows: list[Row]) -> str:
-    lines = ["| world | via | AMI | AMI − via dataset | frames used | frames skipped | seconds |",
-             "|---|---|---|---|---|---|---|"]
-    ref = {r.world: r.ami for r in rows if r.via == "dataset"}
+    lines = ["| world | robots' seed | via | AMI | AMI − via dataset | frames used | frames skipped | seconds |",
+             "|---|---|---|---|---|---|---|---|"]
+    ref = {(r.world, r.seed): r.ami for r in rows if r.via == "dataset"}
     for r in rows:
-        diff = "" if r.via == "dataset" else f"{r.ami - ref[r.world]:+.4f}"
+        diff = "" if r.via == "dataset" else f"{r.ami - ref[r.world, r.seed]:+.4f}"
         secs = ", ".join(f"{k} {v:.1f}" for k, v in r.seconds.items())
-        lines.append(f"| {r.world} | {r.via} | {r.ami:.4f} | {diff} | {r.frames} | {r.skipped} | {secs} |")
+        lines.append(f"| {r.world} | {r.seed} | {r.via} | {r.ami:.4f} | {diff} | {r.frames} | {r.skipped} | {secs} |")
+    lines += seed_means(rows)
     return "\n".join(lines)
+
+
+def seed_means(rows: list[Row]) -> list[str]:
+    """Mean ± std over the robots' training seeds per world and path: one seed moves a mission by about as much as
+    jpeg does, so the bar is judged on means where several seeds ran."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r.world, r.via), []).append(r.ami)
+    if max(map(len, groups.values()), default=0) < 2:
+        return []
+    out = ["", "| world | via | seeds | mean AMI ± std | mean − via dataset |", "|---|---|---|---|---|"]
+    for (w, via), v in groups.items():
+        diff = "" if via == "dataset" else f"{np.mean(v) - np.mean(groups[w, 'dataset']):+.4f}"
+        out.append(f"| {w} | {via} | {len(v)} | {np.mean(v):.4f} ± {np.std(v):.4f} | {diff} |")
+    return out
 
 
 def main(argv=None) -> int:
@@ -117,9 +138,11 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", choices=("raw", "compressed"), default="compressed")
     ap.add_argument("--jpeg-quality", type=int, default=95)
     ap.add_argument("--workers", type=int, default=0, help="robots trained side by side (0 = one per core)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="the robots' training seeds, each a mission")
     ap.add_argument("--out", type=Path, default=Path("reports/bench-bags"))
+    add_set_argument(ap, "MissionConfig", "runs.robot.model.num_topics=8")
     a = ap.parse_args(argv)
-    cfg = MissionConfig(runs=RunConfig(max_frames=a.max_frames, workers=a.workers))
+    cfg = overridden(ap, MissionConfig(runs=RunConfig(max_frames=a.max_frames, workers=a.workers)), a.set)
     rows = []
     try:
         worlds = a.dataset or [world(env, a.out / "worlds", a.robots, a.frames) for env in a.envs]
@@ -129,10 +152,14 @@ def main(argv=None) -> int:
                 raise ValueError(f"{ds}: not a labelled dataset (no classes): nothing to score against")
             gt = ground_truth_from_dataset(ds, info.streams, cfg.runs.robot.cells.cell_size, a.max_frames,
                                            cfg.runs.gt_stride)
-            rows.append(via_dataset(ds, a.out / ds.name / "dataset", cfg, gt))
-            for storage in a.storage:
-                export = ExportConfig(storage, a.colour, a.depth, a.jpeg_quality)
-                rows.append(via_bags(ds, a.out / ds.name / storage, cfg, gt, export))
+            for seed in a.seeds:
+                run = replace(cfg, runs=replace(cfg.runs, robot=replace(
+                    cfg.runs.robot, train=replace(cfg.runs.robot.train, seed=seed))))
+                out = a.out / ds.name / f"seed{seed}"
+                rows.append(replace(via_dataset(ds, out / "dataset", run, gt), seed=seed))
+                for storage in a.storage:
+                    export = ExportConfig(storage, a.colour, a.depth, a.jpeg_quality)
+                    rows.append(replace(via_bags(ds, out / storage, run, gt, export), seed=seed))
             log(f"{ds.name} done\n" + table(rows))
     except ValueError as e:
         print(f"bench_bags: {e}", file=sys.stderr)
