@@ -19,11 +19,11 @@ from data.config_dicts import config_json
 from data.dataset import read_info
 from eval.codehash import TRIAL_CODE, code_version
 from eval.figures import plot_ami_vs_frames, plot_ami_vs_robots, plot_maps
-from eval.fusion import merge_own_topics
-from eval.groundtruth import ground_truth_task, run_ground_truth
+from eval.fusion import FusedMap, merge_own_topics
+from eval.groundtruth import ground_truth_task, robot_tracks, run_ground_truth
 from eval.lda_peer import lda_path, lda_snapshot, lda_task, lda_version
-from eval.methods import FLOWBACK, RECOMMENDED, TeamInputs, get, snapshot_map
-from eval.metrics import CellGroundTruth, leak_summary, score_map
+from eval.methods import FLOWBACK, RECOMMENDED, REGISTRY, TeamInputs, get, snapshot_map
+from eval.metrics import CellGroundTruth, error_ratio, leak_summary, score_map, speckle, track_axes
 from eval.protocol import (
     ProtocolConfig,
     complete_trials,
@@ -44,6 +44,9 @@ class ExperimentConfig:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     runs: RunConfig = field(default_factory=RunConfig)
     timeline_methods: tuple[str, ...] = (RECOMMENDED, "clear-cos-0.75", "hungarian-l2", "id")
+
+
+BEST_SINGLE = ("single-merged", "single-merged-smoothed")   # the single robot a team's error ratio divides by
 
 
 def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
@@ -91,8 +94,41 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         if m.downlink is not None:
             entry.setdefault("downlink_bytes_per_robot", {})[m.name] = m.downlink(team, cfg.protocol.fusion,
                                                                                   runs.name, m)
-    figures(runs.name, runs, team, gt, entry, out, cfg)
+    maps = whole_team_maps(team, cfg)
+    entry["speckle"] = map_speckle(maps, gt, robot_tracks(dataset, sorted(runs.final), cfg.runs.max_frames),
+                                   runs.cell_size)
+    entry["error_ratio"] = team_error_ratio(entry, FLOWBACK)
+    figures(runs.name, runs, team, gt, entry, maps, out, cfg)
     return runs.name, entry
+
+
+def whole_team_maps(team: TeamInputs, cfg: ExperimentConfig) -> dict[str, FusedMap]:
+    """Every protocol method's map of the whole team, then every single-robot row's map: what fig. 5 draws and
+    the speckle scores."""
+    maps = {m: fused_map(team, sorted(team.final), m, cfg.protocol.fusion) for m in cfg.protocol.methods}
+    return maps | {m.name: m.map(team, [], cfg.protocol.fusion) for m in REGISTRY if m.single and m.available(team)}
+
+
+def map_speckle(maps: dict[str, FusedMap], gt: CellGroundTruth, tracks: list[np.ndarray], cell_size: float) -> dict:
+    """{method: speckle} of each map with one label per world cell, split along / across the robots' tracks (the
+    single robot ran every stream in turn: the same tracks)."""
+    out = {}
+    for name, fused in maps.items():
+        d = fused.deduplicated()
+        out[name] = speckle(d.cell_ids, d.labels, gt.lookup(d.cell_ids), track_axes(d.cell_ids, cell_size, tracks))
+    return out
+
+
+def team_error_ratio(entry: dict, team: str) -> dict | None:
+    """{"team", "single", "ratio"}: the team's error (1 − AMI, the largest robot count) ÷ its best single robot's
+    (the better of single-merged and single-merged-smoothed); None where the team's row or both single rows were
+    not run."""
+    per_n = entry["ami"].get(team)
+    singles = {m: entry[m]["mean"] for m in BEST_SINGLE if m in entry}
+    if not per_n or not singles:
+        return None
+    return {"team": team, "single": max(singles, key=singles.get),
+            "ratio": error_ratio(per_n[str(max(map(int, per_n)))]["mean"], list(singles.values()))}
 
 
 def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Path:
@@ -176,12 +212,12 @@ def load_partial(path: Path) -> dict:
         return {}
 
 
-def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict, out: Path, cfg: ExperimentConfig) -> None:
+def figures(name: str, runs, team: TeamInputs, gt: CellGroundTruth, entry: dict, maps: dict[str, FusedMap], out: Path,
+            cfg: ExperimentConfig) -> None:
     plot_ami_vs_robots(entry["ami"], {k: entry[k] for k in ("single", "single-merged")},
                        f"{name}: AMI vs robots fused", out / f"fig4_{name}.png")
     snaps = [runs.final[s] for s in sorted(runs.final)]
-    fused = {m: fused_map(team, sorted(runs.final), m, cfg.protocol.fusion) for m in cfg.protocol.methods}
-    fused["single"] = snapshot_map(runs.single)
+    fused = {m: maps[m] for m in cfg.protocol.methods} | {"single": snapshot_map(runs.single)}
     plot_maps(gt, fused, runs.cell_size, f"{name}: ground truth and fused maps ({len(snaps)} robots)", out / f"fig5_{name}.png")
     if runs.series and min(len(v) for v in runs.series.values()) > 0:
         tl = timeline(runs.series, gt, cfg.timeline_methods, cfg.protocol.fusion, progress=log)

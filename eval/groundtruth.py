@@ -1,4 +1,4 @@
-"""Ground truth per cell: the majority labelled class over every stream, cached beside the runs."""
+"""Ground truth per cell: the majority labelled class over every stream, cached beside the runs; the robots' tracks."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,7 +7,7 @@ from typing import Callable
 import numpy as np
 
 from data.atomic_files import atomic_write
-from data.dataset import read_info
+from data.dataset import read_info, read_poses
 from eval.metrics import CellGroundTruth, cell_ground_truth, load_ground_truth
 from eval.runcache import DatasetRuns, RunConfig, all_frames
 
@@ -45,3 +45,14 @@ def ground_truth_for(dataset: Path, runs: DatasetRuns, cfg: RunConfig,
         progress(f"{runs.name}: ground truth per cell")
         ground_truth_task(dataset, runs.root, cfg, runs.cell_size)
     return run_ground_truth(runs.root)
+
+
+def robot_tracks(dataset: Path, streams: list[str], max_frames: int | None = None) -> list[np.ndarray]:
+    """Each stream's camera positions in x–y, (F, 2) in frame order (its first `max_frames`, as the robots ran):
+    where the speckle's along / across split reads the direction of travel."""
+    tracks = []
+    for s in streams:
+        poses, _ = read_poses(Path(dataset) / s / "poses.csv")
+        rows = [poses[f][1][:2, 3] for f in sorted(poses)][:max_frames]
+        tracks.append(np.asarray(rows, np.float64).reshape(-1, 2))
+    return tracks

@@ -3,14 +3,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from data.geometry import backproject, pixel_grid, pixel_index
 from data.types import Frame
 from eval.ami import adjusted_mutual_info, ami_nmi
-from models.cells import cell_keys, pack_cells
+from models.cells import cell_centres, cell_keys, offset_ids, pack_cells
 
 
 @dataclass
@@ -150,3 +151,63 @@ def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:
     labels = [s.local_map.labels() for s in snaps] if labels is None else labels
     pairs = [viewing_leak(s.local_map.cell_ids, lab, s.local_map.word_totals, gt) for s, lab in zip(snaps, labels)]
     return {"topic": float(np.mean([p[0] for p in pairs])), "class": float(np.mean([p[1] for p in pairs]))}
+
+
+def error_ratio(team_ami: float, single_amis: Sequence[float]) -> float | None:
+    """(1 − team AMI) ÷ (1 − the best single robot's AMI): below 1, the team maps better than its best member.
+    None where it is undefined: no finite single score, a non-finite team score, or a perfect single robot."""
+    singles = [float(a) for a in single_amis if a is not None and np.isfinite(a)]
+    if not singles or team_ami is None or not np.isfinite(team_ami) or max(singles) >= 1.0:
+        return None
+    return float((1.0 - team_ami) / (1.0 - max(singles)))
+
+
+def track_axes(cell_ids: np.ndarray, cell_size: float, tracks: Sequence[np.ndarray]) -> np.ndarray:
+    """(M,) the axis the robots travelled along at each cell: 0 = x, 1 = y, -1 = no track. Each cell takes the
+    direction of travel (central difference of positions) at the nearest moving pose, in x–y, over every track
+    ((F, 2) positions in time order): the camera looks down, so the robot that passed nearest is the one that mapped
+    the cell."""
+    pos, axis = [], []
+    for t in tracks:
+        t = np.asarray(t, np.float64).reshape(-1, 2)
+        if len(t) < 2:
+            continue
+        step = np.abs(np.gradient(t, axis=0))
+        moving = step.max(axis=1) > 0   # a robot standing still has no direction
+        pos.append(t[moving])
+        axis.append(np.argmax(step[moving], axis=1))
+    ids = np.asarray(cell_ids, np.int64).reshape(-1)
+    if not pos or not sum(len(p) for p in pos) or len(ids) == 0:
+        return np.full(len(ids), -1, np.int64)
+    _, nearest = cKDTree(np.concatenate(pos)).query(cell_centres(ids, cell_size)[:, :2])
+    return np.concatenate(axis)[nearest].astype(np.int64)
+
+
+def speckle(cell_ids: np.ndarray, labels: np.ndarray, truth: np.ndarray, axes: np.ndarray | None = None) -> dict:
+    """Of all pairs of neighbouring cells (±1 in x or y, same z) of the same true class, the share whose labels
+    differ ("all"), and the same over the pairs whose step runs along ("along") or across ("across") the robots'
+    track at the pair's lower cell (`axes`: track_axes, 0 = x, 1 = y, -1 = none). One label per cell (a fused
+    map's `deduplicated()`); cells with truth < 0 are left out. "pairs": how many pairs each share counts; a
+    share over no pair is None."""
+    ids, labels, truth = (np.asarray(a, np.int64).reshape(-1) for a in (cell_ids, labels, truth))
+    axes = np.full(len(ids), -1, np.int64) if axes is None else np.asarray(axes, np.int64).reshape(-1)
+    if not len(ids) == len(labels) == len(truth) == len(axes):
+        raise ValueError(f"speckle: {len(ids)} cell ids, {len(labels)} labels, {len(truth)} true classes, "
+                         f"{len(axes)} track axes: one of each per cell")
+    order = np.argsort(ids, kind="stable")
+    if len(ids) and (np.diff(ids[order]) == 0).any():
+        raise ValueError("speckle: duplicate cell ids; give one label per world cell (FusedMap.deduplicated())")
+    differ, along, across = [], [], []
+    for step in (0, 1):   # +1 in x, +1 in y: each neighbouring pair once
+        nb = offset_ids(ids, np.eye(3, dtype=np.int64)[step][None])[:, 0]
+        j = order[np.clip(np.searchsorted(ids[order], nb), 0, max(len(ids) - 1, 0))]
+        i = np.flatnonzero((nb >= 0) & (ids[j] == nb) & (truth >= 0) & (truth == truth[j]))
+        differ.append(labels[i] != labels[j[i]])
+        along.append(axes[i] == step)
+        across.append(axes[i] == 1 - step)
+    differ, along, across = (np.concatenate(a) for a in (differ, along, across))
+
+    def share(keep: np.ndarray) -> float | None:
+        return float(differ[keep].mean()) if keep.any() else None
+    return {"all": share(np.ones(len(differ), bool)), "along": share(along), "across": share(across),
+            "pairs": {"all": int(len(differ)), "along": int(along.sum()), "across": int(across.sum())}}

@@ -36,6 +36,33 @@ def table1(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def quality_table(results: dict) -> str:
+    """Markdown table per world: the recommended team's error ÷ its best single robot's, and the speckle of both
+    maps of every robot (all pairs / along / across the tracks); "" when no world reports them (older results)."""
+    worlds = {n: d for n, d in results["datasets"].items() if d.get("speckle") or d.get("error_ratio")}
+    if not worlds:
+        return ""
+    team = results.get("recommended", "flowback")
+    lines = [f"Team against one robot: 1 − AMI of `{team}` ÷ that of the better single robot, and speckle: of the "
+             "neighbouring cell pairs of one true class, the share whose labels differ in the map of every robot "
+             "(all / along / across the robots' tracks).", "",
+             f"| world | error ratio (÷ single robot) | speckle, {team} | speckle, single robot |", "|---|---|---|---|"]
+    for n, d in worlds.items():
+        ratio = d.get("error_ratio") or {}
+        single = ratio.get("single", "single-merged-smoothed")
+        r = ratio.get("ratio")
+        cells = ["—" if r is None else f"{r:.2f} ({single})",
+                 _speckle_cell(d.get("speckle", {}).get(team)), _speckle_cell(d.get("speckle", {}).get(single))]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _speckle_cell(s: dict | None) -> str:
+    if not s:
+        return "—"
+    return " / ".join("—" if s.get(k) is None else f"{s[k]:.3f}" for k in ("all", "along", "across"))
+
+
 def describe_variant(c: FusionConfig) -> str:
     parts = (([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + (["own-topic merge"] if c.merge_own else [])
              + (["interleaved labels merged"] if c.interleave_threshold > 0 else []))
@@ -49,7 +76,12 @@ def _n_max(results: dict, name: str) -> int:
 
 def write_results(results: dict, out: Path) -> None:
     atomic_write(out / "results.json", lambda p: p.write_text(json.dumps(results, indent=1)))
-    atomic_write(out / "table1.md", lambda p: p.write_text(table1(results)))
+    atomic_write(out / "table1.md", lambda p: p.write_text(tables(results)))
+
+
+def tables(results: dict) -> str:
+    """table1.md: Table I, then the team-against-one-robot and speckle table where the results carry it."""
+    return "\n".join(t for t in (table1(results), quality_table(results)) if t)
 
 
 def provenance(command: str) -> dict:
@@ -106,7 +138,7 @@ def results_page(reports: dict[str, dict]) -> str:
     out = ["# Results", "", "Written by `shoal-results` from `reports/*/results.json`; mean AMI (std over trials) at "
            "the largest robot count. Do not edit by hand.", ""]
     for name, res in reports.items():
-        out += [f"## {name}", "", headed(res, table1(res))]
+        out += [f"## {name}", "", headed(res, tables(res))]
         if all(any(n.startswith(f"env{e}-paper") for n in res["datasets"]) for e in (1, 2)):
             out += ["Beside the paper's Table I:", "", paper_table(res)]
     return "\n".join(out)

@@ -41,7 +41,16 @@ def test_experiment_writes_results_table_and_figures(tiny_report):
     assert {"single", "single-merged", "lda-single"} <= set(d)
     for leak in (d["viewing_leak"], d["viewing_leak_lda"], d["viewing_leak_merged"], d["viewing_leak_flowback"]):
         assert set(leak) == {"topic", "class"} and all(-1 <= v <= 1 for v in leak.values())
+    for m in (*PROTOCOL_METHODS, "single-merged", "single-merged-smoothed"):   # the whole team's map, each method
+        sp = d["speckle"][m]
+        assert all(0.0 <= sp[k] <= 1.0 for k in ("all", "along", "across")), m
+        assert sp["pairs"]["along"] + sp["pairs"]["across"] == sp["pairs"]["all"] > 0, m   # every cell has a track
+    ratio = d["error_ratio"]
+    best = max(("single-merged", "single-merged-smoothed"), key=lambda m: d[m]["mean"])
+    assert ratio["team"] == "flowback" and ratio["single"] == best
+    assert ratio["ratio"] == pytest.approx((1 - d["ami"]["flowback"]["4"]["mean"]) / (1 - d[best]["mean"]))
     table = (out / "table1.md").read_text()
+    assert f"| env2-small-seed7 | {ratio['ratio']:.2f} ({best}) |" in table
     for row in ("CLEAR, τ = 0.75 (paper)", "Single robot", "team topics flow back", "scikit-learn LDA per robot",
                 "scikit-learn LDA, single robot", "the medoid of its maps"):
         assert row in table

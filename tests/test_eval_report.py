@@ -3,6 +3,7 @@ import json
 
 import pytest
 
+from eval.report import quality_table, results_page, table1, tables, write_results
 from eval.tools import results_tables
 
 
@@ -46,3 +47,19 @@ def test_a_block_naming_a_missing_report_is_an_error(tmp_path, capsys):
     assert "photo" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         results_tables.main(["--bogus"])
+
+
+def test_error_ratio_and_speckle_reach_table1_and_the_results_page(tmp_path):
+    res = results(0.9)
+    world = res["datasets"]["env1-paper-seed0"]
+    world["speckle"] = {"flowback": {"all": 0.031, "along": 0.02, "across": 0.045},
+                        "single-merged-smoothed": {"all": 0.05, "along": None, "across": 0.07}}
+    world["error_ratio"] = {"team": "flowback", "single": "single-merged-smoothed", "ratio": 0.4987}
+    write_results(res, tmp_path)
+    table = (tmp_path / "table1.md").read_text()
+    assert table.startswith(table1(res))   # Table I first, unchanged
+    row = next(line for line in table.splitlines() if line.startswith("| env1-paper-seed0 |"))
+    assert row == "| env1-paper-seed0 | 0.50 (single-merged-smoothed) | 0.031 / 0.020 / 0.045 | 0.050 / — / 0.070 |"
+    assert "| env2-paper-seed0 |" not in table   # a world without them has no row
+    assert row in results_page({"paper": res})
+    assert quality_table(results(0.9)) == "" and tables(results(0.9)) == table1(results(0.9))   # older results
