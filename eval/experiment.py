@@ -35,7 +35,7 @@ from eval.protocol import (
     timeline,
 )
 from eval.runcache import SINGLE, RunConfig, at_a_time, load_runs, robot_tasks, team_documents
-from eval.report import provenance, write_results
+from eval.report import BEST_SINGLE, provenance, write_results
 from eval.tasks import Task, log, run_tasks, worker_count
 
 
@@ -44,9 +44,6 @@ class ExperimentConfig:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     runs: RunConfig = field(default_factory=RunConfig)
     timeline_methods: tuple[str, ...] = (RECOMMENDED, "clear-cos-0.75", "hungarian-l2", "id")
-
-
-BEST_SINGLE = ("single-merged", "single-merged-smoothed")   # the single robot a team's error ratio divides by
 
 
 def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict

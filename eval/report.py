@@ -2,14 +2,19 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
+
 from data.atomic_files import atomic_write
 from eval.methods import REGISTRY, FusionConfig, get
+from eval.metrics import error_ratio
 
 ROOT = Path(__file__).resolve().parents[1]
+BEST_SINGLE = ("single-merged", "single-merged-smoothed")   # the single robot a team's error ratio divides by
 
 
 def table1(results: dict) -> str:
@@ -127,6 +132,41 @@ def paper_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+SEED_ROWS = ("single", "single-merged", "single-merged-smoothed", "lda", "lda-single")   # beside the recommended row
+
+
+def seeds_table(group: dict[str, dict]) -> str:
+    """The headline rows at the largest robot count as mean ± std (numpy's, ddof 0) over reports of the same worlds,
+    one per training seed of the robots, and the error ratio on those means: claims that survive another seed."""
+    reports = list(group.values())
+    worlds = [n for n in reports[0]["datasets"] if all(n in r["datasets"] for r in reports)]
+    rows = (reports[0].get("recommended", "flowback"),) + SEED_ROWS
+    lines = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
+    means: dict = {}
+    for name in rows:
+        cells = []
+        for w in worlds:
+            vals = [v for r in reports if (v := _at_max(r["datasets"][w], name, _n_max(r, w))) is not None]
+            means[name, w] = float(np.mean(vals)) if len(vals) == len(reports) else None
+            cells.append("—" if means[name, w] is None else f"{means[name, w]:.3f} ± {np.std(vals):.3f}")
+        if any(c != "—" for c in cells):
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    ratios = [error_ratio(means[rows[0], w], [means[m, w] for m in BEST_SINGLE if means[m, w] is not None])
+              if means[rows[0], w] is not None else None for w in worlds]
+    lines.append(f"| error ratio, {rows[0]} ÷ single robot (on the means) | "
+                 + " | ".join("—" if r is None else f"{r:.2f}" for r in ratios) + " |")
+    return f"Mean ± std over {len(reports)} training seeds ({', '.join(group)}):\n\n" + "\n".join(lines) + "\n"
+
+
+def seed_groups(reports: dict[str, dict]) -> dict[str, dict[str, dict]]:
+    """Reports named BASE-train<K> (one per training seed K of the robots), by BASE, where a BASE has two or more."""
+    groups: dict[str, dict[str, dict]] = {}
+    for name, res in reports.items():
+        if (m := re.fullmatch(r"(.+)-train(\d+)", name)):
+            groups.setdefault(m.group(1), {})[name] = res
+    return {b: g for b, g in groups.items() if len(g) >= 2}
+
+
 def headed(results: dict, table: str) -> str:
     p = results.get("provenance", {})
     return (f"`{p.get('command', '(command not recorded)').strip()}` · commit `{p.get('commit', '?')}` · "
@@ -141,13 +181,14 @@ def results_page(reports: dict[str, dict]) -> str:
         out += [f"## {name}", "", headed(res, tables(res))]
         if all(any(n.startswith(f"env{e}-paper") for n in res["datasets"]) for e in (1, 2)):
             out += ["Beside the paper's Table I:", "", paper_table(res)]
+    for base, group in seed_groups(reports).items():
+        out += [f"## {base}, over training seeds", "", seeds_table(group)]
     return "\n".join(out)
 
 
 def fill_blocks(text: str, reports: dict[str, dict]) -> str:
     """Each `<!-- results NAME KIND -->` … `<!-- /results -->` block filled with report NAME's table (KIND:
     table1 or paper); a block naming a missing report is an error, not a stale table."""
-    import re
     kinds = {"table1": table1, "paper": paper_table}
 
     def fill(m: re.Match) -> str:

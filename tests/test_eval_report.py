@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from eval.report import quality_table, results_page, table1, tables, write_results
+from eval.report import quality_table, results_page, seed_groups, seeds_table, table1, tables, write_results
 from eval.tools import results_tables
 
 
@@ -63,3 +63,21 @@ def test_error_ratio_and_speckle_reach_table1_and_the_results_page(tmp_path):
     assert "| env2-paper-seed0 |" not in table   # a world without them has no row
     assert row in results_page({"paper": res})
     assert quality_table(results(0.9)) == "" and tables(results(0.9)) == table1(results(0.9))   # older results
+
+
+def test_reports_of_several_training_seeds_give_mean_and_std_of_the_headline_rows():
+    group = {}
+    for k, (team, merged) in enumerate([(0.8, 0.6), (0.9, 0.6), (0.85, 0.7)]):
+        res = results(team)
+        for w in res["datasets"].values():
+            w["single-merged"] = {"mean": merged, "std": 0.0}
+        group[f"paper-train{k}"] = res
+    page = results_page({"demo": results(0.7), **group})
+    assert "## paper, over training seeds" in page and "## demo, over training seeds" not in page
+    table = seeds_table(group)
+    row = next(line for line in table.splitlines() if line.startswith("| flowback |"))
+    assert row.startswith("| flowback | 0.850 ± 0.041 | 0.860 ± 0.041 |")   # numpy's std of 0.80, 0.90, 0.85
+    assert "| single | 0.500 ± 0.000 |" in table and "| lda |" not in table   # a row no report has is left out
+    ratio = next(line for line in table.splitlines() if line.startswith("| error ratio"))
+    assert ratio.split(" | ")[1] == f"{(1 - 0.85) / (1 - (0.6 + 0.6 + 0.7) / 3):.2f}"   # on the means
+    assert seed_groups({"paper-train0": results(0.8), "demo": results(0.7)}) == {}   # one seed is no group
