@@ -42,8 +42,9 @@ def table1(results: dict) -> str:
 
 
 def quality_table(results: dict) -> str:
-    """Markdown table per world: the recommended team's error ÷ its best single robot's, and the speckle of both
-    maps of every robot (all pairs / along / across the tracks); "" when no world reports them (older results)."""
+    """Markdown table per world: the recommended team's error ÷ its best single robot's, and the speckle of the
+    team's map of every robot and of that single robot's map (all pairs / along / across the tracks); "" when no
+    world reports them (older results)."""
     worlds = {n: d for n, d in results["datasets"].items() if d.get("speckle") or d.get("error_ratio")}
     if not worlds:
         return ""
