@@ -142,17 +142,26 @@ def as_sparse_affinity(affinity) -> sp.csr_matrix:
             i, v = coo.indices().cpu().numpy(), coo.values().detach().cpu().to(torch.float64).numpy()
             a = sp.csr_matrix((v, (i[0], i[1])), shape=tuple(coo.shape))
         else:
-            a = sp.csr_matrix(affinity.detach().cpu().to(torch.float64).numpy())
+            a = csr_from_dense(affinity.detach().cpu().to(torch.float64).numpy())
     else:
         try:
             dense = np.asarray(affinity, dtype=np.float64)
         except (TypeError, ValueError) as err:
             raise ValueError(f"affinity is not a numeric array: {err}") from None
         check_shape(dense.shape)
-        a = sp.csr_matrix(dense)
+        a = csr_from_dense(dense)
     check_shape(a.shape)
     _check_values(a.data, "affinity")
     return a
+
+
+def csr_from_dense(dense: np.ndarray) -> sp.csr_matrix:
+    """scipy CSR of a dense matrix from one pass over its flat nonzeros (scipy's own conversion takes several)."""
+    flat = np.flatnonzero(dense)
+    rows, cols = np.divmod(flat, dense.shape[1])
+    counts = np.bincount(rows, minlength=dense.shape[0])
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    return sp.csr_matrix((dense.ravel()[flat], cols, indptr), shape=dense.shape)
 
 
 def check_shape(shape: tuple) -> None:

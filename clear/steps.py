@@ -152,6 +152,8 @@ def pick_pivots(u: torch.Tensor, m: int) -> torch.Tensor:
     """Cluster centres: row 0 first, then repeatedly the row least aligned (smallest summed |⟨u_i, u_p⟩|)
     with the pivots chosen so far. Returns the m pivot row indices."""
     n = u.shape[0]
+    if n > PIVOT_GRAM_MAX_ITEMS and u.device.type == "cpu":
+        return pick_pivots_by_component(u, m)
     gram = (u @ u.T).abs() if n <= PIVOT_GRAM_MAX_ITEMS else None
     pivots = torch.zeros(m, dtype=torch.long, device=u.device)
     taken = torch.zeros(n, dtype=torch.bool, device=u.device)
@@ -162,6 +164,51 @@ def pick_pivots(u: torch.Tensor, m: int) -> torch.Tensor:
     for k in range(1, m):  # indices stay tensors so a GPU run does not synchronise every step
         score += gram[:, last] if gram is not None else (u @ u[last]).abs()
         last = torch.argmin(torch.where(taken, inf, score))
+        pivots[k] = last
+        taken[last] = True
+    return pivots
+
+
+def embedding_components(u: torch.Tensor) -> tuple[np.ndarray, list[tuple[torch.Tensor, torch.Tensor]]]:
+    """U is block diagonal up to the order of its rows and columns (each eigenvector lives on one connected
+    component): every row's block, and each block's (rows, U restricted to its rows and columns)."""
+    n, m = u.shape
+    r, c = np.nonzero(u.numpy())
+    pattern = sp.coo_matrix((np.ones(r.size, dtype=np.int8), (r, n + c)), shape=(n + m, n + m))
+    _, labels = connected_components(pattern, directed=False)
+    row_block, col_block = labels[:n], labels[n:]
+    members = lambda lab: dict(zip(*_groups_of(lab)))  # noqa: E731
+    rows_of, cols_of = members(row_block), members(col_block)
+    empty = torch.zeros(0, dtype=torch.long)
+    blocks = {}
+    for b, rows in rows_of.items():
+        cols = cols_of.get(b, empty)
+        blocks[b] = (rows, cols, u[rows][:, cols])
+    return row_block, blocks
+
+
+def _groups_of(labels: np.ndarray) -> tuple[np.ndarray, list[torch.Tensor]]:
+    """The distinct labels and, for each, the (ascending) indices that carry it."""
+    order = np.argsort(labels, kind="stable")
+    values, starts = np.unique(labels[order], return_index=True)
+    return values, [torch.from_numpy(x) for x in np.split(order, starts[1:])]
+
+
+def pick_pivots_by_component(u: torch.Tensor, m: int) -> torch.Tensor:
+    """pick_pivots for a CPU embedding of many items: a pivot's row overlaps only the rows of its own block
+    (`embedding_components`), so each step adds to that block's scores alone (every other row gains exactly 0)."""
+    row_block, blocks = embedding_components(u)
+    n = u.shape[0]
+    pivots = torch.zeros(m, dtype=torch.long)
+    taken = torch.zeros(n, dtype=torch.bool)
+    taken[0] = True
+    score = torch.zeros(n, dtype=u.dtype)
+    inf = torch.tensor(float("inf"), dtype=u.dtype)
+    last = 0
+    for k in range(1, m):
+        rows, cols, block = blocks[row_block[last]]
+        score[rows] += (block @ u[last, cols]).abs()
+        last = int(torch.argmin(torch.where(taken, inf, score)))
         pivots[k] = last
         taken[last] = True
     return pivots

@@ -5,10 +5,11 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .eigen import EigenBlocks, batched_eigh, subspace_eigh
+from .eigen import EigenBlocks, batched_eigh, partial_dense_eigh, subspace_eigh
 from .steps import component_labels, group_components
 
-DENSE_BLOCK_MAX = 800  # components up to this size are solved densely
+DENSE_BLOCK_MAX = 800      # components up to this size are solved densely,
+PARTIAL_BLOCK_MIN = 192    # from this size only their wanted pairs (measured: docs/decisions/sparse-crossover.md)
 
 
 # --- step 1 -------------------------------------------------------------------------------------------
@@ -40,14 +41,14 @@ def normalise_laplacian_sparse(laplacian: sp.csr_matrix, degree: np.ndarray) -> 
 
 
 # --- step 4 -------------------------------------------------------------------------------------------
-def dense_blocks(lap_nrm: sp.csr_matrix, group: np.ndarray) -> torch.Tensor:
-    """(B, s, s) dense stack of the L_nrm blocks of B equally sized components, scattered from the nonzeros."""
+def dense_blocks(coo: sp.coo_matrix, group: np.ndarray) -> torch.Tensor:
+    """(B, s, s) dense stack of the L_nrm blocks (L_nrm in COO form) of B equally sized components, scattered
+    from the nonzeros."""
     bsz, s = group.shape
-    block_of = np.full(lap_nrm.shape[0], -1)
-    pos = np.zeros(lap_nrm.shape[0], dtype=np.int64)
+    block_of = np.full(coo.shape[0], -1)
+    pos = np.zeros(coo.shape[0], dtype=np.int64)
     block_of[group] = np.arange(bsz)[:, None]
     pos[group] = np.arange(s)[None, :]
-    coo = lap_nrm.tocoo()
     inside = block_of[coo.row] >= 0  # a component's nonzeros never leave it, so checking the row suffices
     out = np.zeros((bsz, s, s))
     out[block_of[coo.row[inside]], pos[coo.row[inside]], pos[coo.col[inside]]] = coo.data[inside]
@@ -57,12 +58,18 @@ def dense_blocks(lap_nrm: sp.csr_matrix, group: np.ndarray) -> torch.Tensor:
 def block_eigendecomposition_sparse(lap_nrm: sp.csr_matrix, adjacency: sp.csr_matrix, need: int,
                                     threshold: float | None) -> list[EigenBlocks]:
     """Per connected component, the eigenpairs of L_nrm that steps 5–6 may use: small components densely
-    (batched), large ones by subspace iteration."""
-    out = []
+    (batched), mid-sized ones by the partial dense solver, large ones by subspace iteration."""
+    out, coo = [], lap_nrm.tocoo()
     for group in group_components(component_labels(adjacency)):
         s = group.shape[1]
-        if s <= DENSE_BLOCK_MAX:
-            out.append(batched_eigh(dense_blocks(lap_nrm, group), torch.from_numpy(group), min(s, need), threshold))
+        if s < PARTIAL_BLOCK_MIN:
+            out.append(batched_eigh(dense_blocks(coo, group), torch.from_numpy(group), min(s, need), threshold))
+            continue
+        if s <= DENSE_BLOCK_MAX:   # only the wanted pairs of each, as the dense path does from this size
+            for comp, block in zip(group, dense_blocks(coo, group).numpy()):
+                vals, vecs = partial_dense_eigh(block, min(s, need), threshold)
+                out.append(EigenBlocks(torch.from_numpy(comp[None, :]), torch.from_numpy(vals[None, :]),
+                                       torch.from_numpy(np.ascontiguousarray(vecs)[None, :, :])))
             continue
         for comp in group:
             vals, vecs = subspace_eigh(lap_nrm[comp][:, comp], min(s, need), threshold)

@@ -26,6 +26,10 @@ class FusionConfig:
     interleave_threshold, interleave_min_share: after the matching, global labels that each hold at least that
     share of the map's cells and interleave cell by cell by at least the threshold are one terrain and merge
     (eval/interleave.py; 0 = off). clear-corr methods only, and so flowback, lda and single-merged.
+    sparse_graph_from, sparse_graph_k, sparse_graph_keep: from `sparse_graph_from` topics on, CLEAR's association
+    graph is built block by block (clear.sparse_association_graph: the same τ rule, each topic keeping at most
+    `sparse_graph_k` of the pairs above τ, chosen by `sparse_graph_keep`), never the dense n×n similarity; below it,
+    the dense graph as always (docs/decisions/sparse-crossover.md).
     """
     merge_own: bool = True
     weighting: str = "lift"
@@ -34,6 +38,9 @@ class FusionConfig:
     hungarian_max_distance: float | None = None
     interleave_threshold: float = 0.35
     interleave_min_share: float = 0.02
+    sparse_graph_from: int = 4096
+    sparse_graph_k: int = 32
+    sparse_graph_keep: str = "sample"
 
     def __post_init__(self):
         if self.weighting not in ("lift", "none"):
@@ -44,6 +51,10 @@ class FusionConfig:
         if not (0 <= self.interleave_threshold <= 1 and 0 <= self.interleave_min_share < 1):
             raise ValueError(f"interleave_threshold must be in [0, 1] and interleave_min_share in [0, 1), got "
                              f"{self.interleave_threshold}, {self.interleave_min_share}")
+        if self.sparse_graph_from < 1 or self.sparse_graph_k < 1 or self.sparse_graph_keep not in clear.KEEP_RULES:
+            raise ValueError(f"fusion sparse_graph_from and sparse_graph_k must be >= 1 and sparse_graph_keep one of "
+                             f"{clear.KEEP_RULES}, got {self.sparse_graph_from}, {self.sparse_graph_k}, "
+                             f"{self.sparse_graph_keep!r}")
         if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
             raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
 
@@ -95,10 +106,24 @@ def match_with_clear(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching"
     descriptors, own-topic merge per cfg); τ fixed or chosen per mission."""
     ours = method.variant
     p = distributions(x)
-    sim = similarity_matrix(reweight(p, cfg.weighting) if ours else p, method.metric)
+    descriptors = reweight(p, cfg.weighting) if ours else p
     distinct = not (ours and cfg.merge_own)
+    if len(x) >= cfg.sparse_graph_from:
+        return clear.match(sparse_graph(descriptors, cfg, method), sizes, distinct=distinct).labels.cpu().numpy()
+    sim = similarity_matrix(descriptors, method.metric)
     tau = choose_tau(sim, sizes, x.sum(axis=1), distinct, cfg) if method.tau == "auto" else float(method.tau)
     return clear.match(clear.association_graph(sim, tau), sizes, distinct=distinct).labels.cpu().numpy()
+
+
+def sparse_graph(descriptors: np.ndarray, cfg: FusionConfig, method: "Matching"):
+    """A large fusion's association graph, block by block (clear.sparse_association_graph) at the method's fixed τ.
+    The label-free τ judges CLEAR's matching on the dense similarity, which is what this path never builds."""
+    if method.tau == "auto":
+        raise ValueError(f"{method.name}: a label-free τ needs the dense similarity of all {len(descriptors)} "
+                         f"topics, from fusion.sparse_graph_from = {cfg.sparse_graph_from} on; use a fixed τ (e.g. "
+                         f"{RECOMMENDED})")
+    return clear.sparse_association_graph(descriptors, method.metric, float(method.tau), k=cfg.sparse_graph_k,
+                                          keep=cfg.sparse_graph_keep)
 
 
 @dataclass(frozen=True)
