@@ -24,9 +24,10 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parents[2]  # this checkout's root: its `clear` is the one timed
 DENSE_MAX = 4000  # a dense n×n float64 graph beyond this is itself gigabytes
-# (views, objects, probability a view sees an object, fraction of links flipped): n ≈ 2000 each
+# (views, objects, probability a view sees an object, fraction of links flipped): n ≈ 2000 each; the last two are
+# large universes (~200 objects) at 1 % noise, the problem of issue 35: many components of many sizes
 REFERENCE_PROBLEMS = [(200, 120, 0.085, 0.1), (200, 120, 0.085, 0.3), (100, 200, 0.1, 0.2), (200, 40, 0.25, 0.2),
-                      (200, 20, 0.5, 0.3)]
+                      (200, 20, 0.5, 0.3), (100, 200, 0.1, 0.01), (200, 200, 0.05, 0.01)]
 
 
 def problem(spec: dict):
@@ -78,9 +79,11 @@ def in_subprocess(spec: dict, solver: str, args, root: Path = HERE) -> dict:
 
 
 def reference_table(args) -> None:
+    compare = Path(args.compare).resolve() if args.compare else None
     print(f"| views × objects (p seen), flipped | n | reference s | dense s | sparse s | auto s | reference / auto "
-          f"| F1 ref / auto |   ({args.threads} threads)")
-    print("|---|---|---|---|---|---|---|---|")
+          f"| F1 ref / auto |" + (" compare auto s | reference / compare |" if compare else "") +
+          f"   ({args.threads} threads)")
+    print("|---|---|---|---|---|---|---|---|" + ("---|---|" if compare else ""))
     ratios = []
     for views, objects, obs, flip in REFERENCE_PROBLEMS:
         spec = {"kind": "dense", "views": views, "objects": objects, "obs": obs, "flip": flip}
@@ -88,9 +91,13 @@ def reference_table(args) -> None:
         rows = {s: in_subprocess(spec, s, args) for s in ("reference", "dense", "sparse", "auto")}
         ratio = rows["reference"]["seconds"] / rows["auto"]["seconds"]
         ratios.append(ratio)
-        t = {s: f"{r['seconds']:.2f}" for s, r in rows.items()}
-        print(f"| {views} × {objects} ({obs}), {flip} | {n} | {t['reference']} | {t['dense']} | {t['sparse']} | "
-              f"{t['auto']} | {ratio:.1f}× | {rows['reference']['f1']:.3f} / {rows['auto']['f1']:.3f} |", flush=True)
+        t = {s: f"{r['seconds']:.3f}" for s, r in rows.items()}
+        line = (f"| {views} × {objects} ({obs}), {flip} | {n} | {t['reference']} | {t['dense']} | {t['sparse']} | "
+                f"{t['auto']} | {ratio:.1f}× | {rows['reference']['f1']:.3f} / {rows['auto']['f1']:.3f} |")
+        if compare:
+            c = in_subprocess(spec, "auto", args, root=compare)
+            line += f" {c['seconds']:.2f} | {rows['reference']['seconds'] / c['seconds']:.1f}× |"
+        print(line, flush=True)
     print(f"\ngeometric mean reference / auto: {np.exp(np.mean(np.log(ratios))):.1f}×, least {min(ratios):.1f}×")
 
 

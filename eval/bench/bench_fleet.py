@@ -1,11 +1,13 @@
 """Fleet scale: one fusion node against many robots.
 
 python eval/bench/bench_fleet.py --run runs/env1-paper-seed0-<hash> [--robots 12 50 100 200] [--publishers 100]
+python eval/bench/bench_fleet.py --synthetic 1000 [--set sparse_graph_from=100000]   # the large fusion alone
 
 1. Fusion latency against robots: the run's final snapshots, copied with shifted cells and new ids up to N robots,
    sent through the wire format (the fleet demo's compression, signed) into the node's receive path, then one
    fusion with the node's own function (CLEAR + team topics); each N in a fresh process, so its peak RSS is its own.
-2. 1,000 robots × 20 topics (synthetic: 8 terrains, each robot's topics noisy copies) through the same path.
+2. 1,000 robots × 20 topics (synthetic: 8 terrains, each robot's topics noisy copies) through the same path, with
+   the fusion's settings (`--set`, FusionConfig fields; e.g. sparse_graph_from=100000 for the dense graph).
 3. Loopback load test: `--publishers` robot publishers (light processes replaying the snapshots, no CNN, 10 robots
    each, one Zenoh session per robot) into a node process; accepted/rejected counters, its peak RSS, and whether
    every robot's last snapshot arrived.
@@ -20,13 +22,15 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
 import numpy as np
 
+from data.config_dicts import add_set_argument, overridden
+from eval.matching import FusionConfig
 from eval.node.node import FusionNode, run_node
 from eval.node.localfleet import demo_config, free_port
 from models.cells import pack_cells, unpack_cells
@@ -81,9 +85,11 @@ def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrai
     return out
 
 
-def fusion_latency(snaps: list[Snapshot], tmp: Path) -> dict:
+def fusion_latency(snaps: list[Snapshot], tmp: Path, fusion: FusionConfig = FusionConfig()) -> dict:
     """Every snapshot signed and received by a node, then one fusion with the node's own function."""
-    cfg = replace(demo_config(0, str(tmp / "keys"), **snapshot_params(snaps[0])), fuse_every_s=0.0)
+    import matplotlib.pyplot  # noqa: F401 — a running node imported it at its first fusion; not this one's cost
+    cfg = replace(demo_config(0, str(tmp / "keys"), **snapshot_params(snaps[0])), fuse_every_s=0.0,
+                  fusion=asdict(fusion))
     write_keys(tmp / "keys", [s.robot for s in snaps])
     keys = Keyring(cfg.auth)
     msgs = [sign(Encoder(cfg.mission, cfg.compression).encode(s), keys.require_robot(s.robot)) for s in snaps]
@@ -127,7 +133,7 @@ def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10
     write_keys(tmp / "keys", robots)
     cfg_path = cfg.save(tmp / "fleet.json")
     ready = tmp / "node.ready"
-    node = subprocess.Popen([sys.executable, "-c", "from eval.bench_fleet import _node_main; _node_main(%r, %r, %r)"
+    node = subprocess.Popen([sys.executable, "-c", "from eval.bench.bench_fleet import _node_main; _node_main(%r, %r, %r)"
                              % (str(cfg_path), str(tmp / "node"), str(ready))], cwd=ROOT)
     t_end = time.monotonic() + 60
     while not ready.exists() and time.monotonic() < t_end:
@@ -166,32 +172,38 @@ def _node_main(cfg_path: str, out: str, ready: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, type=Path, help="a run folder (robots' final snapshots)")
+    ap.add_argument("--run", type=Path, help="a run folder (robots' final snapshots); without it, the synthetic row only")
     ap.add_argument("--robots", nargs="+", type=int, default=[12, 50, 100, 200])
     ap.add_argument("--synthetic", type=int, default=1000, help="robots × 20 topics for the large fusion (0: skip)")
     ap.add_argument("--publishers", type=int, default=100, help="robots in the loopback load test (0: skip)")
     ap.add_argument("--messages", type=int, default=3, help="snapshots each publisher sends")
     ap.add_argument("--one", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=Path("reports/fleet-scale.json"))
+    add_set_argument(ap, "fusion (FusionConfig)", "sparse_graph_k=64")
     a = ap.parse_args(argv)
+    fusion = overridden(ap, FusionConfig(), a.set)
+    if a.run is None and a.one is None:
+        a.robots, a.publishers = [], 0
     if a.one:   # one measurement in this (fresh) process, printed as JSON
         with tempfile.TemporaryDirectory() as d:
             n = int(a.one[1])
             snaps = robot_copies(a.run, n) if a.one[0] == "copies" else synthetic_robots(n)
-            print(json.dumps(fusion_latency(snaps, Path(d))))
+            print(json.dumps(fusion_latency(snaps, Path(d), fusion)))
         return 0
     rows = []
+    print(f"fusion settings: {a.set or 'defaults'}\n\n| kind | robots | topics | cells | receive, ms per message "
+          f"| fusion, s | labels | peak RSS, MB |\n|---|---|---|---|---|---|---|---|", flush=True)
     for kind, n in [("copies", n) for n in a.robots] + ([("synthetic", a.synthetic)] if a.synthetic else []):
-        r = subprocess.run([sys.executable, __file__, "--run", str(a.run), "--one", kind, str(n)], capture_output=True,
-                           text=True, cwd=ROOT)
+        r = subprocess.run([sys.executable, __file__, "--one", kind, str(n)] + (["--run", str(a.run)] if a.run else [])
+                           + [x for kv in a.set for x in ("--set", kv)], capture_output=True, text=True, cwd=ROOT)
         if r.returncode != 0:
             print(r.stderr[-3000:], file=sys.stderr)
             return 1
         row = dict(json.loads(r.stdout.strip().splitlines()[-1]), kind=kind)
         rows.append(row)
-        print(f"{kind:9s} {row['robots']:5d} robots {row['topics']:6d} topics {row['cells']:8d} cells: "
-              f"receive {row['receive_ms_per_message']:.1f} ms/msg, fusion {row['fusion_s']:.2f} s, "
-              f"{row['labels']} labels, peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+        print(f"| {kind} | {row['robots']:,} | {row['topics']:,} | {row['cells']:,} | "
+              f"{row['receive_ms_per_message']:.1f} | {row['fusion_s']:.2f} | {row['labels']} | "
+              f"{row['peak_rss_mb']:,.0f} |", flush=True)
     load = None
     if a.publishers:
         with tempfile.TemporaryDirectory() as d:
