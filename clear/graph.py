@@ -52,7 +52,7 @@ def sparse_association_graph(descriptors, metric: str = "cos", tau: float = DEFA
     (a pair within rounding of τ aside: here each pair's value is computed once, there it is averaged with its
     transpose). Above k, `keep` = "sample": k of them at random (a fixed seed: the same input, the same graph),
     so a dense cluster stays as well connected spectrally as its full graph; "top": the k most similar, which
-    splits a large cluster into pieces CLEAR counts apart (docs/decisions/sparse-crossover.md).
+    splits a large cluster into pieces CLEAR counts apart (docs/decisions/sparse-graph.md).
     The similarity is computed in blocks of rows against the rows after them (each pair once); memory: one
     block plus an n×k table."""
     x = as_descriptors(descriptors)

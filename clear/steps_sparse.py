@@ -5,11 +5,10 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .eigen import EigenBlocks, batched_eigh, partial_dense_eigh, subspace_eigh
+from .eigen import EigenBlocks, batched_eigh, subspace_eigh
 from .steps import component_labels, group_components
 
-DENSE_BLOCK_MAX = 800      # components up to this size are solved densely,
-PARTIAL_BLOCK_MIN = 192    # from this size only their wanted pairs (measured: docs/decisions/sparse-crossover.md)
+DENSE_BLOCK_MAX = 800  # components up to this size are solved densely
 
 
 # --- step 1 -------------------------------------------------------------------------------------------
@@ -58,18 +57,12 @@ def dense_blocks(coo: sp.coo_matrix, group: np.ndarray) -> torch.Tensor:
 def block_eigendecomposition_sparse(lap_nrm: sp.csr_matrix, adjacency: sp.csr_matrix, need: int,
                                     threshold: float | None) -> list[EigenBlocks]:
     """Per connected component, the eigenpairs of L_nrm that steps 5–6 may use: small components densely
-    (batched), mid-sized ones by the partial dense solver, large ones by subspace iteration."""
+    (batched), large ones by subspace iteration."""
     out, coo = [], lap_nrm.tocoo()
     for group in group_components(component_labels(adjacency)):
         s = group.shape[1]
-        if s < PARTIAL_BLOCK_MIN:
+        if s <= DENSE_BLOCK_MAX:
             out.append(batched_eigh(dense_blocks(coo, group), torch.from_numpy(group), min(s, need), threshold))
-            continue
-        if s <= DENSE_BLOCK_MAX:   # only the wanted pairs of each, as the dense path does from this size
-            for comp, block in zip(group, dense_blocks(coo, group).numpy()):
-                vals, vecs = partial_dense_eigh(block, min(s, need), threshold)
-                out.append(EigenBlocks(torch.from_numpy(comp[None, :]), torch.from_numpy(vals[None, :]),
-                                       torch.from_numpy(np.ascontiguousarray(vecs)[None, :, :])))
             continue
         for comp in group:
             vals, vecs = subspace_eigh(lap_nrm[comp][:, comp], min(s, need), threshold)

@@ -29,7 +29,7 @@ class FusionConfig:
     sparse_graph_from, sparse_graph_k, sparse_graph_keep: from `sparse_graph_from` topics on, CLEAR's association
     graph is built block by block (clear.sparse_association_graph: the same τ rule, each topic keeping at most
     `sparse_graph_k` of the pairs above τ, chosen by `sparse_graph_keep`), never the dense n×n similarity; below it,
-    the dense graph as always (docs/decisions/sparse-crossover.md).
+    the dense graph as always (docs/decisions/sparse-graph.md).
     """
     merge_own: bool = True
     weighting: str = "lift"

@@ -1,5 +1,5 @@
 """The block-by-block sparse association graph against the dense one, the large fusion path on a planted problem,
-and the sparse CLEAR path's shortcuts (partial solver, pivots by component, dense → CSR) against the plain steps."""
+and the sparse CLEAR path's shortcuts (pivots by component, dense → CSR) against the plain steps."""
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -109,11 +109,10 @@ def test_label_free_tau_above_the_threshold_is_refused():
 
 @pytest.mark.parametrize("seed", range(4))
 def test_sparse_shortcuts_give_the_dense_paths_labels(seed, monkeypatch):
-    """Low-noise problems fall into many components of many sizes: the partial solver on mid-sized ones (forced
-    down to 20 items) and pivots picked component by component give the dense path's matching."""
+    """Low-noise problems fall into many components of many sizes: pivots picked component by component (forced
+    from 10 items on) give the dense path's matching."""
     a, sizes, truth = clear.permutation_problem(20, 30, obs_prob=0.3, flip=0.01, seed=seed)
     dense = clear.match(a, sizes, method="dense")
-    monkeypatch.setattr(clear.steps_sparse, "PARTIAL_BLOCK_MIN", 20)
     monkeypatch.setattr(clear.steps, "PIVOT_GRAM_MAX_ITEMS", 10)
     s = clear.match(a, sizes, method="sparse")
     assert s.num_objects == dense.num_objects and torch.equal(s.pairwise(), dense.pairwise())
