@@ -6,6 +6,8 @@
     DATASET/r00/depth/000000.png   16-bit, metres = value × depth_scale, 0 = no depth
     DATASET/r00/labels/000000.png  optional per stream, 8- or 16-bit, the type's largest value = unlabelled;
                                    a stream with a labels/ folder needs one for every frame
+    DATASET/r00/poses_true.csv     optional, as poses.csv: the true poses where poses.csv holds the robot's own
+                                   estimate (a simulated robot's drift); only the ground truth reads it
 
 Bad frames (corrupt/missing PNG, grey or 16-bit RGB, depth NaN/zero/wrong size, a missing label PNG in a
 labelled stream, missing or malformed pose row, ...) are skipped, logged and counted once, under one reason,
@@ -33,6 +35,7 @@ from data.types import UNLABELLED, Camera, Frame
 
 FORMAT = "shoal-rgbd/1"
 POSE_HEADER = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+TRUE_POSES = "poses_true.csv"
 log = logging.getLogger("shoal.data")
 
 
@@ -145,7 +148,7 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
     """Write one stream; returns the camera of its frames (all frames must share it)."""
     (sdir / "rgb").mkdir(parents=True, exist_ok=True)
     (sdir / "depth").mkdir(exist_ok=True)
-    camera, last_t, labelled = None, -np.inf, None
+    camera, last_t, labelled, true_rows = None, -np.inf, None, []
     ldtype = np.uint8 if classes is not None and len(classes) < 255 else (np.uint16 if classes else None)
     # PNG encoding (cv2 releases the GIL) overlaps with producing the next frame: the renderer's speed, not
     # the encoder's, sets the pace. A bounded queue keeps memory flat; a failed write surfaces at the next frame.
@@ -165,10 +168,17 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
             while len(pending) > 2 * WRITER_THREADS or (pending and pending[0].done()):
                 pending.popleft().result()
             w.writerow(pose_row(fr.index, fr.t, fr.pose))
+            if n > 0 and (fr.true_pose is not None) != bool(true_rows):
+                raise ValueError(f"{sdir.name} frame {fr.index}: true_pose given for some frames only")
+            if fr.true_pose is not None:
+                true_rows.append(pose_row(fr.index, fr.t, fr.true_pose))
             if progress:
                 progress(n + 1)
         while pending:
             pending.popleft().result()
+    if true_rows:
+        with open(sdir / TRUE_POSES, "w", newline="") as f:
+            csv.writer(f).writerows([POSE_HEADER, *true_rows])
     return camera
 
 
@@ -273,15 +283,17 @@ def decode_labels(raw: np.ndarray) -> Optional[np.ndarray]:
 class StreamDataset(IterableDataset):
     """Frames of one stream in time order. `skipped` counts skipped frames per reason (last pass).
 
-    Use with DataLoader(batch_size=None, num_workers=0): frames are a time series, order matters.
+    Use with DataLoader(batch_size=None, num_workers=0): frames are a time series, order matters. true_poses: frames
+    carry the stream's true poses (poses_true.csv) where it has them, else its poses.csv (the ground truth's view).
     """
 
-    def __init__(self, root, stream: str, load_labels: bool = True, load_rgb: bool = True):
+    def __init__(self, root, stream: str, load_labels: bool = True, load_rgb: bool = True, true_poses: bool = False):
         super().__init__()
         self.info = read_info(root)
         if stream not in self.info.streams:
             raise ValueError(f"{self.info.root}: no stream {stream!r}; streams: {self.info.streams}")
         self.stream, self.dir, self.load_labels, self.load_rgb = stream, self.info.root / stream, load_labels, load_rgb
+        self.pose_file = TRUE_POSES if true_poses and (self.dir / TRUE_POSES).is_file() else "poses.csv"
         self.skipped: Counter = Counter()
 
     def skip(self, n: int, key: str, detail: str = "", file: Optional[Path] = None) -> None:
@@ -333,7 +345,7 @@ class StreamDataset(IterableDataset):
         if wi is not None and wi.num_workers > 1:
             raise ValueError("StreamDataset is a time series: use num_workers <= 1")
         self.skipped = Counter()
-        poses, bad_rows = read_poses(self.dir / "poses.csv")
+        poses, bad_rows = read_poses(self.dir / self.pose_file)
         last_t = -np.inf
         for n in self.frame_numbers(poses, bad_rows):
             fr = self.load(n, poses, bad_rows)
@@ -346,5 +358,6 @@ class StreamDataset(IterableDataset):
             yield fr
 
 
-def iter_frames(root, stream: str, load_labels: bool = True, load_rgb: bool = True) -> Iterator[Frame]:
-    return iter(StreamDataset(root, stream, load_labels, load_rgb))
+def iter_frames(root, stream: str, load_labels: bool = True, load_rgb: bool = True, true_poses: bool = False
+                ) -> Iterator[Frame]:
+    return iter(StreamDataset(root, stream, load_labels, load_rgb, true_poses))

@@ -1,15 +1,24 @@
 """Write a simulated seafloor dataset (12 robot streams with labels) in the shoal-rgbd/1 format.
 
     python data/make_world.py --env 1 --preset small --seed 0 --out datasets/env1-small
+    python data/make_world.py --env 1 --preset small --seed 1 --cameras strong --drift 1 --out datasets/env1-cam
+
+--cameras gives every robot its own camera (data/cameras.py: CAMERA_PRESETS; fine-tune with
+--set cameras.gain=0.2, cameras.low_res_share=0.25); --drift PCT its own dead-reckoning error (or
+--set drift.heading_bias_deg=0.3). Both are drawn per robot from the world seed; both are off by default.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
+from dataclasses import asdict
+
 from data.atomic_files import atomic_write
-from data.config_dicts import add_set_argument, config_json, overridden
+from data.cameras import CAMERA_PRESETS, DriftConfig
+from data.config_dicts import add_set_argument, overridden
 from data.dataset import DatasetInfo, write_dataset
 from data.paths import DEFAULT_FRAMES
 from data.simulate import simulate_streams
@@ -35,10 +44,19 @@ def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | 
     imagery = "" if cfg.imagery == "sim" else f"{cfg.imagery}-"
     name = f"env{cfg.env}-{imagery}{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
     info = write_dataset(out, streams, name=name, classes=list(world.class_names), progress=progress)
-    atomic_write(out / "world_config.json", lambda p: p.write_text(config_json(cfg)))   # how it was made
+    atomic_write(out / "world_config.json", lambda p: p.write_text(world_config_json(cfg)))   # how it was made
     if not quiet:
         print(f"wrote {out}: {len(info.streams)} streams × {frames} frames in {time.perf_counter() - start:.1f} s")
     return info
+
+
+def world_config_json(cfg: WorldConfig) -> str:
+    """How the world was made; the camera and drift settings only when on, so today's worlds' files are unchanged."""
+    d = asdict(cfg)
+    for k in ("cameras", "drift"):
+        if getattr(cfg, k).off:
+            del d[k]
+    return json.dumps(d, indent=1, sort_keys=True, default=str)
 
 
 def main(argv=None) -> None:
@@ -52,12 +70,21 @@ def main(argv=None) -> None:
     ap.add_argument("--robots", type=int, default=12, help="multiple of 4 (4 quadrants × parts)")
     ap.add_argument("--frames", type=int, default=None, help="frames per robot (default: paper 250, small 70)")
     ap.add_argument("--single-robot", action="store_true", help="baseline: one robot over all 12 parts")
-    add_set_argument(ap, "WorldConfig", "size_m=120")
+    ap.add_argument("--cameras", choices=sorted(CAMERA_PRESETS), default="none",
+                    help="per-robot camera mismatch (white balance, exposure, gamma), drawn per robot by the seed")
+    ap.add_argument("--drift", type=float, default=0.0, metavar="PCT",
+                    help="per-robot navigation drift, %% of the distance travelled (heading bias, speed scale, "
+                    "random walk); the dataset's poses.csv holds the robot's estimate, poses_true.csv the truth")
+    add_set_argument(ap, "WorldConfig", "size_m=120, cameras.low_res_share=0.25")
     a = ap.parse_args(argv)
     if (a.out / "dataset.json").exists():
         ap.error(f"{a.out} already holds a dataset; choose another --out or delete it")
     print(f"building env {a.env}, {a.imagery} imagery, preset {a.preset}, seed {a.seed} → {a.out}", flush=True)
-    cfg = overridden(ap, WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery), a.set)
+    if not 0.0 <= a.drift <= 50.0:
+        ap.error(f"--drift must be in [0, 50] %, got {a.drift}")
+    cfg = WorldConfig(env=a.env, preset=a.preset, seed=a.seed, imagery=a.imagery, cameras=CAMERA_PRESETS[a.cameras],
+                      drift=DriftConfig.percent(a.drift))
+    cfg = overridden(ap, cfg, a.set)
     make_dataset(cfg, a.out, a.robots, a.frames, a.single_robot)
 
 

@@ -12,6 +12,7 @@ from typing import Optional
 
 import numpy as np
 
+from data.cameras import CameraResponse, apply_response, lower_resolution
 from data.textures import TextureBank, TextureConfig, build_textures
 from data.types import UNLABELLED, Camera
 from data.world import World
@@ -99,8 +100,10 @@ class Renderer:
         iy, ix = w.cell_index(x, y)
         return cls, (cls * t + ty) * t + tx, w.shade[iy, ix]
 
-    def render(self, pose: np.ndarray, seed=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb (H,W,3) uint8, depth (H,W) float32 metres, labels (H,W) int32) for a camera-to-world pose."""
+    def render(self, pose: np.ndarray, seed=None, response: Optional[CameraResponse] = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb (H,W,3) uint8, depth (H,W) float32 metres, labels (H,W) int32) for a camera-to-world pose;
+        `response`: this robot's own camera (data/cameras.py; None = the ideal one), which changes only the colour."""
         pose = np.asarray(pose, np.float64)
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise ValueError(f"render: pose must be a finite 4x4 matrix, got shape {pose.shape}")
@@ -122,11 +125,15 @@ class Renderer:
         col = self.tex_flat[tex_idx].astype(np.float32) * (1.0 / 255.0)
         gain = self.light * shade * np.float32(1.0 + cfg.exposure_jitter * rng.standard_normal())
         col = underwater(col * gain[:, None], t * self.ray_len, cfg)
+        if response is not None and not response.colour_identity:
+            col = apply_response(col, response)
         col = col * 255.0 + cfg.noise_sigma * self.noise_slice(rng, col.size).reshape(col.shape)
         veil = np.asarray(cfg.backscatter, np.float32) * 255.0
         col[~valid] = veil
         h, w = cam.height, cam.width
         rgb = np.clip(col, 0, 255).astype(np.uint8).reshape(h, w, 3)
+        if response is not None:
+            rgb = lower_resolution(rgb, response.scale)
         depth = np.where(valid, t, 0.0).astype(np.float32).reshape(h, w)
         labels = np.where(valid, cls, UNLABELLED).astype(np.int32).reshape(h, w)
         return rgb, depth, labels

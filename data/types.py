@@ -37,7 +37,9 @@ class Frame:
 
     rgb: (H, W, 3) uint8, or None from a reader asked for geometry and labels only (the ground truth);
     depth: (H, W) float32 metres along the optical axis, 0 = no depth;
-    pose: (4, 4) float64 camera-to-world; labels: (H, W) int32 class ids or None, UNLABELLED = -1.
+    pose: (4, 4) float64 camera-to-world, as the robot knows it; labels: (H, W) int32 class ids or None,
+    UNLABELLED = -1; true_pose: the true camera-to-world pose where it differs from `pose` (a simulated robot's
+    navigation drift; the ground truth is placed with it), else None.
     """
     rgb: Optional[np.ndarray]
     depth: np.ndarray
@@ -47,3 +49,4 @@ class Frame:
     t: float
     index: int
     stream: str = ""
+    true_pose: Optional[np.ndarray] = None

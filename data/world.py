@@ -14,6 +14,8 @@ from typing import Optional
 import numpy as np
 from scipy import ndimage
 
+from data.cameras import CameraSpread, DriftConfig
+
 CLASS_NAMES = (
     "sand_pale", "sand_grey", "rock", "rubble", "seagrass", "seaweed",
     "coral_brain", "coral_branching", "coral_plate", "coral_soft",
@@ -72,6 +74,8 @@ class WorldConfig:
     terrain_amp_m: float = 1.0          # gentle large-scale hills under everything
     boundary_warp_m: float = 0.3        # sub-cell wiggle of class boundaries (labels follow it exactly)
     imagery: str = "sim"                # "sim" (procedural classes) or "photo" (real photographs, drawn by seed)
+    cameras: CameraSpread = field(default_factory=CameraSpread)   # per-robot cameras (data/cameras.py); off
+    drift: DriftConfig = field(default_factory=DriftConfig)       # per-robot navigation drift; off
 
     def __post_init__(self):
         if self.env not in (1, 2):

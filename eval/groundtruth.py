@@ -15,8 +15,10 @@ from eval.runcache import DatasetRuns, RunConfig, all_frames
 def ground_truth_from_dataset(dataset: Path, streams: list[str], cell_size: float, max_frames: int | None = None,
                               stride: int = 4) -> CellGroundTruth:
     """Majority labelled class per cell over these streams pooled, from depth, poses and labels (no colour image is
-    read): what the experiment, the fleet demo and the bandwidth bench score maps against."""
-    return cell_ground_truth(all_frames(dataset, streams, max_frames, rgb=False), cell_size, stride)
+    read): what the experiment, the fleet demo and the bandwidth bench score maps against. Cells are placed by the
+    true poses (poses_true.csv) where a stream records its robot's drifting estimate apart: a robot's map is scored
+    where it believes each cell is, against the truth there."""
+    return cell_ground_truth(all_frames(dataset, streams, max_frames, rgb=False, true_poses=True), cell_size, stride)
 
 
 def ground_truth_task(dataset: Path, root: Path, cfg: RunConfig, cell_size: float | None = None) -> None:

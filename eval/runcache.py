@@ -84,16 +84,18 @@ def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weig
     return robot_cell_map(run_dir, snap).documents(cfg.robot.cells.neighbour_radius, w)
 
 
-def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True, rgb: bool = True
-                  ) -> Iterator[Frame]:
-    return itertools.islice(iter_frames(dataset, stream, load_labels=labels, load_rgb=rgb), max_frames)
+def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True, rgb: bool = True,
+                  true_poses: bool = False) -> Iterator[Frame]:
+    return itertools.islice(iter_frames(dataset, stream, labels, rgb, true_poses), max_frames)
 
 
-def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels: bool = True, rgb: bool = True
-               ) -> Iterator[Frame]:
+def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels: bool = True, rgb: bool = True,
+               true_poses: bool = False) -> Iterator[Frame]:
     """The single robot's stream: every part in sequence, as the paper's single-robot baseline. rgb=False: depth,
-    pose and labels only (the ground truth; a frame with a bad colour image still counts there)."""
-    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels, rgb) for s in streams)
+    pose and labels only (the ground truth; a frame with a bad colour image still counts there); true_poses: the
+    true poses where a stream records them beside its own estimate (the ground truth's)."""
+    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels, rgb, true_poses)
+                                         for s in streams)
 
 
 def run_folder(dataset: Path, cfg: RunConfig, vocab_hash: str) -> Path:
