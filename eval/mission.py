@@ -133,7 +133,7 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     seconds: dict[str, float] = {}
     robots = mission_robots(datasets)
     t = time.perf_counter()
-    vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(out / "cache"))
+    vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(out / "cache"), photometric=cfg.runs.robot.photometric)
     seconds["vocabulary"] = time.perf_counter() - t
     progress(f"vocabulary: {vocab.size} words from the first {cfg.vocab.frames_per_stream} frames of "
              f"{len(robots)} streams")

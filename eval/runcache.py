@@ -134,7 +134,7 @@ def robot_tasks(dataset: Path, cfg: RunConfig, with_single: bool = True) -> tupl
     """(run folder, a task per robot run not yet finished): every stream, then the single robot over all of them
     (last: it then reads the words the team's runs cached instead of computing them again)."""
     info = read_info(dataset)
-    vocab = vocabulary_for_dataset(str(dataset))
+    vocab = vocabulary_for_dataset(str(dataset), photometric=cfg.robot.photometric)
     root = run_folder(dataset, cfg, vocab.hash)
     name = info.name or Path(dataset).name
     runs = [([s], s) for s in info.streams] + ([(list(info.streams), SINGLE)] if with_single else [])

@@ -1,4 +1,4 @@
 """The robot's models: the frozen CNN backbone, the visual vocabulary, depth cells, the neural topic model, onboard export."""
 
-__all__ = ["backbone", "cell_counts", "cells", "export", "lda", "onboard", "sparse_em", "topic_model", "vocabulary",
+__all__ = ["backbone", "cell_counts", "cells", "export", "lda", "onboard", "photometric", "sparse_em", "topic_model", "vocabulary",
            "words"]

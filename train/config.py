@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from models.cell_counts import CellConfig
+from models.photometric import PhotometricConfig
 from models.topic_model import TopicModelConfig
 from models.words import WordsConfig
 
@@ -31,6 +32,8 @@ class TrainConfig:
 class RobotConfig:
     robot: str = "r00"
     vocab_path: str = ""            # a models.vocabulary.Vocabulary .npz (or pass vocab= to run_robot)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)   # the first step: colour and detail
+                                    # normalised per camera (the mission vocabulary is built after it)
     words: WordsConfig = field(default_factory=WordsConfig)
     cells: CellConfig = field(default_factory=CellConfig)
     model: TopicModelConfig = field(default_factory=TopicModelConfig)

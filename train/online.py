@@ -20,6 +20,7 @@ import lightning as L
 import torch
 
 from data.config_dicts import add_set_argument, overridden
+from models.photometric import PhotometricConfig, normalise_frames
 from models.vocabulary import Vocabulary
 from models.words import WordExtractor
 from train.callbacks import ResumeCheckpoint, SnapshotCallback
@@ -66,6 +67,13 @@ def reader_stats(frames: FrameSource) -> dict:
     return {} if skipped is None else {"reader_skipped": {str(k): int(v) for k, v in dict(skipped).items()}}
 
 
+def normalised_source(frames: FrameSource, cfg: PhotometricConfig) -> FrameSource:
+    """The robot's frames after its photometric step (the source itself when that step is off)."""
+    if cfg.off:
+        return frames
+    return lambda: normalise_frames(frames() if callable(frames) else frames, cfg)
+
+
 def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab: Optional[Vocabulary] = None,
               hooks: Optional[Sequence[Callable[[Snapshot], None]]] = None, export: str | Path | None = None,
               resume: bool = True, team_source: Optional[Callable[[], Optional[TeamTopics]]] = None) -> Snapshot:
@@ -88,7 +96,8 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     ckpt_path = checkpoint_path(out)
     module.journal = MapJournal(ckpt_path.parent / MAP_DIR)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
-    stream = RobotStream(frames, WordExtractor(voc, cfg.words), cfg.cells, start=start)
+    stream = RobotStream(normalised_source(frames, cfg.photometric), WordExtractor(voc, cfg.words), cfg.cells,
+                         start=start)
     snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: reader_stats(frames))
     (out / "config.json").write_text(json.dumps(dict(cfg.to_dict(), vocab_hash=voc.hash), indent=1))
     for name in ("lightning.pytorch", "lightning.fabric"):
@@ -162,7 +171,7 @@ def main(argv=None) -> int:
     cfg = overridden(ap, cfg, a.set)
     from train.vocab import vocabulary_for_dataset
     try:
-        voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset)
+        voc = Vocabulary.load(a.vocab) if a.vocab else vocabulary_for_dataset(a.dataset, photometric=cfg.photometric)
         fleet = None
         if a.fleet:
             from train.fleet.publisher import fleet_hook

@@ -21,6 +21,7 @@ from data.config_dicts import add_set_argument, config_json, overridden
 from data.dataset import iter_frames, read_info
 from data.types import Frame
 from models.backbone import BackboneConfig, load_backbone
+from models.photometric import PhotometricConfig, normalise_frames
 from models.vocabulary import VocabConfig, Vocabulary, cached_vocabulary
 
 TRAINING_WORLD_SEED = 1000   # evaluation worlds use small seeds; this one is reserved for the training-world codebook
@@ -33,9 +34,11 @@ class MissionVocabConfig:
     codebook: VocabConfig = VocabConfig()
 
 
-def mission_frames(datasets: Sequence[str | Path], frames_per_stream: int) -> Iterator[Frame]:
-    """The first frames of every stream of every dataset, interleaved across streams (deterministic)."""
-    streams = [itertools.islice(iter_frames(d, s, load_labels=False), frames_per_stream)
+def mission_frames(datasets: Sequence[str | Path], frames_per_stream: int,
+                   photometric: PhotometricConfig = PhotometricConfig()) -> Iterator[Frame]:
+    """The first frames of every stream of every dataset, interleaved across streams (deterministic), each stream
+    through the robots' photometric step (calibrated on its own first frames, as its robot does)."""
+    streams = [itertools.islice(normalise_frames(iter_frames(d, s, load_labels=False), photometric), frames_per_stream)
                for d in datasets for s in read_info(d).streams]
     for group in itertools.zip_longest(*streams):
         yield from (f for f in group if f is not None)
@@ -50,21 +53,25 @@ def dataset_key(datasets: Sequence[str | Path]) -> str:
 
 
 def mission_vocabulary(datasets: Sequence[str | Path], cfg: MissionVocabConfig = MissionVocabConfig(),
-                       cache_dir: str = "cache/vocab") -> Vocabulary:
-    """The codebook of these datasets' first frames (cached; concurrent callers build it once)."""
+                       cache_dir: str = "cache/vocab", photometric: PhotometricConfig = PhotometricConfig()
+                       ) -> Vocabulary:
+    """The codebook of these datasets' first frames (cached; concurrent callers build it once), after the robots'
+    photometric step `photometric` (their RobotConfig's: the words the robots will compute)."""
     datasets = [Path(d) for d in datasets]
     if not datasets:
         raise ValueError("mission vocabulary: no dataset given")
     n_streams = sum(len(read_info(d).streams) for d in datasets)
     codebook = replace(cfg.codebook, max_frames=max(cfg.codebook.max_frames, cfg.frames_per_stream * n_streams))
-    key = f"mission:{dataset_key(datasets)}:{cfg.frames_per_stream}"
+    key = f"mission:{dataset_key(datasets)}:{cfg.frames_per_stream}" + ("" if photometric.off else f":{photometric}")
     backbone = load_backbone(BackboneConfig(cut=codebook.backbone_cut))
-    return cached_vocabulary(key, lambda: mission_frames(datasets, cfg.frames_per_stream), backbone, codebook, cache_dir)
+    return cached_vocabulary(key, lambda: mission_frames(datasets, cfg.frames_per_stream, photometric), backbone,
+                             codebook, cache_dir)
 
 
-def vocabulary_for_dataset(dataset: str | Path, cfg: MissionVocabConfig = MissionVocabConfig()) -> Vocabulary:
+def vocabulary_for_dataset(dataset: str | Path, cfg: MissionVocabConfig = MissionVocabConfig(),
+                           photometric: PhotometricConfig = PhotometricConfig()) -> Vocabulary:
     """The default: the mission's own vocabulary, from the first frames of the dataset's streams."""
-    return mission_vocabulary([dataset], cfg)
+    return mission_vocabulary([dataset], cfg, photometric=photometric)
 
 
 # --- the simulated training worlds' codebook (the earlier default, kept for comparison) ----------------------
