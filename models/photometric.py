@@ -6,7 +6,10 @@ over the valid pixels of its first `calibration_frames` frames (no label, no oth
 of each channel's log intensity, and maps them onto the team's fixed targets: "white-balance" matches each
 channel's mean relative to the robot's own mean brightness (the colour balance, which terrain hardly moves: it
 differs between robots' terrains mostly in brightness), "gain" the means themselves (a geometric grey-world: also
-exposure), "gain-gamma" the means and the spreads (also gamma). Each
+exposure), "gain-gamma" the means and the spreads (also gamma). A mean within `tolerance` of its target is left
+where it is, and one beyond is brought to the band's edge: terrain moves a robot's colour balance a little too
+(what a robot over seagrass sees is greener than sand), and correcting that away costs the map more than the
+camera does (docs/decisions/photometric-normalisation.md). Each
 channel's map is a 256-entry lookup table, so a frame costs one gather. `working_width` brings every camera to the
 team's common detail (down to that width and back), so a low-resolution camera's words match the others'.
 Why these settings: docs/decisions/photometric-normalisation.md.
@@ -32,6 +35,8 @@ class PhotometricConfig:
     target_log_mean: tuple = (-1.3, -0.9, -1.0)    # per channel R G B: the team's agreed mean log intensity
     target_log_std: tuple = (0.35, 0.3, 0.33)      # and its spread ("gain-gamma"); both the ideal simulated
                                                    # camera's over training worlds (seed 1, env 1 and 2)
+    tolerance: float = 0.1                   # log units each channel's mean may sit off the target uncorrected:
+                                             # terrain alone moves robots' colour balance by 0.03-0.09 (seed 1)
     max_gain: float = 4.0                    # bounds on the correction: a stream that is not a camera's (a
     max_slope: float = 3.0                   # black or constant one) is not stretched without limit
     working_width: int = 0                   # > 0: every image down to this width and back (the team's detail)
@@ -49,6 +54,8 @@ class PhotometricConfig:
         if not all(x > 0 for x in self.target_log_std) or not all(x < 0 for x in self.target_log_mean):
             raise ValueError("PhotometricConfig: target_log_std must be positive and target_log_mean negative "
                              f"(intensities below 1), got {self.target_log_mean}, {self.target_log_std}")
+        if not (isinstance(self.tolerance, (int, float)) and 0.0 <= self.tolerance <= 1.0):
+            raise ValueError(f"PhotometricConfig.tolerance must be in [0, 1] (log units), got {self.tolerance!r}")
         if self.max_gain < 1.0 or self.max_slope < 1.0:
             raise ValueError("PhotometricConfig.max_gain and max_slope must be ≥ 1, "
                              f"got {self.max_gain}, {self.max_slope}")
@@ -84,7 +91,9 @@ def calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
         slope = 1.0
         if cfg.mode == "gain-gamma":
             slope = float(np.clip(cfg.target_log_std[c] / std[c], 1.0 / cfg.max_slope, cfg.max_slope))
-        shift = float(np.clip(target[c] - slope * mean[c], -np.log(cfg.max_gain), np.log(cfg.max_gain)))
+        off = target[c] - slope * mean[c]
+        off = np.sign(off) * max(abs(off) - cfg.tolerance, 0.0)   # a dead band: terrain's own colour is kept
+        shift = float(np.clip(off, -np.log(cfg.max_gain), np.log(cfg.max_gain)))
         out = np.exp(slope * LOG_LEVELS + shift) * 256.0 - 0.5
         luts[c] = np.clip(np.round(out), 0, 255).astype(np.uint8)
     return luts

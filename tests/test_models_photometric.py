@@ -42,12 +42,23 @@ def agreement(extractor, fa, fb) -> float:
 def test_two_cameras_give_nearly_the_same_words_after_the_step(views, extractor):
     _, cam = views
     before = agreement(extractor, cam["a"], cam["b"])
-    cfg = PhotometricConfig(mode="gain-gamma", calibration_frames=N)
+    cfg = PhotometricConfig(mode="gain-gamma", calibration_frames=N, tolerance=0.0)
     a, b = (list(normalise_frames(cam[k], cfg)) for k in "ab")
     after = agreement(extractor, a, b)
     assert after >= 0.9 and after > before + 0.1, (before, after)
-    gain = PhotometricConfig(mode="gain", calibration_frames=N)
-    assert agreement(extractor, *(list(normalise_frames(cam[k], gain)) for k in "ab")) > before
+    for mode in ("gain", "white-balance"):   # each corrects part of the difference: the colour balance at least
+        part = PhotometricConfig(mode=mode, calibration_frames=N)
+        assert agreement(extractor, *(list(normalise_frames(cam[k], part)) for k in "ab")) > before
+
+
+def test_a_camera_within_the_tolerance_keeps_its_frames(views):
+    ideal, _ = views
+    own = list(normalise_frames(ideal, PhotometricConfig(mode="white-balance", calibration_frames=N,
+                                                         target_log_mean=(-1.25, -0.85, -0.95))))
+    far = list(normalise_frames(ideal, PhotometricConfig(mode="white-balance", calibration_frames=N,
+                                                         target_log_mean=(-0.9, -0.85, -1.3))))
+    assert all(np.array_equal(x.rgb, y.rgb) for x, y in zip(own, ideal))
+    assert not np.array_equal(far[0].rgb, ideal[0].rgb)
 
 
 def test_off_by_default_and_each_stream_calibrates_on_its_own_first_frames(views):
@@ -74,7 +85,8 @@ def test_the_working_width_gives_every_camera_the_same_detail(views):
 def test_bad_photometric_settings_are_clear_errors():
     for bad, msg in ((dict(mode="grey"), "mode must be one of"), (dict(calibration_frames=0), "calibration_frames"),
                      (dict(target_log_mean=(-1.0, -1.0)), "target_log_mean"), (dict(working_width=-5), "working_width"),
-                     (dict(target_log_std=(0.3, 0.0, 0.3)), "positive"), (dict(max_gain=0.5), "max_gain")):
+                     (dict(target_log_std=(0.3, 0.0, 0.3)), "positive"), (dict(max_gain=0.5), "max_gain"),
+                     (dict(tolerance=-0.1), "tolerance")):
         with pytest.raises(ValueError, match=msg):
             PhotometricConfig(**bad)
     with pytest.raises(ValueError, match="mode must be one of"):
