@@ -3,4 +3,4 @@ node in eval/node/, benchmarks in eval/bench/, commands in eval/tools/."""
 
 __all__ = ["bench", "node", "tools", "ami", "bandwidth", "codehash", "experiment", "figures", "fusion",
            "groundtruth", "interleave", "lda_peer", "matching", "methods", "metrics", "mission", "protocol",
-           "recording", "report", "runcache", "tasks"]
+           "recording", "report", "robustness", "runcache", "tasks"]

@@ -1,3 +1,3 @@
-"""Commands over the library: the experiment and the demo, fusion tuning, model ablation, fusion diagnosis."""
+"""Commands over the library: the experiment and the demo, fusion tuning, model ablation, fusion diagnosis, the robustness sweep."""
 
-__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "results_tables", "shoal_map", "tune_fusion"]
+__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "results_tables", "robustness", "shoal_map", "tune_fusion"]

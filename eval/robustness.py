@@ -1,0 +1,129 @@
+"""The robustness sweep: what non-ideal robots cost the map, with and without the robots' photometric step.
+
+For each world (env, imagery, seed) and each variant (camera mismatch, a share of low-resolution cameras, navigation
+drift) the world is rendered once (data/cameras.py), every robot trained once per photometric setting (cached
+runs), and the recommended method (the flow-back) over the whole team and the single robot are scored against the
+true ground truth, where the team believes each cell is. The command: eval/tools/robustness.py.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+from data.cameras import CAMERA_PRESETS, CameraSpread, DriftConfig
+from data.make_world import make_dataset
+from data.world import WorldConfig
+from eval.experiment import ExperimentConfig, team_inputs
+from eval.groundtruth import ground_truth_for
+from eval.methods import FLOWBACK
+from eval.protocol import ProtocolConfig, score_method
+from eval.runcache import RunConfig, train_dataset
+from models.photometric import PhotometricConfig
+
+LOW_RES = CameraSpread(low_res_share=0.25, low_res_scale=0.5)   # a quarter of the team at half resolution
+VARIANTS = {"none": CameraSpread(), "mild": CAMERA_PRESETS["mild"], "strong": CAMERA_PRESETS["strong"],
+            "lowres": LOW_RES, "strong+lowres": replace(CAMERA_PRESETS["strong"], low_res_share=0.25)}
+
+
+@dataclass(frozen=True)
+class World:
+    env: int
+    seed: int
+    imagery: str = "sim"
+
+    @property
+    def name(self) -> str:
+        return f"env{self.env}-{'' if self.imagery == 'sim' else self.imagery + '-'}small-seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    variants: tuple[str, ...] = ("none", "mild", "strong", "lowres", "strong+lowres")
+    drift_pct: float = 0.0                       # > 0: every variant with this navigation drift too
+    photometric: tuple[str, ...] = ("none", "white-balance")   # the robots' photometric modes compared
+    frames: int = 70                             # frames per robot of each rendered world (the small preset's)
+    working_width: int = -1                      # -1: the team's lowest camera width where it has low-res cameras
+    single: bool = True                          # also train and score the single-robot baseline
+    runs: RunConfig = field(default_factory=RunConfig)
+
+    def __post_init__(self):
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad:
+            raise ValueError(f"unknown variants {bad}; known: {', '.join(VARIANTS)}")
+        for m in self.photometric:
+            PhotometricConfig(mode=m)   # an unknown mode fails here, before any rendering
+
+
+def variant_world(world: World, variant: str, drift_pct: float) -> WorldConfig:
+    return WorldConfig(env=world.env, preset="small", seed=world.seed, imagery=world.imagery,
+                       cameras=VARIANTS[variant], drift=DriftConfig.percent(drift_pct))
+
+
+def ensure_variant(world: World, variant: str, drift_pct: float, root: Path, frames: int = 70) -> Path:
+    """The world rendered with this variant's cameras and drift (once; an ideal one is the demo's world)."""
+    tag = "" if variant == "none" and drift_pct == 0 else f"-{variant}" + (f"-drift{drift_pct:g}" if drift_pct else "")
+    out = root / f"{world.name}{'' if frames == 70 else f'-f{frames}'}{tag}"
+    if not (out / "dataset.json").is_file():
+        make_dataset(variant_world(world, variant, drift_pct), out, frames=frames, quiet=True)
+    return out
+
+
+def photometric_for(mode: str, spread: CameraSpread, width: int, cfg: SweepConfig) -> PhotometricConfig:
+    """The robots' step: the mode, and the team's common detail where some cameras have less (-1: their width)."""
+    ww = cfg.working_width
+    if ww < 0:
+        ww = round(width * spread.low_res_scale) if spread.low_res_share > 0 and mode != "none" else 0
+    return replace(cfg.runs.robot.photometric, mode=mode, working_width=ww)
+
+
+def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig,
+                  progress: Callable[[str], None], single: bool = True) -> dict:
+    """{"flowback": AMI of the whole team's fused map, "single": the single robot's AMI (None: not run)}."""
+    cfg = ExperimentConfig(ProtocolConfig(trials=1, methods=(FLOWBACK,)),
+                           replace(runs, robot=replace(runs.robot, photometric=photometric)))
+    trained = train_dataset(dataset, cfg.runs, progress, with_single=single)
+    gt = ground_truth_for(dataset, trained, cfg.runs, progress)
+    team = team_inputs(trained, cfg)
+    fusion = cfg.protocol.fusion
+    return {FLOWBACK: score_method(team, sorted(team.final), FLOWBACK, gt, fusion),
+            "single": score_method(team, [], "single", gt, fusion) if single else None}
+
+
+def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
+              progress: Callable[[str], None] = print) -> dict:
+    """results.json's rows {world, variant, photometric, flowback, single}; written after every row (resumable)."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    rows = json.loads(path.read_text())["rows"] if path.is_file() else []
+    done = {(r["world"], r["frames"], r["variant"], r["photometric"], r["drift_pct"]) for r in rows}
+    for w in worlds:
+        for v in cfg.variants:
+            ds = ensure_variant(w, v, cfg.drift_pct, datasets, cfg.frames)
+            for mode in cfg.photometric:
+                if (w.name, cfg.frames, v, mode, cfg.drift_pct) in done:
+                    continue
+                pcfg = photometric_for(mode, VARIANTS[v], 320, cfg)
+                progress(f"{w.name} {v} drift {cfg.drift_pct:g} %: photometric {mode} "
+                         f"(working width {pcfg.working_width or 'native'})")
+                rows.append({"world": w.name, "frames": cfg.frames, "variant": v, "drift_pct": cfg.drift_pct,
+                             "photometric": mode, "working_width": pcfg.working_width,
+                             **score_variant(ds, pcfg, cfg.runs, progress, cfg.single)})
+                path.write_text(json.dumps({"rows": rows}, indent=1))
+    (out / "table.md").write_text(table(rows))
+    return {"rows": rows}
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown: one line per world × variant × drift, the flow-back and the single robot per photometric mode."""
+    modes = list(dict.fromkeys(r["photometric"] for r in rows))
+    keys = list(dict.fromkeys((r["world"], r["variant"], r["drift_pct"]) for r in rows))
+    by = {(r["world"], r["variant"], r["drift_pct"], r["photometric"]): r for r in rows}
+    head = ["world", "cameras", "drift %"] + [f"{FLOWBACK}, {m}" for m in modes] + [f"single, {m}" for m in modes]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for k in keys:
+        cells = [by.get((*k, m), {}).get(col) for col in (FLOWBACK, "single") for m in modes]
+        lines.append("| " + " | ".join([k[0], k[1], f"{k[2]:g}"] +
+                                       ["—" if c is None else f"{c:.3f}" for c in cells]) + " |")
+    return "\n".join(lines) + "\n"
