@@ -45,7 +45,7 @@ def match_hungarian(descriptors, view_sizes, metric: str = "l2", max_distance: f
     return matching_from_labels(torch.as_tensor(labels, device=x.device), next_label, sizes, dtype=x.dtype)
 
 
-def reference_rows(u: torch.Tensor, view_sizes, m: int) -> torch.Tensor:
+def _reference_rows(u: torch.Tensor, view_sizes, m: int) -> torch.Tensor:
     """Rows that stand for the m universe objects: the largest view's items, then (when m is larger) the
     rows least aligned with those already chosen."""
     big = int(np.argmax(view_sizes))
@@ -77,5 +77,5 @@ def match_spectral(affinity, view_sizes, num_objects: int | None = None) -> Matc
     _, vectors = torch.linalg.eigh(w)
     u = vectors[:, -m:]
     u = u / torch.linalg.vector_norm(u, dim=1, keepdim=True).clamp_min(torch.finfo(u.dtype).tiny)
-    cost = 1 - u @ u[reference_rows(u, sizes, m)].T
+    cost = 1 - u @ u[_reference_rows(u, sizes, m)].T
     return matching_from_labels(hungarian_assign(cost, sizes), m, sizes, dtype=dtype)

@@ -49,7 +49,7 @@ def partial_dense_eigh(block: np.ndarray, need: int, threshold: float | None) ->
     return scipy.linalg.eigh(block, subset_by_index=(0, need - 1), driver="evr", check_finite=False)
 
 
-def chebyshev_filter(m: sp.csr_matrix, x: np.ndarray, degree: int, cut: float, top: float) -> np.ndarray:
+def _chebyshev_filter(m: sp.csr_matrix, x: np.ndarray, degree: int, cut: float, top: float) -> np.ndarray:
     """p(M)·X with p the degree-d Chebyshev polynomial that stays within ±1 on [cut, top] and grows fast
     below `cut` (scaled three-term recurrence of Zhou & Saad, so nothing overflows; M's spectrum starts at 0)."""
     half, centre = (top - cut) / 2, (top + cut) / 2
@@ -62,7 +62,7 @@ def chebyshev_filter(m: sp.csr_matrix, x: np.ndarray, degree: int, cut: float, t
     return cur
 
 
-def rayleigh_ritz(m: sp.csr_matrix, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rayleigh_ritz(m: sp.csr_matrix, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ritz values/vectors of M on span(X), ascending, and each pair's residual norm ‖Mv − θv‖."""
     q, _ = np.linalg.qr(x)
     mq = m @ q
@@ -71,7 +71,7 @@ def rayleigh_ritz(m: sp.csr_matrix, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return theta, v, np.linalg.norm(mv - v * theta, axis=0)
 
 
-def count_below(m: sp.csr_matrix, threshold: float, rng, probes: int = 4, degree: int = 80) -> float:
+def _count_below(m: sp.csr_matrix, threshold: float, rng, probes: int = 4, degree: int = 80) -> float:
     """Estimated number of eigenvalues of M (spectrum in [0, 2]) below `threshold`: Hutchinson's trace of a
     Jackson-damped Chebyshev expansion of the step function (kernel polynomial method). It sizes the first
     subspace, so the iteration does not grow its block round by round."""
@@ -104,7 +104,7 @@ def subspace_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol:
     guard, growths = 16, 0
     k = min(s, max(need, 16) + guard)
     x = rng.standard_normal((s, k))
-    theta, v, res = rayleigh_ritz(block, x)
+    theta, v, res = _rayleigh_ritz(block, x)
     for _ in range(max_rounds):
         below = int((theta < threshold).sum()) if threshold is not None else 0
         want = min(s, max(need, below))
@@ -114,16 +114,16 @@ def subspace_eigh(block: sp.csr_matrix, need: int, threshold: float | None, tol:
             if growths == 2 and threshold is not None:  # too small twice: ask the spectrum how big it must be
                 # (counted a little below τ: the damped step leaks the bulk above τ in) and jump there; one
                 # growth, the common case, costs no estimate
-                est = int(np.ceil(1.1 * count_below(block, threshold - 0.05, rng))) + guard
+                est = int(np.ceil(1.1 * _count_below(block, threshold - 0.05, rng))) + guard
                 target = max(target, est)
             extra = min(s, target) - k
             x, k = np.hstack([v, rng.standard_normal((s, extra))]), k + extra
-            theta, v, res = rayleigh_ritz(block, x)
+            theta, v, res = _rayleigh_ritz(block, x)
             continue
         check = min(want + 1, k)  # one past the wanted ones shows no other eigenvalue hides below τ
         if (res[:want] <= tol).all() and (check == want or res[want] <= 1e3 * tol or theta[want] - res[want] >= (
                 threshold if threshold is not None else -np.inf)):
             return theta[:want], v[:, :want]
         cut = float(theta[-1])
-        theta, v, res = rayleigh_ritz(block, chebyshev_filter(block, v, degree, cut, 2.0))
+        theta, v, res = _rayleigh_ritz(block, _chebyshev_filter(block, v, degree, cut, 2.0))
     raise RuntimeError(f"sparse eigensolver did not converge on a component of {s} items")

@@ -126,7 +126,7 @@ def as_dense_affinity(affinity, device, dtype) -> torch.Tensor:
     if a.is_complex() or not (a.is_floating_point() or a.dtype in
                               (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
         raise ValueError(f"affinity must be real-valued, got dtype {a.dtype}")
-    check_shape(tuple(a.shape))
+    _check_shape(tuple(a.shape))
     a = a.to(device=device, dtype=dtype)
     _check_values(a, "affinity")
     return a
@@ -148,9 +148,9 @@ def as_sparse_affinity(affinity) -> sp.csr_matrix:
             dense = np.asarray(affinity, dtype=np.float64)
         except (TypeError, ValueError) as err:
             raise ValueError(f"affinity is not a numeric array: {err}") from None
-        check_shape(dense.shape)
+        _check_shape(dense.shape)
         a = csr_from_dense(dense)
-    check_shape(a.shape)
+    _check_shape(a.shape)
     _check_values(a.data, "affinity")
     return a
 
@@ -164,7 +164,7 @@ def csr_from_dense(dense: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((dense.ravel()[flat], cols, indptr), shape=dense.shape)
 
 
-def check_shape(shape: tuple) -> None:
+def _check_shape(shape: tuple) -> None:
     if len(shape) != 2:
         raise ValueError(f"affinity must be a 2-D n×n matrix, got shape {shape}")
     if shape[0] != shape[1]:

@@ -13,15 +13,15 @@ from .matching import (Matching, as_dense_affinity, as_sparse_affinity, check_po
 from .steps import assign_to_pivots, pick_pivots
 
 SPARSE_MIN_ITEMS = 1200  # method="auto" takes the sparse path from here: the crossover measured by eval/bench/bench_clear.py
-ASSIGNMENTS = ("greedy", "hungarian")
-METHODS = ("auto", "dense", "sparse")
+_ASSIGNMENTS = ("greedy", "hungarian")
+_METHODS = ("auto", "dense", "sparse")
 
 
-def check_options(n, view_sizes, num_objects, eig_threshold, distinct, assignment, method):
-    if assignment not in ASSIGNMENTS:
-        raise ValueError(f"assignment must be one of {ASSIGNMENTS}, got {assignment!r}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+def _check_options(n, view_sizes, num_objects, eig_threshold, distinct, assignment, method):
+    if assignment not in _ASSIGNMENTS:
+        raise ValueError(f"assignment must be one of {_ASSIGNMENTS}, got {assignment!r}")
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     check_positive(eig_threshold, "eig_threshold")
     if num_objects is not None:
         if isinstance(num_objects, bool) or not isinstance(num_objects, (int, np.integer)) or not 1 <= num_objects <= n:
@@ -38,7 +38,7 @@ def choose_path(n: int, method: str) -> str:
     return "sparse" if n >= SPARSE_MIN_ITEMS else "dense"
 
 
-def validated_affinity(affinity, path: str, device, dtype):
+def _validated_affinity(affinity, path: str, device, dtype):
     """The affinity checked once (shape, finite, >= 0) and in the form its path takes: a dense tensor on
     `device` or a float64 scipy CSR matrix."""
     if not (isinstance(affinity, (torch.Tensor, np.ndarray)) or is_sparse_input(affinity)):
@@ -59,15 +59,15 @@ def match(affinity, view_sizes, *, num_objects: int | None = None, eig_threshold
     assignment: "greedy" (the reference's) or "hungarian". method: "auto" (sparse from SPARSE_MIN_ITEMS
     items on), "dense" or "sparse". Result tensors live on `device`, else the input's device.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     dev, dtype = resolve_device(affinity, device), resolve_dtype(affinity)
     n = affinity.shape[0] if hasattr(affinity, "shape") and len(affinity.shape) == 2 else None
     path = choose_path(n or 0, method)
-    a = validated_affinity(affinity, path, dev, dtype)
+    a = _validated_affinity(affinity, path, dev, dtype)
     n = a.shape[0]
     view_sizes = check_view_sizes(view_sizes, n)
-    check_options(n, view_sizes, num_objects, eig_threshold, distinct, assignment, method)
+    _check_options(n, view_sizes, num_objects, eig_threshold, distinct, assignment, method)
     driver = sparse if path == "sparse" else dense
     u = driver.spectral_embedding(a, view_sizes, num_objects, eig_threshold, distinct).to(device=dev, dtype=dtype)
     m = u.shape[1]

@@ -45,7 +45,7 @@ def as_descriptors(x, name: str = "X") -> torch.Tensor:
     return t
 
 
-def normalise_rows(x: torch.Tensor) -> torch.Tensor:
+def _normalise_rows(x: torch.Tensor) -> torch.Tensor:
     """Rows as probability vectors; needs non-negative entries."""
     if (x < 0).any():
         raise ValueError("descriptors must be non-negative for this metric (they are normalised to sum 1)")
@@ -85,7 +85,7 @@ def distance(x, y=None, metric: str = "l2") -> torch.Tensor:
         return (1 - cosine(x, y)).clamp_min(0)
     if metric == "corr":
         return 1 - correlation(x, y)
-    p, q = normalise_rows(x), normalise_rows(y)
+    p, q = _normalise_rows(x), _normalise_rows(y)
     if metric == "to":  # Σ min(p, q) = (Σp + Σq − ‖p − q‖₁)/2 holds for any non-negative rows, empty ones too
         overlap = (p.sum(1)[:, None] + q.sum(1)[None, :] - torch.cdist(p, q, p=1)) / 2
         return (1 - overlap).clamp(0, 1)

@@ -96,7 +96,7 @@ def block_eigendecomposition(lap_nrm: torch.Tensor, adjacency: torch.Tensor, nee
 
 
 # --- step 5 -------------------------------------------------------------------------------------------
-def estimate_universe_size(eigenvalues: torch.Tensor, view_sizes, eig_threshold: float = 0.5,
+def _estimate_universe_size(eigenvalues: torch.Tensor, view_sizes, eig_threshold: float = 0.5,
                            distinct: bool = True) -> int:
     """m = number of eigenvalues of L_nrm below the threshold; with `distinct`, at least the largest view
     (every item of a view needs its own object)."""
@@ -115,7 +115,7 @@ def eigenpairs_wanted(view_sizes, num_objects, eig_threshold, distinct) -> tuple
 
 
 # --- step 6 -------------------------------------------------------------------------------------------
-def smallest_eigenvectors(blocks: list[EigenBlocks], n: int, m: int) -> torch.Tensor:
+def _smallest_eigenvectors(blocks: list[EigenBlocks], n: int, m: int) -> torch.Tensor:
     """n×m matrix of the m eigenvectors with smallest eigenvalues, scattered back to item order."""
     values = torch.cat([b.values.reshape(-1) for b in blocks])
     order = torch.sort(values, stable=True).indices[:m]
@@ -137,8 +137,8 @@ def embedding_from_blocks(blocks: list[EigenBlocks], n: int, view_sizes, num_obj
     """Steps 5–6: m (unless given), then the row-normalised n×m embedding."""
     if num_objects is None:
         values = torch.cat([b.values.reshape(-1) for b in blocks])
-        num_objects = estimate_universe_size(values, view_sizes, eig_threshold, distinct)
-    return embed(smallest_eigenvectors(blocks, n, num_objects))
+        num_objects = _estimate_universe_size(values, view_sizes, eig_threshold, distinct)
+    return embed(_smallest_eigenvectors(blocks, n, num_objects))
 
 
 def embed(u0: torch.Tensor) -> torch.Tensor:
@@ -169,7 +169,7 @@ def pick_pivots(u: torch.Tensor, m: int) -> torch.Tensor:
     return pivots
 
 
-def embedding_components(u: torch.Tensor) -> tuple[np.ndarray, list[tuple[torch.Tensor, torch.Tensor]]]:
+def _embedding_components(u: torch.Tensor) -> tuple[np.ndarray, list[tuple[torch.Tensor, torch.Tensor]]]:
     """U is block diagonal up to the order of its rows and columns (each eigenvector lives on one connected
     component): every row's block, and each block's (rows, U restricted to its rows and columns)."""
     n, m = u.shape
@@ -196,8 +196,8 @@ def _groups_of(labels: np.ndarray) -> tuple[np.ndarray, list[torch.Tensor]]:
 
 def pick_pivots_by_component(u: torch.Tensor, m: int) -> torch.Tensor:
     """pick_pivots for a CPU embedding of many items: a pivot's row overlaps only the rows of its own block
-    (`embedding_components`), so each step adds to that block's scores alone (every other row gains exactly 0)."""
-    row_block, blocks = embedding_components(u)
+    (`_embedding_components`), so each step adds to that block's scores alone (every other row gains exactly 0)."""
+    row_block, blocks = _embedding_components(u)
     n = u.shape[0]
     pivots = torch.zeros(m, dtype=torch.long)
     taken = torch.zeros(n, dtype=torch.bool)
@@ -215,7 +215,7 @@ def pick_pivots_by_component(u: torch.Tensor, m: int) -> torch.Tensor:
 
 
 # --- step 8 -------------------------------------------------------------------------------------------
-def pivot_costs(u: torch.Tensor, pivots: torch.Tensor) -> torch.Tensor:
+def _pivot_costs(u: torch.Tensor, pivots: torch.Tensor) -> torch.Tensor:
     """F = 1 − U Cᵀ with C the pivot rows."""
     return 1 - u @ u[pivots].T
 
@@ -270,7 +270,7 @@ def assign_to_pivots(u: torch.Tensor, pivots: torch.Tensor, view_sizes, assignme
                      distinct: bool = True) -> torch.Tensor:
     """Universe id of every item: distinct within each view (greedy or Hungarian), or, without
     distinctness, simply the nearest pivot."""
-    cost = pivot_costs(u, pivots)
+    cost = _pivot_costs(u, pivots)
     if not distinct:
         return cost.argmin(dim=1)
     return greedy_assign(cost, view_sizes) if assignment == "greedy" else hungarian_assign(cost, view_sizes)

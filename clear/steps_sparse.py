@@ -40,7 +40,7 @@ def normalise_laplacian_sparse(laplacian: sp.csr_matrix, degree: np.ndarray) -> 
 
 
 # --- step 4 -------------------------------------------------------------------------------------------
-def dense_blocks(coo: sp.coo_matrix, group: np.ndarray) -> torch.Tensor:
+def _dense_blocks(coo: sp.coo_matrix, group: np.ndarray) -> torch.Tensor:
     """(B, s, s) dense stack of the L_nrm blocks (L_nrm in COO form) of B equally sized components, scattered
     from the nonzeros."""
     bsz, s = group.shape
@@ -62,7 +62,7 @@ def block_eigendecomposition_sparse(lap_nrm: sp.csr_matrix, adjacency: sp.csr_ma
     for group in group_components(component_labels(adjacency)):
         s = group.shape[1]
         if s <= DENSE_BLOCK_MAX:
-            out.append(batched_eigh(dense_blocks(coo, group), torch.from_numpy(group), min(s, need), threshold))
+            out.append(batched_eigh(_dense_blocks(coo, group), torch.from_numpy(group), min(s, need), threshold))
             continue
         for comp in group:
             vals, vecs = subspace_eigh(lap_nrm[comp][:, comp], min(s, need), threshold)

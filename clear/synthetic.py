@@ -6,7 +6,7 @@ import scipy.sparse as sp
 import torch
 
 
-def random_views(num_views: int, num_objects: int, obs_prob: float, rng) -> tuple[np.ndarray, list[int]]:
+def _random_views(num_views: int, num_objects: int, obs_prob: float, rng) -> tuple[np.ndarray, list[int]]:
     """Every view sees each object with probability obs_prob (at least one), in a random order."""
     labels, sizes = [], []
     for _ in range(num_views):
@@ -18,7 +18,7 @@ def random_views(num_views: int, num_objects: int, obs_prob: float, rng) -> tupl
     return np.concatenate(labels), sizes
 
 
-def perturb_edges(rows, cols, n, vid, flip: float, rng):
+def _perturb_edges(rows, cols, n, vid, flip: float, rng):
     """Drop a fraction `flip` of the true cross-view pairs and add as many random wrong ones, so the noisy
     input has precision ≈ recall ≈ 1 − flip."""
     k = int(round(flip * rows.size))
@@ -35,11 +35,11 @@ def permutation_problem(num_views: int, num_objects: int, obs_prob: float = 1.0,
                         seed: int = 0):
     """Dense noisy association graph (n×n, symmetric, 0/1, unit diagonal), view sizes and true labels."""
     rng = np.random.default_rng(seed)
-    labels, sizes = random_views(num_views, num_objects, obs_prob, rng)
+    labels, sizes = _random_views(num_views, num_objects, obs_prob, rng)
     n, vid = labels.size, np.repeat(np.arange(num_views), sizes)
     same = (labels[:, None] == labels[None, :]) & (vid[:, None] != vid[None, :])
     r, c = np.nonzero(np.triu(same, 1))
-    r, c = perturb_edges(r, c, n, vid, flip, rng)
+    r, c = _perturb_edges(r, c, n, vid, flip, rng)
     a = np.zeros((n, n))
     a[r, c] = a[c, r] = 1
     np.fill_diagonal(a, 1)
@@ -63,7 +63,7 @@ def sparse_permutation_problem(num_views: int, view_size: int, num_objects: int,
         dst = members[rng.integers(members.size, size=src.size)]
         ok = vid[src] != vid[dst]
         rows.append(src[ok]), cols.append(dst[ok])
-    r, c = perturb_edges(np.concatenate(rows), np.concatenate(cols), n, vid, flip, rng)
+    r, c = _perturb_edges(np.concatenate(rows), np.concatenate(cols), n, vid, flip, rng)
     a = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n, n)).tocsr()
     a = ((a + a.T) > 0).astype(np.float64)
     return a, [view_size] * num_views, labels

@@ -25,19 +25,19 @@ from .graph import _as_square, association_graph
 from .matching import check_view_sizes, view_index
 from .multiway import match
 
-MAX_PAIR_SAMPLES = 1_000_000   # the histogram rule samples at most this many pairs (fixed seed: reproducible)
+_MAX_PAIR_SAMPLES = 1_000_000   # the histogram rule samples at most this many pairs (fixed seed: reproducible)
 
 
 # --- the histogram rule -------------------------------------------------------------------------------------------
-def cross_view_values(s: torch.Tensor, view_sizes=None) -> np.ndarray:
+def _cross_view_values(s: torch.Tensor, view_sizes=None) -> np.ndarray:
     """Similarities of distinct pairs i < j (of different views when view_sizes is given), at most
     MAX_PAIR_SAMPLES of them (a fixed-seed sample: the choice of τ is reproducible)."""
     n = s.shape[0]
-    if n * (n - 1) // 2 <= MAX_PAIR_SAMPLES:
+    if n * (n - 1) // 2 <= _MAX_PAIR_SAMPLES:
         i, j = torch.triu_indices(n, n, 1, device=s.device)
     else:  # too many pairs to list: a fixed-seed random sample of them
         g = torch.Generator().manual_seed(0)
-        i, j = torch.randint(n, (2, MAX_PAIR_SAMPLES), generator=g).to(s.device)
+        i, j = torch.randint(n, (2, _MAX_PAIR_SAMPLES), generator=g).to(s.device)
         i, j = i[i != j], j[i != j]
     if view_sizes is not None:
         vid = view_index(check_view_sizes(view_sizes, n), device=s.device)
@@ -46,7 +46,7 @@ def cross_view_values(s: torch.Tensor, view_sizes=None) -> np.ndarray:
     return s[i, j].detach().cpu().to(torch.float64).numpy()
 
 
-def freedman_diaconis_histogram(values: np.ndarray, max_bins: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def _freedman_diaconis_histogram(values: np.ndarray, max_bins: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """Histogram with the Freedman–Diaconis bin width 2·IQR·N^(-1/3) (√N bins if the IQR is zero)."""
     lo, hi = float(values.min()), float(values.max())
     q75, q25 = np.percentile(values, [75, 25])
@@ -55,7 +55,7 @@ def freedman_diaconis_histogram(values: np.ndarray, max_bins: int = 1024) -> tup
     return np.histogram(values, bins=int(min(max(bins, 8), max_bins)), range=(lo, hi))
 
 
-def minimum_error_split(counts: np.ndarray, edges: np.ndarray) -> float:
+def _minimum_error_split(counts: np.ndarray, edges: np.ndarray) -> float:
     """Kittler–Illingworth minimum-error threshold: model the histogram as two Gaussians (non-matches,
     matches) with their own weights and spreads, and cut where the fitted Bayes classification error is
     least. Unlike Otsu's method it does not drift toward the big class when matches are rare (≈1/m)."""
@@ -78,13 +78,13 @@ def minimum_error_split(counts: np.ndarray, edges: np.ndarray) -> float:
 def histogram_threshold(sim, view_sizes=None) -> float:
     """Label-free τ, the histogram rule: the minimum-error split (Kittler–Illingworth) of the Freedman–Diaconis histogram of
     the cross-view similarities — the valley between the bulk of non-matching pairs and the tail of matches."""
-    values = cross_view_values(_as_square(sim), view_sizes)
+    values = _cross_view_values(_as_square(sim), view_sizes)
     if values.size < 2:
         raise ValueError("cannot choose τ: fewer than two cross-view pairs (one view?); pass tau explicitly")
     if values.max() - values.min() <= 1e-12:
         raise ValueError(f"cannot choose τ: every cross-view similarity equals {values[0]:.4g}")
-    counts, edges = freedman_diaconis_histogram(values)
-    return minimum_error_split(counts, edges)
+    counts, edges = _freedman_diaconis_histogram(values)
+    return _minimum_error_split(counts, edges)
 
 
 # --- the stability rule ------------------------------------------------------------------------------------------
@@ -98,7 +98,7 @@ class ThresholdChoice:
     unlike_cut: float
 
 
-def pair_mask(view_sizes) -> np.ndarray:
+def _pair_mask(view_sizes) -> np.ndarray:
     """Pairs that may be judged: items of different views (every distinct pair when there is one view)."""
     vid = view_index(view_sizes).numpy()
     mask = vid[:, None] != vid[None, :]
@@ -151,13 +151,13 @@ def stable_threshold(sim, view_sizes, weights=None, step: float = 0.02, upper: f
     w = np.ones(len(s)) if weights is None else np.asarray(weights, np.float64)
     if w.shape != (len(s),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
         raise ValueError(f"weights must be {len(s)} finite non-negative numbers with a positive sum")
-    pairs = pair_mask(sizes)
+    pairs = _pair_mask(sizes)
     cut = otsu_threshold(s[pairs])
     grid = np.round(np.arange(cut, max(upper, cut + step) + 1e-9, step), 6)
     labels = [match(association_graph(s, float(t)), sizes, distinct=distinct, device=dev).labels.cpu().numpy()
               for t in grid]
     ww = w[:, None] * w[None, :] * pairs
-    unlike = np.array([share_unlike(l, s, ww, cut) for l in labels])
+    unlike = np.array([_share_unlike(l, s, ww, cut) for l in labels])
     n = len(grid)
     stability = np.array([np.mean([weighted_ari(labels[i], labels[j], w)
                                    for j in range(max(0, i - reach), min(n, i + reach + 1)) if j != i] or [1.0])
@@ -172,7 +172,7 @@ def stable_threshold(sim, view_sizes, weights=None, step: float = 0.02, upper: f
                            np.array([len(np.unique(x)) for x in labels]), cut)
 
 
-def share_unlike(labels: np.ndarray, s: np.ndarray, pair_weights: np.ndarray, cut: float) -> float:
+def _share_unlike(labels: np.ndarray, s: np.ndarray, pair_weights: np.ndarray, cut: float) -> float:
     """Weighted share of the judged pairs put in one cluster whose similarity is below the unlike cut."""
     together = (labels[:, None] == labels[None, :]) * pair_weights
     total = together.sum()

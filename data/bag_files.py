@@ -9,7 +9,7 @@ from pathlib import Path
 from data.bag_messages import BagError
 
 log = logging.getLogger("shoal.data")
-ROS2_STORAGE = (".mcap", ".db3")
+_ROS2_STORAGE = (".mcap", ".db3")
 
 
 def bag_paths(bag: Path) -> list[Path]:
@@ -21,7 +21,7 @@ def bag_paths(bag: Path) -> list[Path]:
         return [bag]
     ros1 = sorted(p for p in bag.iterdir() if p.is_file() and p.suffix == ".bag")
     ros2 = sorted(p for p in bag.iterdir()
-                  if (p / "metadata.yaml").is_file() or (p.is_file() and p.suffix in ROS2_STORAGE))
+                  if (p / "metadata.yaml").is_file() or (p.is_file() and p.suffix in _ROS2_STORAGE))
     if ros1 and ros2:
         raise BagError(f"{bag}: holds both ROS 1 (.bag) and ROS 2 bags; give one kind per folder")
     if not (ros1 or ros2):

@@ -16,13 +16,13 @@ import numpy as np
 from data.geometry import quaternion_to_rotation
 from data.types import Camera
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-COMPRESSED_DEPTH_HEADER = 12   # ConfigHeader {int32 format; float32 depthQuantA, depthQuantB} before the png
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_COMPRESSED_DEPTH_HEADER = 12   # ConfigHeader {int32 format; float32 depthQuantA, depthQuantB} before the png
 POSE_TYPES = ("Odometry", "PoseStamped", "PoseWithCovarianceStamped", "TransformStamped")
-RAW_KINDS = {"rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "rgba8": (np.uint8, 4), "bgra8": (np.uint8, 4),
+_RAW_KINDS = {"rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "rgba8": (np.uint8, 4), "bgra8": (np.uint8, 4),
              "mono8": (np.uint8, 1), "16uc1": (np.uint16, 1), "mono16": (np.uint16, 1), "32fc1": (np.float32, 1)}
-COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
-DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
+_COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+_DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
 
 
 class BagError(ValueError):
@@ -58,12 +58,12 @@ def camera_from_info(msg) -> Camera:
 
 # ---------------------------------------------------------------- images
 
-def image_array(msg) -> np.ndarray:
+def _image_array(msg) -> np.ndarray:
     """Rows of an Image message as (H, W, C) of its pixel type (row padding in `step` removed)."""
     enc = msg.encoding.lower()
-    if enc not in RAW_KINDS:
+    if enc not in _RAW_KINDS:
         raise UnsupportedEncoding(f"image encoding {msg.encoding!r}")
-    dt, ch = RAW_KINDS[enc]
+    dt, ch = _RAW_KINDS[enc]
     dt = np.dtype(dt).newbyteorder(">" if msg.is_bigendian else "<")
     h, w = int(msg.height), int(msg.width)
     raw = np.frombuffer(np.asarray(msg.data, np.uint8).tobytes(), np.uint8)
@@ -73,7 +73,7 @@ def image_array(msg) -> np.ndarray:
     return rows.copy().view(dt).reshape(h, w, ch).astype(dt.newbyteorder("="))
 
 
-def imdecode(data: bytes, flags: int, what: str) -> np.ndarray:
+def _imdecode(data: bytes, flags: int, what: str) -> np.ndarray:
     """cv2.imdecode that raises ValueError (a counted skip) for bytes that are not an image."""
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
@@ -84,73 +84,73 @@ def imdecode(data: bytes, flags: int, what: str) -> np.ndarray:
     return img
 
 
-def raw_rgb(msg) -> np.ndarray:
+def _raw_rgb(msg) -> np.ndarray:
     enc = msg.encoding.lower()
-    if enc not in COLOUR_ENCODINGS:
-        raise UnsupportedEncoding(f"colour encoding {msg.encoding!r} (supported: {', '.join(COLOUR_ENCODINGS)})")
-    a = image_array(msg)
+    if enc not in _COLOUR_ENCODINGS:
+        raise UnsupportedEncoding(f"colour encoding {msg.encoding!r} (supported: {', '.join(_COLOUR_ENCODINGS)})")
+    a = _image_array(msg)
     a = np.repeat(a, 3, axis=2) if a.shape[2] == 1 else a[..., :3]
     return np.ascontiguousarray(a[..., ::-1] if enc.startswith("bgr") else a)
 
 
-def compressed_rgb(msg) -> np.ndarray:
+def _compressed_rgb(msg) -> np.ndarray:
     """jpeg/png (format 'jpeg', 'png', or image_transport's 'rgb8; jpeg compressed bgr8'): the codec stores
     BGR order, as OpenCV decodes it; grey, alpha and 16-bit pngs become 8-bit RGB."""
     fmt = msg.format.lower()
     if "compresseddepth" in fmt or (fmt.strip() and not any(c in fmt for c in ("jpeg", "jpg", "png"))):
         raise UnsupportedEncoding(f"colour compression format {msg.format!r} (supported: jpeg, png)")
-    bgr = imdecode(bytes(np.asarray(msg.data, np.uint8)), cv2.IMREAD_COLOR, f"{msg.format or 'compressed'} image")
+    bgr = _imdecode(bytes(np.asarray(msg.data, np.uint8)), cv2.IMREAD_COLOR, f"{msg.format or 'compressed'} image")
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def decode_rgb(msg, msgtype: str) -> np.ndarray:
     """(H, W, 3) uint8 RGB of an Image or CompressedImage message."""
-    return compressed_rgb(msg) if short_type(msgtype) == "CompressedImage" else raw_rgb(msg)
+    return _compressed_rgb(msg) if short_type(msgtype) == "CompressedImage" else _raw_rgb(msg)
 
 
-def valid_depth(d: np.ndarray) -> np.ndarray:
+def _valid_depth(d: np.ndarray) -> np.ndarray:
     """float32 metres, NaN/inf/≤0 → 0 (no depth)."""
     d = np.asarray(d, np.float32)
     return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
 
-def raw_depth(msg) -> np.ndarray:
-    if msg.encoding.lower() not in DEPTH_ENCODINGS:
+def _raw_depth(msg) -> np.ndarray:
+    if msg.encoding.lower() not in _DEPTH_ENCODINGS:
         raise UnsupportedEncoding(f"depth encoding {msg.encoding!r} (supported: 16UC1, mono16 in mm; 32FC1 in m)")
-    a = image_array(msg)[..., 0]
-    return valid_depth(a.astype(np.float32) * (np.float32(0.001) if a.dtype == np.uint16 else np.float32(1.0)))
+    a = _image_array(msg)[..., 0]
+    return _valid_depth(a.astype(np.float32) * (np.float32(0.001) if a.dtype == np.uint16 else np.float32(1.0)))
 
 
-def compressed_depth(msg) -> np.ndarray:
+def _compressed_depth(msg) -> np.ndarray:
     """image_transport's compressedDepth ('16UC1; compressedDepth png', '32FC1; compressedDepth'): a 16-bit png
     after a 12-byte ConfigHeader. 16UC1: the png holds millimetres. 32FC1: quantised inverse depth v,
     depth = depthQuantA / (v - depthQuantB), v = 0 → no depth. A png without the header (the oldest
     recorders) is read as millimetres. A plain 16-bit png ('16UC1; png compressed') is millimetres too."""
     fmt = msg.format.lower()
     enc, cdepth = fmt.split(";")[0].strip(), "compresseddepth" in fmt
-    if "rvl" in fmt or enc not in DEPTH_ENCODINGS or not (cdepth or ("png" in fmt and enc != "32fc1")):
+    if "rvl" in fmt or enc not in _DEPTH_ENCODINGS or not (cdepth or ("png" in fmt and enc != "32fc1")):
         raise UnsupportedEncoding(f"depth compression format {msg.format!r} (supported: 16UC1 or 32FC1 with "
                                   "compressedDepth png, or 16UC1 png)")
     data = bytes(np.asarray(msg.data, np.uint8))
-    header = cdepth and not data.startswith(PNG_SIGNATURE)
-    if header and len(data) <= COMPRESSED_DEPTH_HEADER:
+    header = cdepth and not data.startswith(_PNG_SIGNATURE)
+    if header and len(data) <= _COMPRESSED_DEPTH_HEADER:
         raise ValueError(f"compressedDepth message of {len(data)} bytes has no image after its header")
-    v = imdecode(data[COMPRESSED_DEPTH_HEADER:] if header else data, cv2.IMREAD_UNCHANGED, msg.format)
+    v = _imdecode(data[_COMPRESSED_DEPTH_HEADER:] if header else data, cv2.IMREAD_UNCHANGED, msg.format)
     if v.ndim != 2 or v.dtype != np.uint16:
         raise ValueError(f"{msg.format}: png is {v.dtype} with shape {v.shape}, expected 16-bit single-channel")
     if enc != "32fc1":
-        return valid_depth(v.astype(np.float32) * np.float32(0.001))
+        return _valid_depth(v.astype(np.float32) * np.float32(0.001))
     if not header:
         raise ValueError(f"{msg.format}: 32FC1 depth without the quantisation header")
     qa, qb = struct.unpack_from("<ff", data, 4)
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.float32(qa) / (v.astype(np.float32) - np.float32(qb))
-    return valid_depth(np.where(v > 0, d, 0.0))
+    return _valid_depth(np.where(v > 0, d, 0.0))
 
 
 def decode_depth(msg, msgtype: str) -> np.ndarray:
     """(H, W) float32 metres, 0 = no depth, of an Image or compressedDepth CompressedImage message."""
-    return compressed_depth(msg) if short_type(msgtype) == "CompressedImage" else raw_depth(msg)
+    return _compressed_depth(msg) if short_type(msgtype) == "CompressedImage" else _raw_depth(msg)
 
 
 # ---------------------------------------------------------------- poses

@@ -66,7 +66,7 @@ class CameraResponse:
         return self.gain == (1.0, 1.0, 1.0) and self.exposure == 1.0 and self.gamma == 1.0
 
 
-def robot_rng(seed: int, name: str, what: int) -> np.random.Generator:
+def _robot_rng(seed: int, name: str, what: int) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(name.encode()), what])
 
 
@@ -75,10 +75,10 @@ def draw_cameras(spread: CameraSpread, names: list[str], seed: int) -> dict[str,
     if spread.off:
         return {n: None for n in names}
     n_low = int(round(spread.low_res_share * len(names)))
-    low = set(sorted(names, key=lambda n: robot_rng(seed, n, 1).random())[:n_low])
+    low = set(sorted(names, key=lambda n: _robot_rng(seed, n, 1).random())[:n_low])
     out = {}
     for n in names:
-        u = robot_rng(seed, n, 0).uniform(-1.0, 1.0, 5)
+        u = _robot_rng(seed, n, 0).uniform(-1.0, 1.0, 5)
         out[n] = CameraResponse(tuple(float(1.0 + spread.gain * x) for x in u[:3]), float(1.0 + spread.exposure * u[3]),
                                 float((1.0 + spread.gamma) ** u[4]), spread.low_res_scale if n in low else 1.0)
     return out
@@ -127,7 +127,7 @@ class DriftConfig:
 
 def drifted_poses(poses: np.ndarray, cfg: DriftConfig, seed: int, name: str) -> np.ndarray:
     """(F, 4, 4) poses as the robot estimates them by dead reckoning from its true poses (F, 4, 4)."""
-    rng = robot_rng(seed, name, 2)
+    rng = _robot_rng(seed, name, 2)
     bias = np.radians(cfg.heading_bias_deg) * rng.standard_normal()
     scale = 1.0 + cfg.speed_scale_pct / 100.0 * rng.standard_normal()
     c, s = np.cos(bias), np.sin(bias)

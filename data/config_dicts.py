@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Sequence
 
 
-def known_fields(cls, d, what: str) -> dict:
+def _known_fields(cls, d, what: str) -> dict:
     """`d` as keyword arguments of dataclass `cls`; ValueError if it is not an object or names a field `cls` lacks."""
     if not isinstance(d, dict):
         raise ValueError(f"{what} settings must be an object, got {type(d).__name__}")
@@ -19,7 +19,7 @@ def known_fields(cls, d, what: str) -> dict:
     return dict(d)
 
 
-def parse_value(text: str):
+def _parse_value(text: str):
     """A JSON literal (8, 0.5, true, null, [1, 2], {"a": 1}); anything else is the plain string."""
     try:
         return json.loads(text)
@@ -30,17 +30,17 @@ def parse_value(text: str):
 def config_from_dict(cls, d, what: str):
     """A config dataclass from a JSON object: its defaults with the object's settings, nested objects into nested
     configs, every value checked against the type of the default it replaces, unknown keys refused."""
-    return coerce(cls(), known_fields(cls, d, what), what)
+    return _coerce(cls(), _known_fields(cls, d, what), what)
 
 
-def coerce(current, value, key: str):
+def _coerce(current, value, key: str):
     """`value` in the type of the setting it replaces (a nested config from an object, its fields checked)."""
     if is_dataclass(current):
         if not isinstance(value, dict):
             raise ValueError(f"{key}: expected an object of {type(current).__name__} settings, got {value!r}")
-        known_fields(type(current), value, key.rsplit(".", 1)[-1])
+        _known_fields(type(current), value, key.rsplit(".", 1)[-1])
         # one replace for the whole object: its checks see the final combination, not each step
-        return replace(current, **{k: coerce(getattr(current, k), v, f"{key}.{k}") for k, v in value.items()})
+        return replace(current, **{k: _coerce(getattr(current, k), v, f"{key}.{k}") for k, v in value.items()})
     if current is None or value is None:
         return value
     if isinstance(current, bool) or isinstance(value, bool):
@@ -58,7 +58,7 @@ def coerce(current, value, key: str):
     return value
 
 
-def set_path(cfg, path: Sequence[str], value, key: str):
+def _set_path(cfg, path: Sequence[str], value, key: str):
     """cfg with the setting at `path` replaced (nested configs rebuilt, never mutated; their checks run again)."""
     if not is_dataclass(cfg):
         raise ValueError(f"{key}: {type(cfg).__name__} has no settings")
@@ -66,17 +66,17 @@ def set_path(cfg, path: Sequence[str], value, key: str):
     if path[0] not in names:
         raise ValueError(f"unknown setting {key!r}: {type(cfg).__name__} has {', '.join(names)}")
     current = getattr(cfg, path[0])
-    new = set_path(current, path[1:], value, key) if len(path) > 1 else coerce(current, value, key)
+    new = _set_path(current, path[1:], value, key) if len(path) > 1 else _coerce(current, value, key)
     return replace(cfg, **{path[0]: new})
 
 
 def apply_overrides(cfg, assignments: Sequence[str]):
-    """cfg with every 'a.b.c=value' applied in order (value parsed by `parse_value`)."""
+    """cfg with every 'a.b.c=value' applied in order (value parsed by `_parse_value`)."""
     for a in assignments:
         key, sep, text = a.partition("=")
         if not sep or not key:
             raise ValueError(f"override {a!r} is not key=value (e.g. model.num_topics=8)")
-        cfg = set_path(cfg, key.strip().split("."), parse_value(text.strip()), key.strip())
+        cfg = _set_path(cfg, key.strip().split("."), _parse_value(text.strip()), key.strip())
     return cfg
 
 

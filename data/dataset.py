@@ -33,9 +33,9 @@ from torch.utils.data import IterableDataset, get_worker_info
 from data.geometry import quaternion_to_rotation, rotation_to_quaternion
 from data.types import UNLABELLED, Camera, Frame
 
-FORMAT = "shoal-rgbd/1"
-POSE_HEADER = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
-TRUE_POSES = "poses_true.csv"
+_FORMAT = "shoal-rgbd/1"
+_POSE_HEADER = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+_TRUE_POSES = "poses_true.csv"
 log = logging.getLogger("shoal.data")
 
 
@@ -56,7 +56,7 @@ def pose_row(index: int, t: float, pose: np.ndarray) -> list:
     return [index, repr(float(t)), *(repr(float(v)) for v in pose[:3, 3]), *(repr(float(v)) for v in q)]
 
 
-def parse_pose_row(row: list) -> tuple[int, float, np.ndarray]:
+def _parse_pose_row(row: list) -> tuple[int, float, np.ndarray]:
     """ValueError for a malformed row (wrong length, not numbers, zero quaternion)."""
     if len(row) != 9:
         raise ValueError(f"expected 9 columns, got {len(row)}")
@@ -77,14 +77,14 @@ def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], dict[in
         raise ValueError(f"{path}: missing poses.csv")
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
-    if not rows or [c.strip() for c in rows[0]] != POSE_HEADER:
-        raise ValueError(f"{path}: header must be {','.join(POSE_HEADER)}")
+    if not rows or [c.strip() for c in rows[0]] != _POSE_HEADER:
+        raise ValueError(f"{path}: header must be {','.join(_POSE_HEADER)}")
     poses, bad = {}, {}
     for n, row in enumerate(rows[1:], start=2):
         if not row:
             continue
         try:
-            idx, t, pose = parse_pose_row(row)
+            idx, t, pose = _parse_pose_row(row)
             poses[idx] = (t, pose)
         except ValueError as e:
             log.warning("%s line %d: bad pose row (%s), skipped", path, n, e)
@@ -96,19 +96,19 @@ def read_poses(path: Path) -> tuple[dict[int, tuple[float, np.ndarray]], dict[in
 
 # ---------------------------------------------------------------- writing
 
-def encode_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+def _encode_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
     """uint16 depth units; non-finite, ≤ 0 or out-of-range depth becomes 0 (= no depth), never a clipped value."""
     d = np.asarray(depth, np.float64) / depth_scale
     ok = np.isfinite(d) & (d > 0) & (d < 65535.5)
     return np.where(ok, np.round(np.where(ok, d, 0)), 0).astype(np.uint16)
 
 
-def label_dtype(classes: Optional[list], labels: np.ndarray) -> type:
+def _label_dtype(classes: Optional[list], labels: np.ndarray) -> type:
     n = len(classes) if classes else int(labels.max(initial=0)) + 1
     return np.uint8 if n < 255 else np.uint16
 
 
-def encode_labels(labels: np.ndarray, dtype: type) -> np.ndarray:
+def _encode_labels(labels: np.ndarray, dtype: type) -> np.ndarray:
     top = np.iinfo(dtype).max
     lab = np.asarray(labels)
     if lab.max(initial=0) >= top:
@@ -116,24 +116,24 @@ def encode_labels(labels: np.ndarray, dtype: type) -> np.ndarray:
     return np.where(lab < 0, top, lab).astype(dtype)
 
 
-WRITER_THREADS = 2   # PNG encoders beside the frame producer (2 cores here)
+_WRITER_THREADS = 2   # PNG encoders beside the frame producer (2 cores here)
 
 
-def write_png(path: Path, img: np.ndarray) -> None:
+def _write_png(path: Path, img: np.ndarray) -> None:
     if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise ValueError(f"could not write {path}")
 
 
-def write_frame(sdir: Path, frame: Frame, depth_scale: float, ldtype: Optional[type]) -> None:
+def _write_frame(sdir: Path, frame: Frame, depth_scale: float, ldtype: Optional[type]) -> None:
     name = f"{frame.index:06d}.png"
-    write_png(sdir / "rgb" / name, cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2BGR))
-    write_png(sdir / "depth" / name, encode_depth(frame.depth, depth_scale))
+    _write_png(sdir / "rgb" / name, cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2BGR))
+    _write_png(sdir / "depth" / name, _encode_depth(frame.depth, depth_scale))
     if frame.labels is not None:
         (sdir / "labels").mkdir(exist_ok=True)
-        write_png(sdir / "labels" / name, encode_labels(frame.labels, ldtype or label_dtype(None, frame.labels)))
+        _write_png(sdir / "labels" / name, _encode_labels(frame.labels, ldtype or _label_dtype(None, frame.labels)))
 
 
-def check_labelled(sdir: Path, frame: Frame, labelled: Optional[bool]) -> bool:
+def _check_labelled(sdir: Path, frame: Frame, labelled: Optional[bool]) -> bool:
     """Whether the stream is labelled (fixed by its first frame). A reader skips a labelled stream's frames
     that lack a label PNG, so a stream mixing both is refused here rather than silently losing frames."""
     has = frame.labels is not None
@@ -143,7 +143,7 @@ def check_labelled(sdir: Path, frame: Frame, labelled: Optional[bool]) -> bool:
     return has
 
 
-def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classes: Optional[list],
+def _write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classes: Optional[list],
                  progress: Optional[Callable[[int], None]] = None) -> Optional[Camera]:
     """Write one stream; returns the camera of its frames (all frames must share it)."""
     (sdir / "rgb").mkdir(parents=True, exist_ok=True)
@@ -153,9 +153,9 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
     # PNG encoding (cv2 releases the GIL) overlaps with producing the next frame: the renderer's speed, not
     # the encoder's, sets the pace. A bounded queue keeps memory flat; a failed write surfaces at the next frame.
     pending: collections.deque = collections.deque()
-    with open(sdir / "poses.csv", "w", newline="") as f, ThreadPoolExecutor(max_workers=WRITER_THREADS) as pool:
+    with open(sdir / "poses.csv", "w", newline="") as f, ThreadPoolExecutor(max_workers=_WRITER_THREADS) as pool:
         w = csv.writer(f)
-        w.writerow(POSE_HEADER)
+        w.writerow(_POSE_HEADER)
         for n, fr in enumerate(frames):
             camera = camera or fr.camera
             if fr.camera != camera:
@@ -163,9 +163,9 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
             if not fr.t > last_t:
                 raise ValueError(f"{sdir.name} frame {fr.index}: time stamp {fr.t} not after {last_t}")
             last_t = fr.t
-            labelled = check_labelled(sdir, fr, labelled)
-            pending.append(pool.submit(write_frame, sdir, fr, depth_scale, ldtype))
-            while len(pending) > 2 * WRITER_THREADS or (pending and pending[0].done()):
+            labelled = _check_labelled(sdir, fr, labelled)
+            pending.append(pool.submit(_write_frame, sdir, fr, depth_scale, ldtype))
+            while len(pending) > 2 * _WRITER_THREADS or (pending and pending[0].done()):
                 pending.popleft().result()
             w.writerow(pose_row(fr.index, fr.t, fr.pose))
             if n > 0 and (fr.true_pose is not None) != bool(true_rows):
@@ -177,14 +177,14 @@ def write_stream(sdir: Path, frames: Iterable[Frame], depth_scale: float, classe
         while pending:
             pending.popleft().result()
     if true_rows:
-        with open(sdir / TRUE_POSES, "w", newline="") as f:
-            csv.writer(f).writerows([POSE_HEADER, *true_rows])
+        with open(sdir / _TRUE_POSES, "w", newline="") as f:
+            csv.writer(f).writerows([_POSE_HEADER, *true_rows])
     return camera
 
 
-def write_info(root: Path, name: str, camera: Camera, depth_scale: float, streams: list,
+def _write_info(root: Path, name: str, camera: Camera, depth_scale: float, streams: list,
                classes: Optional[list]) -> None:
-    info = {"format": FORMAT, "name": name, "camera": camera.to_dict(), "depth_scale": depth_scale,
+    info = {"format": _FORMAT, "name": name, "camera": camera.to_dict(), "depth_scale": depth_scale,
             "streams": list(streams)}
     if classes is not None:
         info["classes"] = list(classes)
@@ -212,13 +212,13 @@ def write_dataset(root, streams: Mapping[str, Iterable[Frame]], name: str = "", 
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", sname):
             raise ValueError(f"stream name {sname!r}: use letters, digits, _ . - only")
         cb = (lambda n, s=sname: progress(s, n)) if progress else None
-        cam = write_stream(root / sname, frames, depth_scale, classes, cb)
+        cam = _write_stream(root / sname, frames, depth_scale, classes, cb)
         camera = camera or cam
         if cam is not None and cam != camera:
             raise ValueError(f"stream {sname}: camera {cam} differs from the dataset camera {camera}")
     if camera is None:
         raise ValueError(f"{root}: no frames written and no camera given")
-    write_info(root, name or root.name, camera, depth_scale, list(streams), classes)
+    _write_info(root, name or root.name, camera, depth_scale, list(streams), classes)
     return read_info(root)
 
 
@@ -230,11 +230,11 @@ def read_info(root) -> DatasetInfo:
     try:
         d = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ValueError(f"{path}: missing (not a {FORMAT} dataset, or writing did not finish)") from None
+        raise ValueError(f"{path}: missing (not a {_FORMAT} dataset, or writing did not finish)") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
-    if d.get("format") != FORMAT:
-        raise ValueError(f"{path}: format is {d.get('format')!r}, expected {FORMAT!r}")
+    if d.get("format") != _FORMAT:
+        raise ValueError(f"{path}: format is {d.get('format')!r}, expected {_FORMAT!r}")
     try:
         scale = float(d["depth_scale"])
         streams = [str(s) for s in d["streams"]]
@@ -246,7 +246,7 @@ def read_info(root) -> DatasetInfo:
     return DatasetInfo(root, str(d.get("name", root.name)), camera, scale, d.get("classes"), streams)
 
 
-def frame_number(p: Path) -> Optional[int]:
+def _frame_number(p: Path) -> Optional[int]:
     return int(p.stem) if p.stem.isdigit() else None
 
 
@@ -261,7 +261,7 @@ def check_depth(depth: Optional[np.ndarray], camera: Camera) -> Optional[str]:
     return None
 
 
-def check_rgb(raw: Optional[np.ndarray], camera: Camera) -> Optional[str]:
+def _check_rgb(raw: Optional[np.ndarray], camera: Camera) -> Optional[str]:
     """Reason an RGB PNG read unchanged is unusable, or None. Grey or 16-bit images are refused, not
     silently converted; a 4th (alpha) channel is allowed and dropped, as the bag importer does."""
     if raw is None:
@@ -273,7 +273,7 @@ def check_rgb(raw: Optional[np.ndarray], camera: Camera) -> Optional[str]:
     return None
 
 
-def decode_labels(raw: np.ndarray) -> Optional[np.ndarray]:
+def _decode_labels(raw: np.ndarray) -> Optional[np.ndarray]:
     if raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
         return None
     top = np.iinfo(raw.dtype).max
@@ -293,7 +293,7 @@ class StreamDataset(IterableDataset):
         if stream not in self.info.streams:
             raise ValueError(f"{self.info.root}: no stream {stream!r}; streams: {self.info.streams}")
         self.stream, self.dir, self.load_labels, self.load_rgb = stream, self.info.root / stream, load_labels, load_rgb
-        self.pose_file = TRUE_POSES if true_poses and (self.dir / TRUE_POSES).is_file() else "poses.csv"
+        self.pose_file = _TRUE_POSES if true_poses and (self.dir / _TRUE_POSES).is_file() else "poses.csv"
         self.skipped: Counter = Counter()
 
     def skip(self, n: int, key: str, detail: str = "", file: Optional[Path] = None) -> None:
@@ -303,7 +303,7 @@ class StreamDataset(IterableDataset):
                     f": {detail}" if detail else "", f" ({file})" if file else "")
 
     def frame_numbers(self, poses: dict, bad_rows: Mapping[int, str]) -> list[int]:
-        files = {frame_number(p) for p in (self.dir / "rgb").glob("*.png")} - {None}
+        files = {_frame_number(p) for p in (self.dir / "rgb").glob("*.png")} - {None}
         return sorted(files | set(poses) | set(bad_rows))
 
     def load(self, n: int, poses: dict, bad_rows: Mapping[int, str]) -> Optional[Frame]:
@@ -316,7 +316,7 @@ class StreamDataset(IterableDataset):
         bgr = None
         if self.load_rgb:   # the ground truth needs depth and labels only: the colour PNG is 2/3 of its reads
             bgr = cv2.imread(str(rgb_path), cv2.IMREAD_UNCHANGED) if rgb_path.is_file() else None
-            bad = check_rgb(bgr, cam)
+            bad = _check_rgb(bgr, cam)
             if bad:
                 return self.skip(n, "bad rgb", bad, rgb_path)
         raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED) if depth_path.is_file() else None
@@ -331,7 +331,7 @@ class StreamDataset(IterableDataset):
             raw_l = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED) if lab_path.is_file() else None
             if raw_l is None:
                 return self.skip(n, "bad labels", "missing or unreadable", lab_path)
-            labels = decode_labels(raw_l)
+            labels = _decode_labels(raw_l)
             if labels is None or labels.shape != (cam.height, cam.width):
                 return self.skip(n, "bad labels", "wrong size or type", lab_path)
             if self.info.classes and labels.max() >= len(self.info.classes):

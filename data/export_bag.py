@@ -30,15 +30,15 @@ from data.dataset import StreamDataset
 from data.geometry import rotation_to_quaternion
 from data.types import Camera, Frame
 
-DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
-TOPICS = {"rgb": "/camera/color/image_raw/compressed", "depth": DEPTH_TOPIC, "pose": "/odom",
+_DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
+TOPICS = {"rgb": "/camera/color/image_raw/compressed", "depth": _DEPTH_TOPIC, "pose": "/odom",
           "camera_info": "/camera/color/camera_info"}
-OPTICAL = "camera_optical_frame"
+_OPTICAL = "camera_optical_frame"
 # a downward-looking camera ahead of and below the vehicle's centre (pitched 80°, a little yawed), then the usual
 # link → optical rotation (z forward, x right, y down): non-trivial, so a lost /tf_static shows in the poses
 CHAIN = (("base_link", "camera_link", rigid((0.30, 0.02, -0.12), (0.0, 0.6427876, 0.0, 0.7660444))
           @ rigid((0, 0, 0), (0.0, 0.0, 0.0436194, 0.9990482))),
-         ("camera_link", OPTICAL, rigid((0.0, 0.015, 0.0), (-0.5, 0.5, -0.5, 0.5))))
+         ("camera_link", _OPTICAL, rigid((0.0, 0.015, 0.0), (-0.5, 0.5, -0.5, 0.5))))
 T_BODY_CAMERA = CHAIN[0][2] @ CHAIN[1][2]
 
 
@@ -53,7 +53,7 @@ class ExportConfig:
 def topics(cfg: ExportConfig) -> dict:
     """The bag's topics by role (the names shoal-map --bag and import_bag take)."""
     rgb = "/camera/color/image_raw" + ("" if cfg.colour == "raw" else "/compressed")
-    return {**TOPICS, "rgb": rgb, "depth": DEPTH_TOPIC + ("/compressedDepth" if cfg.depth == "compressed" else "")}
+    return {**TOPICS, "rgb": rgb, "depth": _DEPTH_TOPIC + ("/compressedDepth" if cfg.depth == "compressed" else "")}
 
 
 def typestore(ros1: bool):
@@ -82,18 +82,18 @@ class Messages:
         mats = zip(("D", "K", "R", "P") if self.ros1 else ("d", "k", "r", "p"),
                    (np.zeros(5), np.array(k, np.float64), np.eye(3).ravel(), np.array(p, np.float64)))
         roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        return T["sensor_msgs/msg/CameraInfo"](header=self.header(t, OPTICAL), height=c.height, width=c.width,
+        return T["sensor_msgs/msg/CameraInfo"](header=self.header(t, _OPTICAL), height=c.height, width=c.width,
                                                distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi,
                                                **dict(mats))
 
     def image(self, t: float, encoding: str, a: np.ndarray):
         a = np.ascontiguousarray(a)
-        return self.T["sensor_msgs/msg/Image"](header=self.header(t, OPTICAL), height=a.shape[0], width=a.shape[1],
+        return self.T["sensor_msgs/msg/Image"](header=self.header(t, _OPTICAL), height=a.shape[0], width=a.shape[1],
                                                encoding=encoding, is_bigendian=0, step=a.nbytes // a.shape[0],
                                                data=a.view(np.uint8).ravel())
 
     def compressed(self, t: float, fmt: str, data: bytes):
-        return self.T["sensor_msgs/msg/CompressedImage"](header=self.header(t, OPTICAL), format=fmt,
+        return self.T["sensor_msgs/msg/CompressedImage"](header=self.header(t, _OPTICAL), format=fmt,
                                                          data=np.frombuffer(data, np.uint8))
 
     def pose(self, m: np.ndarray):
@@ -128,7 +128,7 @@ def encode(img: np.ndarray, ext: str, params=()) -> bytes:
     return buf.tobytes()
 
 
-def colour_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, object]:
+def _colour_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, object]:
     bgr = np.ascontiguousarray(fr.rgb[..., ::-1])   # what image_transport's codecs store
     if cfg.colour == "raw":
         return "sensor_msgs/msg/Image", m.image(fr.t, "rgb8", fr.rgb)
@@ -137,7 +137,7 @@ def colour_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, obje
     return "sensor_msgs/msg/CompressedImage", m.compressed(fr.t, f"rgb8; {cfg.colour} compressed bgr8", data)
 
 
-def depth_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, object]:
+def _depth_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, object]:
     d = np.where(np.isfinite(fr.depth), fr.depth, 0.0)
     mm = np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
     if cfg.depth == "raw":
@@ -147,15 +147,15 @@ def depth_message(m: Messages, fr: Frame, cfg: ExportConfig) -> tuple[str, objec
     return "sensor_msgs/msg/CompressedImage", m.compressed(fr.t, "16UC1; compressedDepth png", data)
 
 
-def frame_messages(m: Messages, fr: Frame, cfg: ExportConfig, names: dict):
+def _frame_messages(m: Messages, fr: Frame, cfg: ExportConfig, names: dict):
     """(topic, msgtype, msg) of one frame, all stamped at its time, as a driver and the odometry publish them."""
     yield names["camera_info"], "sensor_msgs/msg/CameraInfo", m.camera_info(fr.t, fr.camera)
-    yield (names["rgb"], *colour_message(m, fr, cfg))
-    yield (names["depth"], *depth_message(m, fr, cfg))
+    yield (names["rgb"], *_colour_message(m, fr, cfg))
+    yield (names["depth"], *_depth_message(m, fr, cfg))
     yield names["pose"], "nav_msgs/msg/Odometry", m.odometry(fr.t, fr.pose @ np.linalg.inv(T_BODY_CAMERA))
 
 
-def open_writer(out: Path, storage: str):
+def _open_writer(out: Path, storage: str):
     if storage == "ros1":
         from rosbags.rosbag1 import Writer
         return Writer(out)
@@ -176,7 +176,7 @@ def export_bag(dataset, stream: str, out, cfg: ExportConfig = ExportConfig(), ma
     ts, names, n = typestore(ros1), topics(cfg), 0
     m, ser = Messages(ts, ros1), (ts.serialize_ros1 if ros1 else ts.serialize_cdr)
     frames = StreamDataset(dataset, stream, load_labels=False)
-    with open_writer(out, cfg.storage) as w:
+    with _open_writer(out, cfg.storage) as w:
         conns = {}
 
         def write(topic: str, msgtype: str, msg, t: float, **kw) -> None:
@@ -187,7 +187,7 @@ def export_bag(dataset, stream: str, out, cfg: ExportConfig = ExportConfig(), ma
             if n == 0:   # latched once at the start, as robot_state_publisher does
                 write("/tf_static", "tf2_msgs/msg/TFMessage", m.tf_static(fr.t), fr.t,
                       **(dict(latching=1) if ros1 else {}))
-            for topic, msgtype, msg in frame_messages(m, fr, cfg, names):
+            for topic, msgtype, msg in _frame_messages(m, fr, cfg, names):
                 write(topic, msgtype, msg, fr.t)
             n += 1
     if n == 0:

@@ -40,7 +40,7 @@ from data.dataset import DatasetInfo, check_depth, require_new_output, write_dat
 from data.types import Camera, Frame
 
 log = logging.getLogger("shoal.data")
-TOPIC_TYPES = {"rgb": ("Image", "CompressedImage"), "depth": ("Image", "CompressedImage"), "pose": POSE_TYPES,
+_TOPIC_TYPES = {"rgb": ("Image", "CompressedImage"), "depth": ("Image", "CompressedImage"), "pose": POSE_TYPES,
                "camera_info": ("CameraInfo",), "tf_static": ("TFMessage",)}
 
 
@@ -59,7 +59,7 @@ class BagImportConfig:
     camera_frame: str = ""            # '' = the colour images' header.frame_id
 
 
-def check_topics(reader, cfg: BagImportConfig, bag: Path) -> dict:
+def _check_topics(reader, cfg: BagImportConfig, bag: Path) -> dict:
     """{role: connection list} (tf_static: [] when the bag has none); BagError naming a missing topic (listing
     what the bag holds) or a topic of the wrong type."""
     have = {c.topic: c.msgtype for c in reader.connections}
@@ -70,9 +70,9 @@ def check_topics(reader, cfg: BagImportConfig, bag: Path) -> dict:
         raise BagError(f"{bag}: topic(s) not in bag: {', '.join(missing)}; available topics:\n  {listing}")
     want["tf_static"] = cfg.tf_static
     for role, topic in want.items():
-        if topic in have and short_type(have[topic]) not in TOPIC_TYPES[role]:
+        if topic in have and short_type(have[topic]) not in _TOPIC_TYPES[role]:
             raise BagError(f"{bag}: {role} topic {topic} is {have[topic]}, need one of "
-                           f"{', '.join(TOPIC_TYPES[role])}")
+                           f"{', '.join(_TOPIC_TYPES[role])}")
     return {role: [c for c in reader.connections if c.topic == t] for role, t in want.items()}
 
 
@@ -89,7 +89,7 @@ def nearest(stamps: np.ndarray, t: float) -> tuple[int, float]:
 
 
 @dataclass
-class DepthIndex:
+class _DepthIndex:
     """Depth messages by time: sorted stamps and the raw (still serialised) messages, decoded only when an
     RGB frame pairs with one, so a long bag's depth images are never all held decoded in memory."""
     stamps: np.ndarray
@@ -105,9 +105,9 @@ class DepthIndex:
 
 
 @dataclass
-class SideTopics:
+class _SideTopics:
     camera: Camera
-    depth: DepthIndex
+    depth: _DepthIndex
     pose_t: np.ndarray       # sorted stamps
     pose_m: np.ndarray       # (N, 4, 4) T_world_body
     body_frame: str          # of the first pose message; '' when its type names none
@@ -115,7 +115,7 @@ class SideTopics:
     tf: StaticTransforms
 
 
-def read_side_topics(reader, conns: dict, skipped: Counter, bag: Path) -> SideTopics:
+def _read_side_topics(reader, conns: dict, skipped: Counter, bag: Path) -> _SideTopics:
     """Camera info, depth index, poses and static transforms, in one pass over the bag."""
     camera, d_t, d_raw, p_t, p_m, frames, tf = None, [], [], [], [], {}, StaticTransforms()
     roles = {c.topic: role for role in ("camera_info", "depth", "pose", "tf_static") for c in conns[role]}
@@ -143,12 +143,12 @@ def read_side_topics(reader, conns: dict, skipped: Counter, bag: Path) -> SideTo
     if camera is None:
         raise BagError(f"{bag}: no readable CameraInfo message on {conns['camera_info'][0].topic}")
     od, op = np.argsort(d_t, kind="stable"), np.argsort(p_t, kind="stable")
-    return SideTopics(camera, DepthIndex(np.asarray(d_t, np.float64)[od], [d_raw[i] for i in od]),
+    return _SideTopics(camera, _DepthIndex(np.asarray(d_t, np.float64)[od], [d_raw[i] for i in od]),
                       np.asarray(p_t, np.float64)[op], np.asarray(p_m).reshape(-1, 4, 4)[op],
                       frames.get("body", ""), frames.get("depth", ""), tf)
 
 
-def colour_frame(reader, conns: dict) -> str:
+def _colour_frame(reader, conns: dict) -> str:
     """header.frame_id of the first colour message that deserialises ('' when none does)."""
     from rosbags.highlevel import AnyReaderError
     for conn, _, raw in reader.messages(connections=conns["rgb"]):
@@ -159,9 +159,9 @@ def colour_frame(reader, conns: dict) -> str:
     return ""
 
 
-def camera_extrinsic(reader, conns: dict, cfg: BagImportConfig, side: SideTopics, bag: Path) -> np.ndarray:
+def _camera_extrinsic(reader, conns: dict, cfg: BagImportConfig, side: _SideTopics, bag: Path) -> np.ndarray:
     """T_body_camera: --body-to-camera, else composed from the static transforms (see data/bag_tf.py)."""
-    camera = frame_name(cfg.camera_frame) or colour_frame(reader, conns)
+    camera = frame_name(cfg.camera_frame) or _colour_frame(reader, conns)
     if side.depth_frame and camera and side.depth_frame != camera:
         log.warning("%s: depth is in frame %r, colour in %r: depth must be registered to colour (e.g. "
                     "aligned_depth_to_color), pixels are paired one to one", bag, side.depth_frame, camera)
@@ -173,7 +173,7 @@ def camera_extrinsic(reader, conns: dict, cfg: BagImportConfig, side: SideTopics
 
 # ---------------------------------------------------------------- frames
 
-def paired_frames(reader, conns: dict, cfg: BagImportConfig, side: SideTopics, extr: np.ndarray,
+def _paired_frames(reader, conns: dict, cfg: BagImportConfig, side: _SideTopics, extr: np.ndarray,
                   skipped: Counter, bag: Path) -> Iterator[Frame]:
     """Frames of the RGB topic paired with the nearest depth image and pose; skips counted into `skipped`.
     Reads from `reader`, which the caller keeps open while this is consumed."""
@@ -240,10 +240,10 @@ def import_bag(bag, out, cfg: BagImportConfig, name: str = "") -> tuple[DatasetI
     skipped: Counter = Counter()
     try:
         with open_reader(bag) as reader:
-            conns = check_topics(reader, cfg, bag)
-            side = read_side_topics(reader, conns, skipped, bag)
-            extr = camera_extrinsic(reader, conns, cfg, side, bag)
-            frames = paired_frames(reader, conns, cfg, side, extr, skipped, bag)
+            conns = _check_topics(reader, cfg, bag)
+            side = _read_side_topics(reader, conns, skipped, bag)
+            extr = _camera_extrinsic(reader, conns, cfg, side, bag)
+            frames = _paired_frames(reader, conns, cfg, side, extr, skipped, bag)
             info = write_dataset(out, {cfg.stream: frames}, name=name or bag.stem, camera=side.camera,
                                  depth_scale=cfg.depth_scale)
     except read_errors() as e:   # truncated, corrupt or unsupported file: an error naming it, not a traceback

@@ -44,13 +44,13 @@ def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | 
     imagery = "" if cfg.imagery == "sim" else f"{cfg.imagery}-"
     name = f"env{cfg.env}-{imagery}{cfg.preset}-seed{cfg.seed}" + ("-single" if single_robot else "")
     info = write_dataset(out, streams, name=name, classes=list(world.class_names), progress=progress)
-    atomic_write(out / "world_config.json", lambda p: p.write_text(world_config_json(cfg)))   # how it was made
+    atomic_write(out / "world_config.json", lambda p: p.write_text(_world_config_json(cfg)))   # how it was made
     if not quiet:
         print(f"wrote {out}: {len(info.streams)} streams × {frames} frames in {time.perf_counter() - start:.1f} s")
     return info
 
 
-def world_config_json(cfg: WorldConfig) -> str:
+def _world_config_json(cfg: WorldConfig) -> str:
     """How the world was made; the camera and drift settings only when on, so today's worlds' files are unchanged."""
     d = asdict(cfg)
     for k in ("cameras", "drift"):

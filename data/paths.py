@@ -32,7 +32,7 @@ class RobotPlan:
     parts: list           # (quadrant, part) pairs covered, in order
 
 
-def part_rect(world: World, quadrant: int, part: int, parts_per_quadrant: int, margin: float) -> tuple:
+def _part_rect(world: World, quadrant: int, part: int, parts_per_quadrant: int, margin: float) -> tuple:
     """(x0, y0, x1, y1) of one part: quadrants 0 SW, 1 SE, 2 NW, 3 NE, each cut into strips south→north."""
     xmin, ymin, _, _ = world.bounds
     half = world.size / 2
@@ -42,7 +42,7 @@ def part_rect(world: World, quadrant: int, part: int, parts_per_quadrant: int, m
     return (qx + margin, y0 + min(margin, h / 4), qx + half - margin, y0 + h - min(margin, h / 4))
 
 
-def lawnmower_waypoints(rect: tuple, frames: int) -> np.ndarray:
+def _lawnmower_waypoints(rect: tuple, frames: int) -> np.ndarray:
     """Boustrophedon lanes along x; the lane count makes lane spacing ≈ frame spacing along the path."""
     x0, y0, x1, y1 = rect
     w, h = x1 - x0, y1 - y0
@@ -55,7 +55,7 @@ def lawnmower_waypoints(rect: tuple, frames: int) -> np.ndarray:
     return np.asarray(pts, np.float64)
 
 
-def sample_path(waypoints: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
+def _sample_path(waypoints: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions (F, 2) evenly spaced by arc length along the polyline, and the heading (rad) at each."""
     seg = np.diff(waypoints, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
@@ -68,7 +68,7 @@ def sample_path(waypoints: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndar
     return pos, heading
 
 
-def camera_pose(x: float, y: float, z: float, heading: float, roll: float = 0.0, pitch: float = 0.0) -> np.ndarray:
+def _camera_pose(x: float, y: float, z: float, heading: float, roll: float = 0.0, pitch: float = 0.0) -> np.ndarray:
     """Downward camera: z_cam = world −z, image up (−y_cam) = heading, then small roll/pitch in the camera frame."""
     c, s = np.cos(heading), np.sin(heading)
     y_cam = np.array([-c, -s, 0.0])
@@ -83,7 +83,7 @@ def camera_pose(x: float, y: float, z: float, heading: float, roll: float = 0.0,
     return pose
 
 
-def follow_terrain_z(world: World, xy: np.ndarray, altitude: float) -> np.ndarray:
+def _follow_terrain_z(world: World, xy: np.ndarray, altitude: float) -> np.ndarray:
     """Camera height: altitude above the floor averaged over a few metres (vehicles don't bob over each coral)."""
     off = np.linspace(-2.0, 2.0, 5)
     ox, oy = np.meshgrid(off, off)
@@ -92,13 +92,13 @@ def follow_terrain_z(world: World, xy: np.ndarray, altitude: float) -> np.ndarra
     return world.height_at(px, py).mean(axis=1).astype(np.float64) + altitude
 
 
-def poses_along(world: World, rect_list: list, frames_each: int, cfg: PathConfig, rng: np.random.Generator) -> np.ndarray:
+def _poses_along(world: World, rect_list: list, frames_each: int, cfg: PathConfig, rng: np.random.Generator) -> np.ndarray:
     out = []
     for rect in rect_list:
-        pos, heading = sample_path(lawnmower_waypoints(rect, frames_each), frames_each)
-        z = follow_terrain_z(world, pos, cfg.altitude_m)
+        pos, heading = _sample_path(_lawnmower_waypoints(rect, frames_each), frames_each)
+        z = _follow_terrain_z(world, pos, cfg.altitude_m)
         jit = np.radians(cfg.tilt_jitter_deg) * rng.standard_normal((frames_each, 2))
-        out += [camera_pose(p[0], p[1], zz, h, j[0], j[1]) for p, zz, h, j in zip(pos, z, heading, jit)]
+        out += [_camera_pose(p[0], p[1], zz, h, j[0], j[1]) for p, zz, h, j in zip(pos, z, heading, jit)]
     return np.stack(out)
 
 
@@ -113,7 +113,7 @@ def team_plan(world: World, n_robots: int = 12, frames: Optional[int] = None,
     for r in range(n_robots):
         q, p = divmod(r, ppq)
         rng = np.random.default_rng([cfg.seed, world.cfg.seed, r])
-        poses = poses_along(world, [part_rect(world, q, p, ppq, cfg.margin_m)], frames, cfg, rng)
+        poses = _poses_along(world, [_part_rect(world, q, p, ppq, cfg.margin_m)], frames, cfg, rng)
         name = f"r{r:02d}"
         plans[name] = RobotPlan(name, poses, np.arange(frames) / cfg.rate_hz, [(q, p)])
     return plans
@@ -124,7 +124,7 @@ def single_robot_plan(world: World, frames_per_part: Optional[int] = None, parts
     """The baseline: one robot runs all 4 × parts_per_quadrant parts in sequence (same frames as the team)."""
     frames_per_part = frames_per_part or DEFAULT_FRAMES.get(world.cfg.preset, 250)
     parts = [(q, p) for q in range(4) for p in range(parts_per_quadrant)]
-    rects = [part_rect(world, q, p, parts_per_quadrant, cfg.margin_m) for q, p in parts]
+    rects = [_part_rect(world, q, p, parts_per_quadrant, cfg.margin_m) for q, p in parts]
     rng = np.random.default_rng([cfg.seed, world.cfg.seed, 1000])
-    poses = poses_along(world, rects, frames_per_part, cfg, rng)
+    poses = _poses_along(world, rects, frames_per_part, cfg, rng)
     return RobotPlan("r00", poses, np.arange(len(poses)) / cfg.rate_hz, parts)

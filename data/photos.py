@@ -36,7 +36,7 @@ PHOTOS = {
     "deepfield": Photo("skimage:hubble_deep_field", (0, 1, 0, 1), 4.0, False),
 }
 # Tints for grey photos: seafloor-like colours (sand, silt, algae, rock, coral).
-TINTS = np.array([[205, 190, 155], [150, 140, 120], [90, 130, 70], [120, 110, 100], [180, 140, 110],
+_TINTS = np.array([[205, 190, 155], [150, 140, 120], [90, 130, 70], [120, 110, 100], [180, 140, 110],
                   [140, 120, 60], [170, 170, 175]], np.float32)
 
 
@@ -50,7 +50,7 @@ def photo_classes(seed: int, n: int = 8) -> tuple:
 
 
 @lru_cache(maxsize=None)
-def load_photo(source: str) -> np.ndarray:
+def _load_photo(source: str) -> np.ndarray:
     """(H, W, 3) float32 RGB 0..255 of a bundled photo (grey photos repeated over the channels)."""
     pkg, name = source.split(":", 1)
     if pkg == "skimage":
@@ -73,7 +73,7 @@ def crop(img: np.ndarray, box: tuple) -> np.ndarray:
     return img[int(y0 * h): max(int(y1 * h), int(y0 * h) + 8), int(x0 * w): max(int(x1 * w), int(x0 * w) + 8)]
 
 
-def quilt_tile(img: np.ndarray, t: int, rng: np.random.Generator) -> np.ndarray:
+def _quilt_tile(img: np.ndarray, t: int, rng: np.random.Generator) -> np.ndarray:
     """(t, t, 3) seamless tile stitched from random patches of the image (random spot, rotation and flip),
     cross-faded on a wrapping grid: no mirror axes, and no seam where the tile repeats."""
     p = int(min(img.shape[0], img.shape[1], t // 2)) // 2 * 2
@@ -101,15 +101,15 @@ def photo_tile(name: str, t: int, texel_m: float, rng: np.random.Generator) -> t
 
     The crop is scaled so its shorter side covers `metres` × a seed-drawn factor; grey photos are tinted."""
     p = PHOTOS[name]
-    img = crop(load_photo(p.source), p.crop)
+    img = crop(_load_photo(p.source), p.crop)
     metres = p.metres * float(rng.uniform(0.75, 1.35))
     scale = metres / texel_m / min(img.shape[:2])
     size = (max(8, int(round(img.shape[1] * scale))), max(8, int(round(img.shape[0] * scale))))
     img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    tile = quilt_tile(img, t, rng) / 255.0
+    tile = _quilt_tile(img, t, rng) / 255.0
     lum = tile.mean(axis=2)
     pattern = (lum - lum.mean()) / (lum.std() + 1e-6)
     if p.grey:
-        tint = TINTS[rng.integers(len(TINTS))] / 255.0 * rng.uniform(0.85, 1.15, 3)
+        tint = _TINTS[rng.integers(len(_TINTS))] / 255.0 * rng.uniform(0.85, 1.15, 3)
         tile = np.clip(0.55 + 0.45 * np.tanh(pattern / 1.5), 0, None)[..., None] * tint * 1.2
     return np.clip(tile, 0, 1).astype(np.float32), pattern.astype(np.float32)

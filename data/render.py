@@ -34,19 +34,19 @@ class RenderConfig:
     texture: TextureConfig = field(default_factory=TextureConfig)
 
 
-def default_camera(cfg: RenderConfig = RenderConfig()) -> Camera:
+def _default_camera(cfg: RenderConfig = RenderConfig()) -> Camera:
     f = (cfg.width / 2) / np.tan(np.radians(cfg.hfov_deg) / 2)
     return Camera(cfg.width, cfg.height, float(f), float(f), (cfg.width - 1) / 2, (cfg.height - 1) / 2)
 
 
-def camera_rays(camera: Camera) -> np.ndarray:
+def _camera_rays(camera: Camera) -> np.ndarray:
     """(N, 3) ray directions in the camera frame with unit z, so ray parameter t equals z-depth."""
     u, v = np.meshgrid(np.arange(camera.width, dtype=np.float32), np.arange(camera.height, dtype=np.float32))
     return np.stack([(u.ravel() - camera.cx) / camera.fx, (v.ravel() - camera.cy) / camera.fy,
                      np.ones(u.size, np.float32)], axis=1).astype(np.float32)
 
 
-def light_map(camera: Camera, cfg: RenderConfig) -> np.ndarray:
+def _light_map(camera: Camera, cfg: RenderConfig) -> np.ndarray:
     """(N,) multiplicative brightness: cos⁴-like vignetting times an off-centre light spot."""
     u, v = np.meshgrid(np.linspace(-1, 1, camera.width), np.linspace(-1, 1, camera.height))
     r2 = (u ** 2 + v ** 2) / 2
@@ -54,7 +54,7 @@ def light_map(camera: Camera, cfg: RenderConfig) -> np.ndarray:
     return ((1 - cfg.vignette * r2) * (0.75 + 0.35 * spot)).ravel().astype(np.float32)
 
 
-def raycast(world: World, origin: np.ndarray, dirs: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+def _raycast(world: World, origin: np.ndarray, dirs: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Ray parameter t (= z-depth) where each ray meets the floor, and a validity mask (rays going down)."""
     dz = dirs[:, 2]
     valid = dz < -1e-3
@@ -78,13 +78,13 @@ class Renderer:
     def __init__(self, world: World, camera: Optional[Camera] = None, cfg: RenderConfig = RenderConfig(),
                  textures: Optional[TextureBank] = None):
         self.world, self.cfg = world, cfg
-        self.camera = camera or default_camera(cfg)
+        self.camera = camera or _default_camera(cfg)
         # Photo worlds draw their tints and photo scales from the world's seed; sim textures are fixed.
         tex_cfg = cfg.texture if world.cfg.imagery == "sim" else replace(cfg.texture, seed=world.cfg.seed)
         self.textures = textures or build_textures(tex_cfg, world.class_names)
-        self.rays = camera_rays(self.camera)
+        self.rays = _camera_rays(self.camera)
         self.ray_len = np.linalg.norm(self.rays, axis=1).astype(np.float32)
-        self.light = light_map(self.camera, cfg)
+        self.light = _light_map(self.camera, cfg)
         self.tex_flat = self.textures.rgb.reshape(-1, 3)
         self.relief_flat = self.textures.relief.ravel()
         n = self.rays.shape[0]
@@ -113,7 +113,7 @@ class Renderer:
         r = pose[:3, :3].astype(np.float32)
         # Rays have unit z; spelled out instead of a matmul so BLAS threads never spin on this tiny product.
         dirs = self.rays[:, 0:1] * r[:, 0] + self.rays[:, 1:2] * r[:, 1] + r[:, 2]
-        t, valid = raycast(self.world, origin, dirs, cfg.raycast_steps)
+        t, valid = _raycast(self.world, origin, dirs, cfg.raycast_steps)
         x, y = origin[0] + t * dirs[:, 0], origin[1] + t * dirs[:, 1]
         xmin, ymin, xmax, ymax = self.world.bounds
         valid &= (x >= xmin) & (x < xmax) & (y >= ymin) & (y < ymax)

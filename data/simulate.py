@@ -14,7 +14,7 @@ from data.types import Frame
 from data.world import World, WorldConfig, make_world
 
 
-class SimulatedStream(IterableDataset):
+class _SimulatedStream(IterableDataset):
     """One robot's frames, rendered on iteration (re-iterable, deterministic: the same frames every pass).
 
     response: the robot's own camera (None: the ideal one); believed: the poses the robot records (its navigation's
@@ -48,7 +48,7 @@ class SimulatedStream(IterableDataset):
 
 def simulate_streams(cfg: WorldConfig, n_robots: int = 12, frames: Optional[int] = None,
                      render_cfg: RenderConfig = RenderConfig(), path_cfg: PathConfig = PathConfig(),
-                     world: Optional[World] = None, single_robot: bool = False) -> dict[str, SimulatedStream]:
+                     world: Optional[World] = None, single_robot: bool = False) -> dict[str, _SimulatedStream]:
     """{"r00": stream, ...}. single_robot=True gives the baseline: one robot over all 12 parts in sequence. Each
     robot's camera and navigation drift come from cfg.cameras and cfg.drift (data/cameras.py; off by default)."""
     world = world or make_world(cfg)
@@ -59,5 +59,5 @@ def simulate_streams(cfg: WorldConfig, n_robots: int = 12, frames: Optional[int]
         plans = team_plan(world, n_robots, frames, cfg=path_cfg)
     cams = draw_cameras(cfg.cameras, sorted(plans), cfg.seed)
     believed = {n: None if cfg.drift.off else drifted_poses(p.poses, cfg.drift, cfg.seed, n) for n, p in plans.items()}
-    return {n: SimulatedStream(renderer, p, seed=cfg.seed, response=cams[n], believed=believed[n])
+    return {n: _SimulatedStream(renderer, p, seed=cfg.seed, response=cams[n], believed=believed[n])
             for n, p in plans.items()}

@@ -20,7 +20,7 @@ from data.photos import photo_tile as real_photo_tile
 from data.world import CLASS_NAMES, smooth_noise_periodic
 
 # name: (base RGB, contrast, micro-relief amplitude in metres)
-LOOKS = {
+_LOOKS = {
     "sand_pale":       ((205, 190, 155), 0.22, 0.010),
     "sand_grey":       ((185, 178, 156), 0.22, 0.010),
     "rock":            ((125, 118, 106), 0.60, 0.050),
@@ -46,7 +46,7 @@ def normalise(a: np.ndarray) -> np.ndarray:
     return (a - a.mean()) / (a.std() + 1e-8)
 
 
-def warp_tile(img: np.ndarray, amp: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
+def _warp_tile(img: np.ndarray, amp: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Periodic domain warp (amp texels): hides the mirror symmetry and makes straight edges organic."""
     t = img.shape[0]
     y, x = np.mgrid[0:t, 0:t].astype(np.float32)
@@ -66,29 +66,29 @@ def photo_tile(name: str, scale: float, t: int, rng: np.random.Generator, amp: f
         img = np.pad(img, ((0, h - n), (0, h - n)), mode="symmetric")
     q = img[:h, :h]
     tile = np.block([[q, q[:, ::-1]], [q[::-1, :], q[::-1, ::-1]]])
-    return normalise(warp_tile(tile, amp, 40.0, rng))
+    return normalise(_warp_tile(tile, amp, 40.0, rng))
 
 
-def ripple_pattern(t: int, waves: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+def _ripple_pattern(t: int, waves: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     """Sand ripples: a wavy sinusoid with an integer number of waves per tile so it stays seamless."""
     y, x = np.mgrid[0:t, 0:t].astype(np.float32)
     phase = 2 * np.pi * (waves[0] * x + waves[1] * y) / t + 2.5 * smooth_noise_periodic(t, 12, rng)
     return np.sin(phase).astype(np.float32)
 
 
-def maze_pattern(t: int, rng: np.random.Generator) -> np.ndarray:
+def _maze_pattern(t: int, rng: np.random.Generator) -> np.ndarray:
     """Brain coral: contour lines of a smooth field give meandering ridges."""
     return np.cos(9.0 * smooth_noise_periodic(t, 7, rng)).astype(np.float32)
 
 
-def branch_pattern(t: int, rng: np.random.Generator) -> np.ndarray:
+def _branch_pattern(t: int, rng: np.random.Generator) -> np.ndarray:
     """Branching coral: bright branch tips over dark gaps between them."""
     tips = smooth_noise_periodic(t, 2.5, rng)
     clumps = smooth_noise_periodic(t, 10, rng)
     return normalise(np.tanh(2.0 * (tips + 0.5 * clumps)))
 
 
-def polyp_pattern(t: int, rng: np.random.Generator, n_seeds: int = 900) -> np.ndarray:
+def _polyp_pattern(t: int, rng: np.random.Generator, n_seeds: int = 900) -> np.ndarray:
     """Soft coral: cups around random polyp centres (periodic distance to the nearest seed)."""
     seeds = np.ones((t, t), bool)
     seeds[rng.integers(0, t, n_seeds), rng.integers(0, t, n_seeds)] = False
@@ -96,13 +96,13 @@ def polyp_pattern(t: int, rng: np.random.Generator, n_seeds: int = 900) -> np.nd
     return normalise(np.sqrt(dist))
 
 
-def class_pattern(name: str, t: int, rng: np.random.Generator) -> np.ndarray:
+def _class_pattern(name: str, t: int, rng: np.random.Generator) -> np.ndarray:
     """Normalised grey pattern (zero mean, unit std) for one class."""
     n = lambda s: smooth_noise_periodic(t, s, rng)  # noqa: E731
     if name == "sand_pale":
-        return normalise(0.6 * n(1.0) + 0.5 * ripple_pattern(t, (70, 20), rng) + 0.3 * n(30))
+        return normalise(0.6 * n(1.0) + 0.5 * _ripple_pattern(t, (70, 20), rng) + 0.3 * n(30))
     if name == "sand_grey":
-        return normalise(0.6 * n(1.0) + 0.3 * ripple_pattern(t, (30, 55), rng) + 0.4 * photo_tile("gravel", 0.3, t, rng))
+        return normalise(0.6 * n(1.0) + 0.3 * _ripple_pattern(t, (30, 55), rng) + 0.4 * photo_tile("gravel", 0.3, t, rng))
     if name == "rock":
         return normalise(photo_tile("gravel", 1.6, t, rng, 8.0) + 0.6 * n(25))
     if name == "rubble":
@@ -112,17 +112,17 @@ def class_pattern(name: str, t: int, rng: np.random.Generator) -> np.ndarray:
     if name == "seaweed":
         return normalise(np.rot90(photo_tile("grass", 1.6, t, rng, 6.0)) + 0.7 * n(8))
     if name == "coral_brain":
-        return normalise(maze_pattern(t, rng) + 0.3 * n(20))
+        return normalise(_maze_pattern(t, rng) + 0.3 * n(20))
     if name == "coral_branching":
-        return branch_pattern(t, rng)
+        return _branch_pattern(t, rng)
     if name == "coral_plate":
         return normalise(photo_tile("brick", 0.35, t, rng, 10.0) + 0.5 * n(6))
     if name == "coral_soft":
-        return normalise(polyp_pattern(t, rng) + 0.3 * n(2))
+        return normalise(_polyp_pattern(t, rng) + 0.3 * n(2))
     raise ValueError(f"no texture recipe for class {name!r}")
 
 
-def colourise(pattern: np.ndarray, base: tuple, contrast: float, rng: np.random.Generator) -> np.ndarray:
+def _colourise(pattern: np.ndarray, base: tuple, contrast: float, rng: np.random.Generator) -> np.ndarray:
     """Tint a grey pattern with the class colour plus slow per-channel colour drift."""
     t = pattern.shape[0]
     drift = np.stack([smooth_noise_periodic(t, 40, rng) for _ in range(3)], axis=-1) * 0.05
@@ -155,11 +155,11 @@ def build_textures(cfg: TextureConfig = TextureConfig(), class_names: tuple = CL
             rgb[k] = np.clip(tile * 255.0, 0, 255).astype(np.uint8)
             relief[k] = 0.03 * np.tanh(pat / 2.0)
             continue
-        if name not in LOOKS:
+        if name not in _LOOKS:
             raise ValueError(f"no texture recipe for class {name!r}")
-        base, contrast, amp = LOOKS[name]
-        pat = class_pattern(name, t, rng)
-        rgb[k] = colourise(pat, base, contrast, rng)
+        base, contrast, amp = _LOOKS[name]
+        pat = _class_pattern(name, t, rng)
+        rgb[k] = _colourise(pat, base, contrast, rng)
         relief[k] = amp * np.tanh(pat / 2.0)
     rgb.flags.writeable = False
     relief.flags.writeable = False

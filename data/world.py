@@ -26,15 +26,15 @@ SAND = (0, 1)
 ENV2_QUADRANT_CLASSES = ((0, 2, 6), (1, 4, 7), (3, 8), (5, 9))
 
 # Relief per class: amplitude (m) of smooth bumps (coral heads, boulders) and of rough small-scale noise.
-RELIEF_BUMPS = np.array([0.00, 0.00, 0.35, 0.08, 0.05, 0.15, 0.55, 0.45, 0.40, 0.30], np.float32)
-RELIEF_ROUGH = np.array([0.01, 0.02, 0.12, 0.05, 0.03, 0.04, 0.05, 0.10, 0.04, 0.06], np.float32)
+_RELIEF_BUMPS = np.array([0.00, 0.00, 0.35, 0.08, 0.05, 0.15, 0.55, 0.45, 0.40, 0.30], np.float32)
+_RELIEF_ROUGH = np.array([0.01, 0.02, 0.12, 0.05, 0.03, 0.04, 0.05, 0.10, 0.04, 0.06], np.float32)
 
-PRESETS = {"paper": 250.0, "small": 60.0}
-IMAGERY = ("sim", "photo")
+_PRESETS = {"paper": 250.0, "small": 60.0}
+_IMAGERY = ("sim", "photo")
 
 
 @dataclass(frozen=True)
-class Terrain:
+class _Terrain:
     """The classes of a world and how each shapes the floor; `dominant` get Env 1's bias, `quadrants` Env 2's."""
     class_names: tuple
     relief_bumps: np.ndarray     # (C,) metres of smooth bumps (coral heads, boulders)
@@ -43,21 +43,21 @@ class Terrain:
     quadrants: tuple             # (SW, SE, NW, NE) tuples of class ids
 
 
-SIM_TERRAIN = Terrain(CLASS_NAMES, RELIEF_BUMPS, RELIEF_ROUGH, SAND, ENV2_QUADRANT_CLASSES)
+_SIM_TERRAIN = _Terrain(CLASS_NAMES, _RELIEF_BUMPS, _RELIEF_ROUGH, SAND, ENV2_QUADRANT_CLASSES)
 
 
-def photo_terrain(seed: int, n_classes: int = 8) -> Terrain:
+def _photo_terrain(seed: int, n_classes: int = 8) -> _Terrain:
     """Real-photo classes drawn by seed, no dominant class, two classes per quadrant in Env 2, random relief."""
     from data.photos import photo_classes
     names = photo_classes(seed, n_classes)
     rng = np.random.default_rng([seed, 37])
     quads = tuple(tuple(range(q, n_classes, 4)) for q in range(4))
-    return Terrain(names, rng.uniform(0.0, 0.5, n_classes).astype(np.float32),
+    return _Terrain(names, rng.uniform(0.0, 0.5, n_classes).astype(np.float32),
                    rng.uniform(0.01, 0.1, n_classes).astype(np.float32), (), quads)
 
 
-def terrain_for(cfg: "WorldConfig") -> Terrain:
-    return SIM_TERRAIN if cfg.imagery == "sim" else photo_terrain(cfg.seed)
+def _terrain_for(cfg: "WorldConfig") -> _Terrain:
+    return _SIM_TERRAIN if cfg.imagery == "sim" else _photo_terrain(cfg.seed)
 
 
 @dataclass(frozen=True)
@@ -80,12 +80,12 @@ class WorldConfig:
     def __post_init__(self):
         if self.env not in (1, 2):
             raise ValueError(f"WorldConfig.env must be 1 or 2, got {self.env!r}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"WorldConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
-        if self.imagery not in IMAGERY:
-            raise ValueError(f"WorldConfig.imagery must be one of {IMAGERY}, got {self.imagery!r}")
+        if self.preset not in _PRESETS:
+            raise ValueError(f"WorldConfig.preset must be one of {sorted(_PRESETS)}, got {self.preset!r}")
+        if self.imagery not in _IMAGERY:
+            raise ValueError(f"WorldConfig.imagery must be one of {_IMAGERY}, got {self.imagery!r}")
         if self.size_m is None:
-            object.__setattr__(self, "size_m", PRESETS[self.preset])  # frozen: fill the preset's once
+            object.__setattr__(self, "size_m", _PRESETS[self.preset])  # frozen: fill the preset's once
         if self.size_m <= 0 or self.resolution_m <= 0:
             raise ValueError("WorldConfig.size_m and resolution_m must be positive")
 
@@ -154,7 +154,7 @@ class World:
         return int(x - self.origin[0] >= half) + 2 * int(y - self.origin[1] >= half)
 
 
-def smooth_noise(shape: tuple[int, int], sigma_cells: float, rng: np.random.Generator) -> np.ndarray:
+def _smooth_noise(shape: tuple[int, int], sigma_cells: float, rng: np.random.Generator) -> np.ndarray:
     """Zero-mean unit-std Gaussian random field; built coarse then upsampled so large sigmas stay cheap."""
     step = max(1, int(sigma_cells // 3))
     coarse = (shape[0] // step + 3, shape[1] // step + 3)
@@ -165,7 +165,7 @@ def smooth_noise(shape: tuple[int, int], sigma_cells: float, rng: np.random.Gene
     return (f - f.mean()) / (f.std() + 1e-8)
 
 
-def class_priors(cfg: WorldConfig, terrain: Terrain, g: int) -> np.ndarray:
+def _class_priors(cfg: WorldConfig, terrain: _Terrain, g: int) -> np.ndarray:
     """(C, G, G) additive class preference per location: sand bias (Env 1) or quadrant ownership (Env 2)."""
     c = len(terrain.class_names)
     prior = np.zeros((c, g, g), np.float32)
@@ -182,30 +182,30 @@ def class_priors(cfg: WorldConfig, terrain: Terrain, g: int) -> np.ndarray:
     return prior - cfg.env2_own_bias * 0.5
 
 
-def generate_class_map(cfg: WorldConfig, terrain: Terrain, g: int, rng: np.random.Generator) -> np.ndarray:
+def _generate_class_map(cfg: WorldConfig, terrain: _Terrain, g: int, rng: np.random.Generator) -> np.ndarray:
     """Argmax over per-class random fields (two scales) plus the environment's priors."""
     s1 = cfg.patch_scale_m / cfg.resolution_m
     s2 = cfg.large_scale_m / cfg.resolution_m
-    prior = class_priors(cfg, terrain, g)
+    prior = _class_priors(cfg, terrain, g)
     scores = np.empty_like(prior)
     for k in range(len(terrain.class_names)):
-        scores[k] = 0.7 * smooth_noise((g, g), s1, rng) + 0.6 * smooth_noise((g, g), s2, rng) + prior[k]
+        scores[k] = 0.7 * _smooth_noise((g, g), s1, rng) + 0.6 * _smooth_noise((g, g), s2, rng) + prior[k]
     return np.argmax(scores, axis=0).astype(np.uint8)
 
 
-def generate_height(cfg: WorldConfig, terrain: Terrain, class_map: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _generate_height(cfg: WorldConfig, terrain: _Terrain, class_map: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Gentle hills plus class relief: coral heads rise, rock is rough, sand is flat."""
     g = class_map.shape[0]
     r = cfg.resolution_m
-    hills = cfg.terrain_amp_m * smooth_noise((g, g), 40.0 / r, rng)
-    bumps = np.maximum(smooth_noise((g, g), 0.6 / r, rng), 0.0)
-    rough = smooth_noise((g, g), 0.25 / r, rng)
+    hills = cfg.terrain_amp_m * _smooth_noise((g, g), 40.0 / r, rng)
+    bumps = np.maximum(_smooth_noise((g, g), 0.6 / r, rng), 0.0)
+    rough = _smooth_noise((g, g), 0.25 / r, rng)
     relief = terrain.relief_bumps[class_map] * bumps + terrain.relief_rough[class_map] * rough
     relief = ndimage.gaussian_filter(relief, 1.0)   # no cliffs at class boundaries
     return (hills + relief).astype(np.float32)
 
 
-def generate_warp(cfg: WorldConfig, rng: np.random.Generator, res: float = 0.05, n: int = 256) -> np.ndarray:
+def _generate_warp(cfg: WorldConfig, rng: np.random.Generator, res: float = 0.05, n: int = 256) -> np.ndarray:
     """Periodic 2-D displacement field (n×n at res metres) used to wiggle class boundaries."""
     return np.stack([cfg.boundary_warp_m * smooth_noise_periodic(n, 0.3 / res, rng) for _ in range(2)]).astype(np.float32)
 
@@ -222,11 +222,11 @@ def smooth_noise_periodic(n: int, sigma: float, rng: np.random.Generator) -> np.
 def make_world(cfg: WorldConfig) -> World:
     rng = np.random.default_rng([cfg.seed, cfg.env, 7])
     g = int(round(cfg.size_m / cfg.resolution_m))
-    terrain = terrain_for(cfg)
-    class_map = generate_class_map(cfg, terrain, g, rng)
-    height = generate_height(cfg, terrain, class_map, rng)
-    shade = (1.0 + 0.08 * smooth_noise((g, g), 3.0 / cfg.resolution_m, rng)).astype(np.float32)
-    warp = generate_warp(cfg, rng)
+    terrain = _terrain_for(cfg)
+    class_map = _generate_class_map(cfg, terrain, g, rng)
+    height = _generate_height(cfg, terrain, class_map, rng)
+    shade = (1.0 + 0.08 * _smooth_noise((g, g), 3.0 / cfg.resolution_m, rng)).astype(np.float32)
+    warp = _generate_warp(cfg, rng)
     return World(cfg=cfg, class_map=class_map, height=height, shade=shade, warp=warp, warp_res_m=0.05,
                  class_names=terrain.class_names)
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import gammaln
 
-DROP = 80.0   # log-weight below the peak beyond which terms are left out
+_DROP = 80.0   # log-weight below the peak beyond which terms are left out
 
 
-def label_index(x: np.ndarray) -> np.ndarray:
+def _label_index(x: np.ndarray) -> np.ndarray:
     """Each label's rank among the distinct labels (small non-negative integers by a lookup, not a sort)."""
     if len(x) and np.issubdtype(x.dtype, np.integer) and x.min() >= 0 and x.max() < 4 * len(x) + 1024:
         used = np.bincount(x) > 0
@@ -22,9 +22,9 @@ def label_index(x: np.ndarray) -> np.ndarray:
     return np.unique(x, return_inverse=True)[1].ravel()
 
 
-def contingency_table(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _contingency_table(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(R, C) counts of each (label of a, label of b) pair, labels in sorted order."""
-    ai, bi = label_index(a), label_index(b)
+    ai, bi = _label_index(a), _label_index(b)
     r = int(ai.max()) + 1 if len(ai) else 0
     c = int(bi.max()) + 1 if len(bi) else 0
     return np.bincount(ai * c + bi, minlength=r * c).reshape(r, c)
@@ -60,7 +60,7 @@ def log_factorials(n: int) -> np.ndarray:
     return _LOG_FACT
 
 
-def hypergeom_logpmf(nij, a, b, n: int, lf: np.ndarray) -> np.ndarray:
+def _hypergeom_logpmf(nij, a, b, n: int, lf: np.ndarray) -> np.ndarray:
     """log P(n_ij) for margins a, b of n samples (the weight of each term of the expected MI); lf[k] = log k!."""
     return lf[a] + lf[b] + lf[n - a] + lf[n - b] - lf[n] - lf[nij] - lf[a - nij] - lf[b - nij] - lf[n - a - b + nij]
 
@@ -70,19 +70,19 @@ def peak_windows(a: np.ndarray, b: np.ndarray, n: int, lf: np.ndarray) -> tuple[
     (13 sd: a normal's log weight falls 84 there; where the edge is not yet low enough the window doubles)."""
     first, last = np.maximum(1, a + b - n), np.minimum(a, b)
     mode = np.clip((a + 1) * (b + 1) // (n + 2), first, last)
-    peak = hypergeom_logpmf(mode, a, b, n, lf)
+    peak = _hypergeom_logpmf(mode, a, b, n, lf)
     sd = np.sqrt(a * b * (n - a) * (n - b) / (float(n) ** 2 * max(n - 1, 1)))
     half = np.ceil(13 * sd + 12).astype(np.int64)
     while True:
         lo, hi = np.maximum(first, mode - half), np.minimum(last, mode + half)
-        ok = ((lo == first) | (hypergeom_logpmf(lo, a, b, n, lf) < peak - DROP)) & \
-             ((hi == last) | (hypergeom_logpmf(hi, a, b, n, lf) < peak - DROP))
+        ok = ((lo == first) | (_hypergeom_logpmf(lo, a, b, n, lf) < peak - _DROP)) & \
+             ((hi == last) | (_hypergeom_logpmf(hi, a, b, n, lf) < peak - _DROP))
         if ok.all():
             return lo, hi
         half = np.where(ok, half, 2 * half)
 
 
-def expected_mutual_information(table: np.ndarray) -> float:
+def _expected_mutual_information(table: np.ndarray) -> float:
     """E[MI] of two random labellings with the table's margins (the hypergeometric model)."""
     n = int(table.sum())
     a, b = table.sum(axis=1).astype(np.int64), table.sum(axis=0).astype(np.int64)
@@ -101,7 +101,7 @@ def expected_mutual_information(table: np.ndarray) -> float:
     return float(np.sum(term * np.exp(log_p)))
 
 
-def bounded_away_from_zero(x: float) -> float:
+def _bounded_away_from_zero(x: float) -> float:
     """x, or ±eps where it is smaller (scikit-learn's guard against 0/0 at a perfect match)."""
     eps = np.finfo(np.float64).eps
     return min(x, -eps) if x < 0 else max(x, eps)
@@ -113,15 +113,15 @@ def ami_nmi(labels_true, labels_pred) -> tuple[float, float]:
     t, p = np.asarray(labels_true).ravel(), np.asarray(labels_pred).ravel()
     if len(t) != len(p):
         raise ValueError(f"{len(t)} true labels but {len(p)} predicted")
-    table = contingency_table(t, p)
+    table = _contingency_table(t, p)
     r, c = table.shape
     if r == c == 1 or r == c == 0:
         return 1.0, 1.0
     if r == 1 or c == 1:
         return 0.0, 0.0
-    mi, emi = mutual_information(table), expected_mutual_information(table)
+    mi, emi = mutual_information(table), _expected_mutual_information(table)
     h_true, h_pred = entropy(table.sum(axis=1)), entropy(table.sum(axis=0))
-    ami = bounded_away_from_zero(mi - emi) / bounded_away_from_zero(max(h_true, h_pred) - emi)
+    ami = _bounded_away_from_zero(mi - emi) / _bounded_away_from_zero(max(h_true, h_pred) - emi)
     nmi = 0.0 if mi == 0 else mi / max(np.sqrt(h_true * h_pred), np.finfo(np.float64).eps)
     return float(ami), float(nmi)
 

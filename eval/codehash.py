@@ -17,7 +17,7 @@ ROBOT_CODE = ("train.online", "train.vocab", "data.dataset")   # what a robot ru
 TRIAL_CODE = ("eval.protocol",)                                 # what a trial's AMI depends on
 
 
-def module_file(name: str) -> Path | None:
+def _module_file(name: str) -> Path | None:
     """The source file of a project module ('clear' → clear/__init__.py), None if there is none."""
     base = ROOT.joinpath(*name.split("."))
     for f in (base.with_suffix(".py"), base / "__init__.py"):
@@ -26,7 +26,7 @@ def module_file(name: str) -> Path | None:
     return None
 
 
-def module_level_imports(tree: ast.Module):
+def _module_level_imports(tree: ast.Module):
     """Import statements run when the module loads (top level, inside top-level if/try); imports inside
     functions are the optional paths of CLIs (the fleet, exports) and are not followed."""
     todo = list(tree.body)
@@ -41,12 +41,12 @@ def module_level_imports(tree: ast.Module):
 
 def imported_modules(name: str, at_load: bool = True) -> set[str]:
     """Project modules that module `name` imports when it loads (at_load) or anywhere in its file."""
-    f = module_file(name)
+    f = _module_file(name)
     if f is None:
         return set()
     pkg = name.split(".") if f.name == "__init__.py" else name.split(".")[:-1]
     tree = ast.parse(f.read_text())
-    nodes = module_level_imports(tree) if at_load else (n for n in ast.walk(tree) if isinstance(n, (ast.Import,
+    nodes = _module_level_imports(tree) if at_load else (n for n in ast.walk(tree) if isinstance(n, (ast.Import,
                                                                                                   ast.ImportFrom)))
     out = set()
     for node in nodes:
@@ -58,7 +58,7 @@ def imported_modules(name: str, at_load: bool = True) -> set[str]:
             base = ".".join(pkg[:len(pkg) - node.level + 1] + ([node.module] if node.module else []))
         out.add(base)
         out.update(f"{base}.{a.name}" for a in node.names)  # `from pkg import module`
-    return {m for m in out if m.split(".")[0] in PACKAGES and module_file(m) is not None}
+    return {m for m in out if m.split(".")[0] in PACKAGES and _module_file(m) is not None}
 
 
 def code_version(entries: tuple[str, ...] = ROBOT_CODE) -> str:
@@ -67,10 +67,10 @@ def code_version(entries: tuple[str, ...] = ROBOT_CODE) -> str:
     seen, todo = set(), list(entries)
     while todo:
         m = todo.pop()
-        if m not in seen and module_file(m) is not None:
+        if m not in seen and _module_file(m) is not None:
             seen.add(m)
             todo.extend(imported_modules(m))
     h = hashlib.sha256()
-    for f in sorted({module_file(m) for m in seen}):
+    for f in sorted({_module_file(m) for m in seen}):
         h.update(str(f.relative_to(ROOT)).encode() + f.read_bytes())
     return h.hexdigest()[:12]

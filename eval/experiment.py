@@ -50,7 +50,7 @@ class ExperimentConfig:
     timeline_methods: tuple[str, ...] = (RECOMMENDED, "clear-cos-0.75", "hungarian-l2", "id")
 
 
-def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
+def _experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
                      ) -> tuple[list[Task], list[str]]:
     """(every dataset's tasks in one list, the datasets' names). Each dataset's tasks are followed by its summary
     task (results.json entry and figures, into `entries` by name), so one cluster keeps both cores busy across
@@ -58,18 +58,18 @@ def experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, ent
     tasks: list[Task] = []
     names: list[str] = []
     for d in datasets:
-        root, partial, own = dataset_tasks(d, out, cfg)
+        root, partial, own = _dataset_tasks(d, out, cfg)
         base = len(tasks)
         tasks += [replace(t, after=tuple(i + base for i in t.after)) for t in own]
         name = read_info(d).name or Path(d).name
         names.append(name)
-        tasks.append(Task(f"{name}: summary and figures", summarise_dataset, (d, root, partial, out, cfg),
+        tasks.append(Task(f"{name}: summary and figures", _summarise_dataset, (d, root, partial, out, cfg),
                           after=tuple(range(base, len(tasks))),
                           done=lambda result: entries.__setitem__(*result)))
     return tasks, names
 
 
-def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
+def _summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: ExperimentConfig) -> tuple[str, dict]:
     """(name, results.json entry) of a dataset whose runs, fits and trials are done; writes its figures."""
     runs = load_runs(dataset, root)
     gt = run_ground_truth(root)
@@ -95,22 +95,22 @@ def summarise_dataset(dataset: Path, root: Path, partial: Path, out: Path, cfg: 
         if m.downlink is not None:
             entry.setdefault("downlink_bytes_per_robot", {})[m.name] = m.downlink(team, cfg.protocol.fusion,
                                                                                   runs.name, m)
-    maps = whole_team_maps(team, cfg)
-    entry["speckle"] = map_speckle(maps, gt, robot_tracks(dataset, sorted(runs.final), cfg.runs.max_frames),
+    maps = _whole_team_maps(team, cfg)
+    entry["speckle"] = _map_speckle(maps, gt, robot_tracks(dataset, sorted(runs.final), cfg.runs.max_frames),
                                    runs.cell_size)
-    entry["error_ratio"] = team_error_ratio(entry, FLOWBACK)
+    entry["error_ratio"] = _team_error_ratio(entry, FLOWBACK)
     figures(runs.name, runs, team, gt, entry, maps, out, cfg)
     return runs.name, entry
 
 
-def whole_team_maps(team: TeamInputs, cfg: ExperimentConfig) -> dict[str, FusedMap]:
+def _whole_team_maps(team: TeamInputs, cfg: ExperimentConfig) -> dict[str, FusedMap]:
     """Every protocol method's map of the whole team, then every single-robot row's map: what fig. 5 draws and
     the speckle scores."""
     maps = {m: fused_map(team, sorted(team.final), m, cfg.protocol.fusion) for m in cfg.protocol.methods}
     return maps | {m.name: m.map(team, [], cfg.protocol.fusion) for m in REGISTRY if m.single and m.available(team)}
 
 
-def map_speckle(maps: dict[str, FusedMap], gt: CellGroundTruth, tracks: list[np.ndarray], cell_size: float) -> dict:
+def _map_speckle(maps: dict[str, FusedMap], gt: CellGroundTruth, tracks: list[np.ndarray], cell_size: float) -> dict:
     """{method: speckle} of each map with one label per world cell, split along / across the robots' tracks (the
     single robot ran every stream in turn: the same tracks)."""
     out = {}
@@ -120,7 +120,7 @@ def map_speckle(maps: dict[str, FusedMap], gt: CellGroundTruth, tracks: list[np.
     return out
 
 
-def team_error_ratio(entry: dict, team: str) -> dict | None:
+def _team_error_ratio(entry: dict, team: str) -> dict | None:
     """{"team", "single", "ratio"}: the team's error (1 − AMI, the largest robot count) ÷ its best single robot's
     (the better of single-merged and single-merged-smoothed); None where the team's row or both single rows were
     not run."""
@@ -141,7 +141,7 @@ def partial_path(name: str, root: Path, out: Path, cfg: ExperimentConfig) -> Pat
     return out / f".partial-{name}-{key}.json"
 
 
-def dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path, Path, list[Task]]:
+def _dataset_tasks(dataset: Path, out: Path, cfg: ExperimentConfig) -> tuple[Path, Path, list[Task]]:
     """The work a dataset still needs, as tasks that keep every core busy: the robot runs; ground truth; the
     single robot's LDA fit as soon as its run is done; each robot's LDA fit as soon as that robot is done (beside
     the single robot's run and fit); then the trials not yet finished, beside that fit. Returns (run folder,
@@ -236,7 +236,7 @@ def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig, comma
     atomic_write(out / "config.json", lambda p: p.write_text(config_json(cfg)))
     t0 = time.time()
     entries: dict = {}
-    tasks, names = experiment_tasks(datasets, out, cfg, entries)
+    tasks, names = _experiment_tasks(datasets, out, cfg, entries)
     log(f"{len(tasks)} tasks for {len(datasets)} dataset(s), {at_a_time(cfg.runs)}")
     run_tasks(tasks, worker_count(cfg.runs.workers), log, cfg.runs.scheduler)
     results = {"recommended": FLOWBACK, "datasets": {n: entries[n] for n in names},

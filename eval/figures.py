@@ -14,13 +14,13 @@ from eval.fusion import FusedMap
 from eval.metrics import CellGroundTruth
 from models.cells import cell_centres
 
-LABEL_CMAP = "tab20"   # one colour per global label (label % 20): fused.png, fig 5 and the Rerun recording share it
+_LABEL_CMAP = "tab20"   # one colour per global label (label % 20): fused.png, fig 5 and the Rerun recording share it
 
 
 def label_colours(labels) -> np.ndarray:
     """(n, 3) uint8 colour of each label from the shared table (negative labels: white)."""
     labels = np.asarray(labels, dtype=np.int64)
-    rgb = np.asarray(plt.get_cmap(LABEL_CMAP)(np.maximum(labels, 0) % 20))[..., :3]
+    rgb = np.asarray(plt.get_cmap(_LABEL_CMAP)(np.maximum(labels, 0) % 20))[..., :3]
     rgb[labels < 0] = 1.0
     return np.round(rgb * 255).astype(np.uint8)
 
@@ -75,7 +75,7 @@ def top_view(cell_ids: np.ndarray, labels: np.ndarray, cell_size: float, grid, w
     return np.where(votes.sum(1) > 0, votes.argmax(1), -1).reshape(shape)
 
 
-def align_to_truth(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+def _align_to_truth(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Relabel predicted labels to the ground-truth class they co-occur with most (Hungarian; display only)."""
     keep = (pred >= 0) & (truth >= 0)
     if not keep.any():
@@ -97,7 +97,7 @@ def plot_maps(gt: CellGroundTruth, fused: dict[str, FusedMap], cell_size: float,
     panels = [("ground truth", truth_img)]
     for m, f in fused.items():
         d = f.deduplicated()
-        panels.append((m, align_to_truth(top_view(d.cell_ids, d.labels, cell_size, grid, d.weights), truth_img)))
+        panels.append((m, _align_to_truth(top_view(d.cell_ids, d.labels, cell_size, grid, d.weights), truth_img)))
     cols = min(len(panels), 5)
     rows = int(np.ceil(len(panels) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.0 * rows), squeeze=False)

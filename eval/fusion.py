@@ -76,7 +76,7 @@ def topic_tables(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig) -> l
         t[u] = labels[start:start + len(u)]
         start += len(u)
     if interleave_applies(method, cfg):
-        tables = merge_interleaved_labels(snaps, tables, cfg)
+        tables = _merge_interleaved_labels(snaps, tables, cfg)
     return tables
 
 
@@ -90,7 +90,7 @@ def relabelled(tables: list[np.ndarray], mapping: np.ndarray) -> list[np.ndarray
     return [np.where(t >= 0, mapping[np.maximum(t, 0)], -1) for t in tables]
 
 
-def merge_interleaved_labels(snaps: Sequence[Snapshot], tables: list[np.ndarray], cfg: FusionConfig
+def _merge_interleaved_labels(snaps: Sequence[Snapshot], tables: list[np.ndarray], cfg: FusionConfig
                              ) -> list[np.ndarray]:
     """The tables with global labels that interleave in the fused map merged (eval/interleave.py), compacted."""
     fused = _fused_from_labels(snaps, [t[s.local_map.labels()] for t, s in zip(tables, snaps)], "")

@@ -17,7 +17,7 @@ _OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for 
                      if (dx, dy, dz) != (0, 0, 0)], np.int64)
 
 
-def neighbour_pairs(cell_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _neighbour_pairs(cell_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(i, j): every ordered pair of neighbouring cells, as indices into `cell_ids` (unique). The methods of one
     trial fuse the same cells, so the last few answers are kept (keyed by the ids' bytes)."""
     ids = np.ascontiguousarray(cell_ids, np.int64)
@@ -41,7 +41,7 @@ def label_contacts(cell_ids: np.ndarray, labels: np.ndarray, num_labels: int) ->
     """(L, L) counts of neighbouring cell pairs by label (each ordered pair once; one label per cell)."""
     if len(cell_ids) == 0:
         return np.zeros((num_labels, num_labels))
-    i, j = neighbour_pairs(cell_ids)
+    i, j = _neighbour_pairs(cell_ids)
     flat = labels[i] * num_labels + labels[j]
     return np.bincount(flat, minlength=num_labels * num_labels).reshape(num_labels, num_labels).astype(np.float64)
 

@@ -98,13 +98,13 @@ def choose_tau(sim, sizes: Sequence[int], weights: np.ndarray, distinct: bool, c
                                   distinct=distinct).tau
 
 
-def match_with_hungarian(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
+def _match_with_hungarian(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
     dist = {"l1": "l1", "l2": "l2", "cos": "cosdist"}[method.metric]
     return clear.match_hungarian(distributions(x), sizes, metric=dist,
                                  max_distance=cfg.hungarian_max_distance).labels.cpu().numpy()
 
 
-def match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
+def _match_with_spectral(x: np.ndarray, sizes, cfg: FusionConfig, method: "Matching") -> np.ndarray:
     return clear.match_spectral(similarity_matrix(distributions(x), method.metric), sizes).labels.cpu().numpy()
 
 
@@ -165,9 +165,9 @@ def matching(name: str) -> Matching:
     if name == "id":
         return Matching(name)
     if name == "spectral":
-        return Matching(name, "cos", match=match_with_spectral)
+        return Matching(name, "cos", match=_match_with_spectral)
     if len(parts) == 2 and parts[0] == "hungarian" and parts[1] in _HUNGARIAN:
-        return Matching(name, parts[1], match=match_with_hungarian)
+        return Matching(name, parts[1], match=_match_with_hungarian)
     if len(parts) == 3 and parts[0] == "clear" and parts[1] in clear.METRICS:
         try:
             tau = "auto" if parts[2] == "auto" else float(parts[2])

@@ -61,7 +61,7 @@ def _documents(team: TeamInputs, chosen: Sequence[str]) -> list:
     return [team.docs[s] for s in chosen]
 
 
-def fuse_matched(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+def _fuse_matched(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
     """The paper's fusion: every robot's cells labelled by its topic's global label."""
     snaps = team.snapshots(m.peer)
     return fuse_snapshots([snaps[s] for s in chosen], m.matching, cfg)
@@ -73,7 +73,7 @@ def fuse_flowback(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m:
     return fuse_with_team_topics(snaps, _documents(team, chosen), m.matching, cfg, team.smoothing)[0]
 
 
-def fuse_flowback_medoid(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+def _fuse_flowback_medoid(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
     """The flow-back at each τ of its grid, and the medoid of those maps (label-free)."""
     snaps = [team.final[s] for s in chosen]
     return fuse_with_team_topics_medoid(snaps, _documents(team, chosen), cfg, team.smoothing, m.taus)[0]
@@ -86,11 +86,11 @@ def _single(team: TeamInputs, peer: str) -> Snapshot:
     return s
 
 
-def single_own(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+def _single_own(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
     return snapshot_map(_single(team, m.peer), method=m.name)
 
 
-def single_merged(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
+def _single_merged(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m: "Method") -> FusedMap:
     """One robot's duplicate topics merged by the recommended matching (the fair single-robot comparison), its
     labels smoothed as the flow-back's when the method smooths."""
     merged = merge_own_topics(_single(team, m.peer), cfg, m.matching)
@@ -101,7 +101,7 @@ def single_merged(team: TeamInputs, chosen: Sequence[str], cfg: FusionConfig, m:
 
 
 # --- costs and diagnostics ------------------------------------------------------------------------------------------
-def uplink_bytes(team: TeamInputs, m: "Method") -> int:
+def _uplink_bytes(team: TeamInputs, m: "Method") -> int:
     """Mean bytes of one robot's uncompressed snapshot message that the method's fusion needs."""
     return exchange_bytes(list(team.snapshots(m.peer).values()), matching(m.matching).uses_descriptors)
 
@@ -112,11 +112,11 @@ def downlink_team(team: TeamInputs, cfg: FusionConfig, mission: str, m: "Method"
     return sum(len(encode_team(team_topics(snaps, name, cfg), mission)) for name in m.downlink_matchings)
 
 
-def leak_own(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
+def _leak_own(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
     return list(team.snapshots(m.peer).values()), None
 
 
-def leak_flowback(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
+def _leak_flowback(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
     """Each robot's map once the team topics of a fusion of every robot flow back (its cells re-inferred)."""
     received = as_received(team_topics(list(team.final.values()), m.matching, cfg))
     return list(team.final.values()), [team_cell_labels(team.docs[r], received, s.local_map.cell_ids, team.smoothing)
@@ -136,7 +136,7 @@ class Method:
     name: str
     row: str
     measure: str = "—"
-    fuse: Callable[[TeamInputs, Sequence[str], FusionConfig, "Method"], FusedMap] = fuse_matched
+    fuse: Callable[[TeamInputs, Sequence[str], FusionConfig, "Method"], FusedMap] = _fuse_matched
     matching: str | None = None
     peer: str = "final"
     needs: frozenset[str] = frozenset()
@@ -146,7 +146,7 @@ class Method:
     downlink: Callable[[TeamInputs, FusionConfig, str, "Method"], int] | None = None
     leak: Callable[[TeamInputs, FusionConfig, "Method"], tuple] | None = None
     opt_in: bool = False
-    uplink: Callable[[TeamInputs, "Method"], int] = field(default=uplink_bytes)
+    uplink: Callable[[TeamInputs, "Method"], int] = field(default=_uplink_bytes)
 
     def __post_init__(self):
         if self.matching is None:
@@ -173,7 +173,7 @@ class Method:
 FLOWBACK = "flowback"
 MEDOID = "flowback-auto"
 LDA = "lda"
-LIFTED = "correlation of lifted descriptors"
+_LIFTED = "correlation of lifted descriptors"
 DOCS, PEER = frozenset({"docs"}), frozenset({"lda"})
 REGISTRY: list[Method] = [  # Table I's order: the paper's rows, then shoal's
     Method("id", "ID-based matching"),
@@ -183,20 +183,20 @@ REGISTRY: list[Method] = [  # Table I's order: the paper's rows, then shoal's
     Method("spectral", "Spectral (Pachauri 2013)", "cosine similarity"),
     Method("clear-to-0.75", "CLEAR, τ = 0.75", "topic overlap"),
     Method("clear-cos-0.75", "CLEAR, τ = 0.75 (paper)", "cosine similarity"),
-    Method("clear-corr-auto", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", LIFTED),
-    Method(RECOMMENDED, "CLEAR, shoal's matching: τ = 0.65 ({variant})", LIFTED),
-    Method(FLOWBACK, "shoal's matching + team topics flow back, robots re-infer their cells", LIFTED,
-           fuse_flowback, RECOMMENDED, needs=DOCS, smooth=True, downlink=downlink_team, leak=leak_flowback),
-    Method(MEDOID, "the same flow-back, τ per mission: the medoid of its maps over τ 0.45–0.75", LIFTED,
-           fuse_flowback_medoid, RECOMMENDED, needs=DOCS, smooth=True, taus=MEDOID_TAUS, downlink=downlink_team,
+    Method("clear-corr-auto", "CLEAR, shoal's variant, label-free stable τ per mission ({variant})", _LIFTED),
+    Method(RECOMMENDED, "CLEAR, shoal's matching: τ = 0.65 ({variant})", _LIFTED),
+    Method(FLOWBACK, "shoal's matching + team topics flow back, robots re-infer their cells", _LIFTED,
+           fuse_flowback, RECOMMENDED, needs=DOCS, smooth=True, downlink=downlink_team, leak=_leak_flowback),
+    Method(MEDOID, "the same flow-back, τ per mission: the medoid of its maps over τ 0.45–0.75", _LIFTED,
+           _fuse_flowback_medoid, RECOMMENDED, needs=DOCS, smooth=True, taus=MEDOID_TAUS, downlink=downlink_team,
            opt_in=True),
-    Method(LDA, "scikit-learn LDA per robot, fused by shoal's matching", LIFTED, fuse_matched, RECOMMENDED,
-           peer="lda", needs=PEER, leak=leak_own),
-    Method("single", "Single robot", fuse=single_own, matching="id", single=True),
-    Method("single-merged", "Single robot, own topics merged", LIFTED, single_merged, RECOMMENDED, single=True),
-    Method("single-merged-smoothed", "Single robot, own topics merged, labels smoothed as the flow-back's", LIFTED,
-           single_merged, RECOMMENDED, single=True, smooth=True),
-    Method("lda-single", "scikit-learn LDA, single robot", fuse=single_own, matching="id", peer="lda", needs=PEER,
+    Method(LDA, "scikit-learn LDA per robot, fused by shoal's matching", _LIFTED, _fuse_matched, RECOMMENDED,
+           peer="lda", needs=PEER, leak=_leak_own),
+    Method("single", "Single robot", fuse=_single_own, matching="id", single=True),
+    Method("single-merged", "Single robot, own topics merged", _LIFTED, _single_merged, RECOMMENDED, single=True),
+    Method("single-merged-smoothed", "Single robot, own topics merged, labels smoothed as the flow-back's", _LIFTED,
+           _single_merged, RECOMMENDED, single=True, smooth=True),
+    Method("lda-single", "scikit-learn LDA, single robot", fuse=_single_own, matching="id", peer="lda", needs=PEER,
            single=True),
 ]
 PROTOCOL_METHODS = tuple(m.name for m in REGISTRY if m.in_trials and not m.opt_in)
@@ -228,4 +228,4 @@ def get(name: str) -> Method:
 def flowback_over(name: str) -> Method:
     """The flow-back over another matching (the tuning sweeps' τ grid); a flow-back method stays itself."""
     m = get(name)
-    return m if m.fuse is not fuse_matched else replace(_BY_NAME[FLOWBACK], name=f"{FLOWBACK}@{name}", matching=name)
+    return m if m.fuse is not _fuse_matched else replace(_BY_NAME[FLOWBACK], name=f"{FLOWBACK}@{name}", matching=name)

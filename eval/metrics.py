@@ -40,7 +40,7 @@ def load_ground_truth(path: str | Path) -> CellGroundTruth:
     return CellGroundTruth(ids[order], cls[order])
 
 
-def frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.ndarray:
+def _frame_label_votes(frame: Frame, cell_size: float, stride: int = 4) -> np.ndarray:
     """(R, 3) rows (cell id, class, pixel count) for one frame's labelled pixels with depth."""
     if frame.labels is None:
         return np.zeros((0, 3), dtype=np.int64)
@@ -86,7 +86,7 @@ def cell_ground_truth(frames: Iterable[Frame], cell_size: float = 0.8, stride: i
     """Ground truth per cell from labelled frames (frames without labels add nothing)."""
     chunks, pending = [], []
     for f in frames:
-        pending.append(frame_label_votes(f, cell_size, stride))
+        pending.append(_frame_label_votes(f, cell_size, stride))
         if len(pending) >= 64:  # compact as we go so long streams stay small in memory
             chunks.append(_compact(np.concatenate(pending)))
             pending = []
@@ -101,7 +101,7 @@ def _compact(votes: np.ndarray) -> np.ndarray:
     return np.concatenate([pairs, np.bincount(inv, weights=votes[:, 2]).astype(np.int64)[:, None]], axis=1)
 
 
-def word_total_octiles(word_totals: np.ndarray) -> np.ndarray:
+def _word_total_octiles(word_totals: np.ndarray) -> np.ndarray:
     """Each cell's octile (0..7) of the map's word totals: how often and how fully it was seen."""
     edges = np.quantile(word_totals, np.linspace(0, 1, 9)[1:-1])
     return np.searchsorted(edges, word_totals, side="right")
@@ -116,18 +116,18 @@ def viewing_leak(cell_ids: np.ndarray, labels: np.ndarray, word_totals: np.ndarr
     keep = truth >= 0
     if keep.sum() < 2:
         return 0.0, 0.0
-    octile = word_total_octiles(np.asarray(word_totals, np.float64)[keep])
+    octile = _word_total_octiles(np.asarray(word_totals, np.float64)[keep])
     return adjusted_mutual_info(octile, np.asarray(labels)[keep]), adjusted_mutual_info(octile, truth[keep])
 
 
 @dataclass
-class MapScore:
+class _MapScore:
     ami: float
     nmi: float
     n_cells: int
 
 
-def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> MapScore:
+def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> _MapScore:
     """AMI (average_method='max', as Sunshine scores) and NMI of map labels against per-cell ground truth.
 
     Cells with no ground truth are left out; duplicate cells (several robots) are each scored, as the paper does.
@@ -138,10 +138,10 @@ def score_map(cell_ids: np.ndarray, labels: np.ndarray, gt: CellGroundTruth) -> 
     truth = gt.lookup(cell_ids)
     keep = truth >= 0
     if keep.sum() < 2:
-        return MapScore(0.0, 0.0, int(keep.sum()))
+        return _MapScore(0.0, 0.0, int(keep.sum()))
     t, p = truth[keep], labels[keep]
     ami, nmi = ami_nmi(t, p)   # scikit-learn's scores, 9× faster (eval/ami.py)
-    return MapScore(float(np.nan_to_num(ami)), float(np.nan_to_num(nmi)), int(keep.sum()))
+    return _MapScore(float(np.nan_to_num(ami)), float(np.nan_to_num(nmi)), int(keep.sum()))
 
 
 def leak_summary(snaps, gt: CellGroundTruth, labels=None) -> dict:

@@ -56,17 +56,17 @@ DEVICES = ("runs.robot.device", "fusion.device")   # the mission's device settin
 
 
 @dataclass(frozen=True)
-class RobotSource:
+class _RobotSource:
     name: str
     dataset: Path
     stream: str
 
 
-def mission_robots(datasets: list[Path]) -> list[RobotSource]:
+def _mission_robots(datasets: list[Path]) -> list[_RobotSource]:
     """Every stream of every dataset is a robot, named by its stream (prefixed by its dataset where names repeat)."""
     pairs = [(Path(d), s) for d in datasets for s in read_info(d).streams]
     repeated = len({s for _, s in pairs}) < len(pairs)
-    return [RobotSource(f"{d.name}-{s}" if repeated else s, d, s) for d, s in pairs]
+    return [_RobotSource(f"{d.name}-{s}" if repeated else s, d, s) for d, s in pairs]
 
 
 def is_labelled(dataset: Path) -> bool:
@@ -75,7 +75,7 @@ def is_labelled(dataset: Path) -> bool:
     return all((info.root / s / "labels").is_dir() for s in info.streams)
 
 
-class ProgressFrames:
+class _ProgressFrames:
     """A robot's frames with a progress line (frames, frames/s) at most every `every_s` seconds; re-iterable, and
     keeps the reader's skip counts visible (`skipped`) as the robot's run expects."""
 
@@ -98,7 +98,7 @@ class ProgressFrames:
         log(f"{self.name}: stream read, {n} frames in {time.perf_counter() - t0:.0f} s")
 
 
-def run_key(robot: RobotSource, cfg: MissionConfig, vocab_hash: str) -> str:
+def _run_key(robot: _RobotSource, cfg: MissionConfig, vocab_hash: str) -> str:
     """What a robot's run is: its stream, settings, vocabulary and code; a changed one trains afresh."""
     meta = json.dumps({"code": code_version(), "dataset": str(robot.dataset.resolve()), "stream": robot.stream,
                        "info": (robot.dataset / "dataset.json").read_text(),
@@ -107,23 +107,23 @@ def run_key(robot: RobotSource, cfg: MissionConfig, vocab_hash: str) -> str:
     return hashlib.sha256(meta.encode()).hexdigest()[:16]
 
 
-def robot_task(robot: RobotSource, out: Path, cfg: MissionConfig, vocab) -> None:
+def _robot_task(robot: _RobotSource, out: Path, cfg: MissionConfig, vocab) -> None:
     """One robot online over its stream (a task: its snapshot stays in its folder)."""
-    key = run_key(robot, cfg, vocab.hash)
+    key = _run_key(robot, cfg, vocab.hash)
     stamp = out / "RUN_KEY"
     if stamp.is_file() and stamp.read_text() != key:   # other data, settings or code: not this run's cache
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     stamp.write_text(key)
     # a robot reads no labels (a bad label file would skip a frame it can use)
-    frames = ProgressFrames(StreamDataset(robot.dataset, robot.stream, load_labels=False), robot.name,
+    frames = _ProgressFrames(StreamDataset(robot.dataset, robot.stream, load_labels=False), robot.name,
                             cfg.progress_every_s, cfg.runs.max_frames)
     train_one(frames, robot.name, out, cfg.runs, vocab)
 
 
 @dataclass
 class Mission:
-    robots: list[RobotSource]
+    robots: list[_RobotSource]
     snapshots: dict[str, Snapshot]
     fused: FusedMap                 # one label per world cell (deduplicated)
     team_labels: dict[str, np.ndarray]
@@ -137,7 +137,7 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: an error now, not after the robots' runs
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
-    robots = mission_robots(datasets)
+    robots = _mission_robots(datasets)
     t = time.perf_counter()
     vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(out / "cache"), photometric=cfg.runs.robot.photometric)
     seconds["vocabulary"] = time.perf_counter() - t
@@ -145,24 +145,24 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
              f"{len(robots)} streams")
     t = time.perf_counter()
     todo = [r for r in robots if not (out / "robots" / r.name / "DONE").is_file()
-            or (out / "robots" / r.name / "RUN_KEY").read_text() != run_key(r, cfg, vocab.hash)]
-    run_tasks([Task(f"robot {r.name}", robot_task, (r, out / "robots" / r.name, cfg, vocab)) for r in todo],
+            or (out / "robots" / r.name / "RUN_KEY").read_text() != _run_key(r, cfg, vocab.hash)]
+    run_tasks([Task(f"robot {r.name}", _robot_task, (r, out / "robots" / r.name, cfg, vocab)) for r in todo],
               worker_count(cfg.runs.workers), progress, cfg.runs.scheduler)
     seconds["robots"] = time.perf_counter() - t
     snaps = {r.name: Snapshot.load(out / "robots" / r.name / "final_snapshot.npz") for r in robots}
     t = time.perf_counter()
-    every_cell, team_labels, team = fuse_mission(snaps, out, cfg)
+    every_cell, team_labels, team = _fuse_mission(snaps, out, cfg)
     seconds["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
     mission = Mission(robots, snaps, every_cell.deduplicated(), team_labels, {}, every_cell)
-    mission.report = mission_report(mission, datasets, team, cfg, seconds)
-    write_outputs(mission, out)
+    mission.report = _mission_report(mission, datasets, team, cfg, seconds)
+    _write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
     atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))
     return mission
 
 
-def fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
+def _fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
     """(fused map, one label per world cell; each robot's team labels; the team topics) by the mission's method."""
     method = get(cfg.method)
     names = sorted(snaps)
@@ -171,10 +171,10 @@ def fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
     team_in = TeamInputs(snaps, docs, smoothing=cfg.runs.robot.model.team_label_smoothing)
     fused = method.map(team_in, names, cfg.fusion)
     team = team_topics([snaps[n] for n in names], method.matching, cfg.fusion)
-    return fused, {n: robot_labels(fused, i, snaps[n]) for i, n in enumerate(fused.robots)}, team
+    return fused, {n: _robot_labels(fused, i, snaps[n]) for i, n in enumerate(fused.robots)}, team
 
 
-def robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
+def _robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
     """Robot i's global label of each of its own cells, in its map's order (−1 where the fusion left one out)."""
     ids = snap.local_map.cell_ids
     rows = fused.robot == i
@@ -184,7 +184,7 @@ def robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
     return out
 
 
-def mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, seconds: dict) -> dict:
+def _mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, seconds: dict) -> dict:
     """report.json: per robot frames used and skipped by reason, cells and topics; the team; bytes; seconds."""
     method = get(cfg.method)
     robots = {}
@@ -203,11 +203,11 @@ def mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, s
               "seconds": {k: round(v, 2) for k, v in seconds.items()}}
     labelled = [d for d in datasets if is_labelled(d)]
     if labelled and len(labelled) == len(datasets):
-        report["ami"] = mission_ami(m, datasets, cfg)
+        report["ami"] = _mission_ami(m, datasets, cfg)
     return report
 
 
-def mission_ami(m: Mission, datasets: list[Path], cfg: MissionConfig) -> float:
+def _mission_ami(m: Mission, datasets: list[Path], cfg: MissionConfig) -> float:
     """AMI of the fused map against the majority labelled class per cell over every stream."""
     from eval.metrics import CellGroundTruth
     cell = cfg.runs.robot.cells.cell_size
@@ -218,7 +218,7 @@ def mission_ami(m: Mission, datasets: list[Path], cfg: MissionConfig) -> float:
     return float(score_map(m.fused.cell_ids, m.fused.labels, gt).ami)
 
 
-def write_outputs(m: Mission, out: Path) -> None:
+def _write_outputs(m: Mission, out: Path) -> None:
     f = m.fused
     cell = float(next(iter(m.snapshots.values())).cell_size)
 
@@ -237,7 +237,7 @@ def write_outputs(m: Mission, out: Path) -> None:
                    f"{f.num_labels} labels" + ("" if ami is None else f", AMI {ami:.3f}"))
 
 
-def robot_track(r: RobotSource, snap: Snapshot, team_labels: np.ndarray, every: int = 10, width: int = 160):
+def _robot_track(r: _RobotSource, snap: Snapshot, team_labels: np.ndarray, every: int = 10, width: int = 160):
     """A robot's path (camera positions), every `every`-th colour image shrunk to `width` px, and its cells."""
     from eval.recording import RobotTrack
     poses, _ = read_poses(r.dataset / r.stream / "poses.csv")
@@ -259,7 +259,7 @@ def record(m: Mission, path: Path, cell: float) -> None:
     except ImportError as e:
         log(f"no mission.rrd: rerun-sdk is not installed ({e})")
         return
-    tracks = [robot_track(r, m.snapshots[r.name], m.team_labels[r.name]) for r in m.robots]
+    tracks = [_robot_track(r, m.snapshots[r.name], m.team_labels[r.name]) for r in m.robots]
     end = max((float(t.times[-1]) for t in tracks if len(t.times)), default=0.0)
     r = m.report
     series = {"cells_mapped": [(end, r["cells"])], "team_topics": [(end, r["team_topics"])],

@@ -44,7 +44,7 @@ def first_draw(streams: Sequence[str], n: int, trial: int, seed: int) -> int:
     return next(t for t in range(trial + 1) if robot_subset(streams, n, t, seed) == mine)
 
 
-def robot_counts(streams: Sequence[str], cfg: ProtocolConfig) -> range:
+def _robot_counts(streams: Sequence[str], cfg: ProtocolConfig) -> range:
     """The team sizes a trial fuses: 1..N (N: every stream, or max_robots)."""
     return range(1, min(cfg.max_robots or len(streams), len(streams)) + 1)
 
@@ -54,7 +54,7 @@ def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolCo
     drew (complete_trials fills those in)."""
     streams = sorted(team.final)
     out: dict[str, dict[str, float]] = {m: {} for m in cfg.methods}
-    for n in robot_counts(streams, cfg):
+    for n in _robot_counts(streams, cfg):
         if first_draw(streams, n, trial, cfg.seed) != trial:
             continue
         chosen = robot_subset(streams, n, trial, cfg.seed)
@@ -66,7 +66,7 @@ def run_trial(team: TeamInputs, gt: CellGroundTruth, trial: int, cfg: ProtocolCo
 def complete_trials(partial: Sequence[dict], streams: Sequence[str], cfg: ProtocolConfig) -> list[dict]:
     """Every trial's {method: {n: ami}}, the robot counts run_trial left out copied from the trial that drew them."""
     streams = sorted(streams)
-    return [{m: {str(n): partial[first_draw(streams, n, t, cfg.seed)][m][str(n)] for n in robot_counts(streams, cfg)}
+    return [{m: {str(n): partial[first_draw(streams, n, t, cfg.seed)][m][str(n)] for n in _robot_counts(streams, cfg)}
              for m in cfg.methods} for t in range(len(partial))]
 
 

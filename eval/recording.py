@@ -36,19 +36,19 @@ from train.snapshot import Snapshot
 
 log = logging.getLogger("shoal.recording")
 
-TIMELINE = "mission_time"
+_TIMELINE = "mission_time"
 WORLD = "world"
 FUSED_CELLS, FUSED_TOP = "world/fused/cells", "world/fused/top"
-ROBOT = "world/robots/{robot}"
-TRAJECTORY, CAMERA = ROBOT + "/trajectory", ROBOT + "/camera"
-CELLS_OWN, CELLS_TEAM = ROBOT + "/cells/own", ROBOT + "/cells/team"
+_ROBOT = "world/robots/{robot}"
+TRAJECTORY, CAMERA = _ROBOT + "/trajectory", _ROBOT + "/camera"
+CELLS_OWN, CELLS_TEAM = _ROBOT + "/cells/own", _ROBOT + "/cells/team"
 METRICS = ("cells_mapped", "bytes_up", "bytes_down", "team_topics", "ami")
-METRIC = "metrics/{name}"
+_METRIC = "metrics/{name}"
 ENTITY_PATHS = (WORLD, FUSED_CELLS, FUSED_TOP, TRAJECTORY, CAMERA, CELLS_OWN, CELLS_TEAM,
-                *(METRIC.format(name=m) for m in METRICS))
+                *(_METRIC.format(name=m) for m in METRICS))
 UNSEEN = 65535          # top-view pixel with no cell: transparent
-VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
-OWN_CMAP = "tab20b"     # a robot's own topics: a palette apart from the global labels'
+_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
+_OWN_CMAP = "tab20b"     # a robot's own topics: a palette apart from the global labels'
 
 
 @dataclass
@@ -74,7 +74,7 @@ class RobotTrack:
         return self.own.local_map.team_labels if isinstance(self.own, Snapshot) else None
 
 
-def track_from_frames(name: str, frames, own=None, team_labels=None, every: int = 10) -> RobotTrack:
+def _track_from_frames(name: str, frames, own=None, team_labels=None, every: int = 10) -> RobotTrack:
     """A RobotTrack from data.types.Frame objects: camera positions from the poses, every `every`-th RGB image."""
     frames = list(frames)
     times = np.array([f.t for f in frames], float)
@@ -83,7 +83,7 @@ def track_from_frames(name: str, frames, own=None, team_labels=None, every: int 
     return RobotTrack(name, times, positions, images, own, team_labels)
 
 
-def as_fused_map(fused) -> FusedMap:
+def _as_fused_map(fused) -> FusedMap:
     """A FusedMap from anything with its fields (the node's tests hand in a namespace)."""
     if isinstance(fused, FusedMap):
         return fused
@@ -91,7 +91,7 @@ def as_fused_map(fused) -> FusedMap:
                     np.asarray(fused.robot), np.asarray(fused.weights), list(fused.robots), str(fused.method))
 
 
-def label_context(labels: np.ndarray, names: dict[int, str] | None = None) -> rr.AnnotationContext:
+def _label_context(labels: np.ndarray, names: dict[int, str] | None = None) -> rr.AnnotationContext:
     """Global label → colour and "label k (xx % of cells)" (a given name replaces "label k"), plus UNSEEN."""
     ids, counts = np.unique(np.asarray(labels, np.int64), return_counts=True)
     keep = ids >= 0
@@ -109,8 +109,8 @@ def class_ids(labels) -> np.ndarray:
     return np.where(labels >= 0, labels, UNSEEN).astype(np.uint16)
 
 
-def own_context(robot: str, labels: np.ndarray) -> rr.AnnotationContext:
-    cmap = colormaps[OWN_CMAP]
+def _own_context(robot: str, labels: np.ndarray) -> rr.AnnotationContext:
+    cmap = colormaps[_OWN_CMAP]
     hue = lambda k: (k % 5) * 4 + (k // 5) % 4   # noqa: E731  (neighbouring topics in different hue groups)
     return rr.AnnotationContext([(int(k), f"{robot} topic {k}", tuple(int(255 * v) for v in cmap(hue(int(k)))[:3]))
                                  for k in np.unique(labels) if k >= 0])
@@ -123,7 +123,7 @@ def top_image(fused: FusedMap, cell_size: float) -> np.ndarray:
     return np.flipud(class_ids(img))
 
 
-def default_blueprint(robots: Sequence[str], metrics: Sequence[str] = METRICS) -> rrb.Blueprint:
+def _default_blueprint(robots: Sequence[str], metrics: Sequence[str] = METRICS) -> rrb.Blueprint:
     """Tabs of 3-D views (the fused map and paths; each robot's cells by its own topics, by team labels) beside the
     fused top view, the cameras and one plot per metric; time follows the newest data (live, or a file's end)."""
     side = [rrb.Spatial2DView(origin=FUSED_TOP, name="fused map (top)")]
@@ -132,14 +132,14 @@ def default_blueprint(robots: Sequence[str], metrics: Sequence[str] = METRICS) -
                                      for r in robots)))
     if metrics:
         whole = rrb.TimeAxis(view_range=rr.TimeRange(rr.TimeRangeBoundary.infinite(), rr.TimeRangeBoundary.infinite()))
-        side.append(rrb.Grid(*(rrb.TimeSeriesView(origin=METRIC.format(name=m), name=m, axis_x=whole)
+        side.append(rrb.Grid(*(rrb.TimeSeriesView(origin=_METRIC.format(name=m), name=m, axis_x=whole)
                                for m in metrics), grid_columns=min(len(metrics), 3)))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(*world_views(robots)), rrb.Vertical(*side), column_shares=[3, 2]),
-                         rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"),
+    return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(*_world_views(robots)), rrb.Vertical(*side), column_shares=[3, 2]),
+                         rrb.TimePanel(timeline=_TIMELINE, play_state="following", state="collapsed"),
                          collapse_panels=True)
 
 
-def world_views(robots: Sequence[str]) -> list[rrb.Spatial3DView]:
+def _world_views(robots: Sequence[str]) -> list[rrb.Spatial3DView]:
     """The fused map with the paths (robots unknown, as at the node: everything in 3-D), then per robot its cells
     by its own topics and by team labels."""
     paths = [f"+ {TRAJECTORY.format(robot=r)}" for r in robots]
@@ -152,7 +152,7 @@ def world_views(robots: Sequence[str]) -> list[rrb.Spatial3DView]:
     return views
 
 
-def viewer_reachable(url: str = VIEWER_URL, timeout_s: float = 0.3) -> bool:
+def _viewer_reachable(url: str = _VIEWER_URL, timeout_s: float = 0.3) -> bool:
     u = urlparse(url.replace("rerun+http", "http").replace("rerun://", "http://"))
     try:
         with socket.create_connection((u.hostname or "127.0.0.1", u.port or 9876), timeout=timeout_s):
@@ -164,29 +164,29 @@ def viewer_reachable(url: str = VIEWER_URL, timeout_s: float = 0.3) -> bool:
 class MissionRecorder:
     """A recording stream saved to `path` (and, live, to a viewer at `url` when one answers); log, then close()."""
 
-    def __init__(self, path: str | Path, robots: Sequence[str] = (), live: bool = False, url: str = VIEWER_URL,
+    def __init__(self, path: str | Path, robots: Sequence[str] = (), live: bool = False, url: str = _VIEWER_URL,
                  metrics: Sequence[str] = METRICS, application_id: str = "shoal"):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(application_id)
         sinks = [rr.FileSink(str(self.path))]
-        if live and viewer_reachable(url):
+        if live and _viewer_reachable(url):
             sinks.append(rr.GrpcSink(url))
         elif live:
             log.info("no Rerun viewer at %s: recording to %s only", url, self.path)
-        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint(robots, metrics))
+        self.rec.set_sinks(*sinks, default_blueprint=_default_blueprint(robots, metrics))
         self.rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.cell_size: float | None = None
 
     def at(self, t: float) -> None:
-        self.rec.set_time(TIMELINE, duration=float(t))
+        self.rec.set_time(_TIMELINE, duration=float(t))
 
     def log_labels(self, labels: np.ndarray, names: dict[int, str] | None = None) -> None:
         """The one global-label context (static: a later call replaces it, shares updated)."""
-        self.rec.log(WORLD, label_context(labels, names), static=True)
+        self.rec.log(WORLD, _label_context(labels, names), static=True)
 
     def log_fused(self, t: float, fused, cell_size: float, names: dict[int, str] | None = None) -> None:
-        fused = as_fused_map(fused)
+        fused = _as_fused_map(fused)
         d = fused.deduplicated()
         self.log_labels(d.labels, names)
         self.at(t)
@@ -196,7 +196,7 @@ class MissionRecorder:
 
     def log_metric(self, t: float, name: str, value: float) -> None:
         self.at(t)
-        self.rec.log(METRIC.format(name=name), rr.Scalars(float(value)))
+        self.rec.log(_METRIC.format(name=name), rr.Scalars(float(value)))
 
     def log_series(self, series: dict[str, Sequence[tuple[float, float]]]) -> None:
         for name, points in series.items():
@@ -225,11 +225,11 @@ class MissionRecorder:
         ids, coords, labels = (np.asarray(a) for a in own)
         self.at(track.times[-1] if len(track.times) else 0.0)
         path = CELLS_OWN.format(robot=track.name)
-        self.rec.log(path, own_context(track.name, labels), static=True)
+        self.rec.log(path, _own_context(track.name, labels), static=True)
         self.rec.log(path, rr.Points3D(coords, class_ids=class_ids(labels), radii=0.4 * cell_size))
         team = track.team()
         if team is None and fused is not None:
-            coords, team = robot_in_fused(fused, track.name)
+            coords, team = _robot_in_fused(fused, track.name)
         if team is not None:
             self.rec.log(CELLS_TEAM.format(robot=track.name), rr.Points3D(coords, class_ids=class_ids(team),
                                                                           radii=0.4 * cell_size))
@@ -240,7 +240,7 @@ class MissionRecorder:
         self.rec.disconnect()
 
 
-def robot_in_fused(fused: FusedMap, robot: str) -> tuple[np.ndarray, np.ndarray | None]:
+def _robot_in_fused(fused: FusedMap, robot: str) -> tuple[np.ndarray, np.ndarray | None]:
     """A robot's cells as the fused map labels them (before deduplication)."""
     if robot not in fused.robots:
         return np.zeros((0, 3)), None
@@ -253,7 +253,7 @@ def record_mission(path: str | Path, robots: Sequence[RobotTrack], fused, cell_s
                    label_names: dict[int, str] | None = None, live: bool = False,
                    t_fused: float | None = None) -> Path:
     """Write a finished mission to `path` (.rrd); the fused map at t_fused (default: the last robot time)."""
-    fused = as_fused_map(fused)
+    fused = _as_fused_map(fused)
     rec = MissionRecorder(path, [r.name for r in robots], live=live, metrics=[m for m in METRICS if m in (series or {})]
                           + sorted(set(series or {}) - set(METRICS)))
     try:
@@ -267,7 +267,7 @@ def record_mission(path: str | Path, robots: Sequence[RobotTrack], fused, cell_s
     return rec.path
 
 
-def read_store(path: str | Path):
+def _read_store(path: str | Path):
     """A saved recording's chunk store, read with rerun's own reader (also a file without footer: a killed node)."""
     from rerun.chunk import RrdReader
     reader = RrdReader(str(path))
@@ -280,7 +280,7 @@ def read_store(path: str | Path):
 def recorded_entities(path: str | Path) -> dict[str, set[str]]:
     """Entity path → its components ('Points3D:class_ids', …) in a saved recording."""
     out: dict[str, set[str]] = {}
-    for col in read_store(path).schema().component_columns():
+    for col in _read_store(path).schema().component_columns():
         out.setdefault(col.entity_path.lstrip("/"), set()).add(col.component)
     return out
 
@@ -288,7 +288,7 @@ def recorded_entities(path: str | Path) -> dict[str, set[str]]:
 def recorded_classes(path: str | Path, entity: str = WORLD) -> dict[int, tuple[str, tuple[int, int, int]]]:
     """The newest AnnotationContext at `entity` in a saved recording: class id → (label, RGB)."""
     rows = []
-    for chunk in read_store(path).stream():
+    for chunk in _read_store(path).stream():
         rb = chunk.to_record_batch()
         if chunk.entity_path.lstrip("/") == entity and "AnnotationContext:context" in rb.schema.names:
             rows += rb.column("AnnotationContext:context").to_pylist()

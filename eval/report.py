@@ -36,7 +36,7 @@ def table1(results: dict) -> str:
             cells.append("—" if v is None else f"{v['mean']:.3f} ({v.get('std', 0.0):.3f})")
         if any(c != "—" for c in cells):
             mark = " **(recommended)**" if key == results.get("recommended") else ""
-            row = row.format(variant=describe_variant(FusionConfig()))
+            row = row.format(variant=_describe_variant(FusionConfig()))
             lines.append(f"| {row}{mark} | {metric} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -69,7 +69,7 @@ def _speckle_cell(s: dict | None) -> str:
     return " / ".join("—" if s.get(k) is None else f"{s[k]:.3f}" for k in ("all", "along", "across"))
 
 
-def describe_variant(c: FusionConfig) -> str:
+def _describe_variant(c: FusionConfig) -> str:
     parts = (([f"{c.weighting} descriptors"] if c.weighting != "none" else []) + (["own-topic merge"] if c.merge_own else [])
              + (["interleaved labels merged"] if c.interleave_threshold > 0 else []))
     return ", ".join(parts) or "plain descriptors"
@@ -105,7 +105,7 @@ def provenance(command: str) -> dict:
 
 # --- results tables for the docs, written from the results ----------------------------------------------------------
 # Table I of Jamieson et al., ICRA 2021 (12 robots, mean AMI): the rows shoal reproduces
-PAPER_TABLE_I = {"id": (0.117, 0.078), "hungarian-l2": (0.313, 0.253), "clear-cos-0.75": (0.384, 0.406),
+_PAPER_TABLE_I = {"id": (0.117, 0.078), "hungarian-l2": (0.313, 0.253), "clear-cos-0.75": (0.384, 0.406),
                  "single": (0.344, 0.382)}
 
 
@@ -114,26 +114,26 @@ def _at_max(d: dict, name: str, n: int) -> float | None:
     return None if v is None else v["mean"]
 
 
-def paper_table(results: dict) -> str:
+def _paper_table(results: dict) -> str:
     """The paper's Table I rows beside shoal's on its two worlds (env1-paper*, env2-paper*), and shoal's recommended
     row."""
     worlds = {e: next((n for n in results["datasets"] if n.startswith(f"env{e}-paper")), None) for e in (1, 2)}
     head = "| method | " + " | ".join(f"Env {e} paper | Env {e} shoal ({n})" for e, n in worlds.items() if n) + " |"
     lines = [head, "|---|" + "---|---|" * sum(1 for n in worlds.values() if n)]
-    for name in list(PAPER_TABLE_I) + [results.get("recommended", "flowback")]:
+    for name in list(_PAPER_TABLE_I) + [results.get("recommended", "flowback")]:
         cells = []
         for e, n in worlds.items():
             if n:
                 v = _at_max(results["datasets"][n], name, _n_max(results, n))
-                paper = PAPER_TABLE_I.get(name, (None, None))[e - 1]
+                paper = _PAPER_TABLE_I.get(name, (None, None))[e - 1]
                 cells += ["—" if paper is None else f"{paper:.3f}", "—" if v is None else f"{v:.3f}"]
         m = get(name)
-        label = m.row.format(variant=describe_variant(FusionConfig())) + ("" if m.measure == "—" else f", {m.measure}")
+        label = m.row.format(variant=_describe_variant(FusionConfig())) + ("" if m.measure == "—" else f", {m.measure}")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
-SEED_ROWS = ("single", "single-merged", "single-merged-smoothed", "lda", "lda-single")   # beside the recommended row
+_SEED_ROWS = ("single", "single-merged", "single-merged-smoothed", "lda", "lda-single")   # beside the recommended row
 
 
 def seeds_table(group: dict[str, dict]) -> str:
@@ -141,7 +141,7 @@ def seeds_table(group: dict[str, dict]) -> str:
     one per training seed of the robots, and the error ratio on those means: claims that survive another seed."""
     reports = list(group.values())
     worlds = [n for n in reports[0]["datasets"] if all(n in r["datasets"] for r in reports)]
-    rows = (reports[0].get("recommended", "flowback"),) + SEED_ROWS
+    rows = (reports[0].get("recommended", "flowback"),) + _SEED_ROWS
     lines = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
     means: dict = {}
     for name in rows:
@@ -168,7 +168,7 @@ def seed_groups(reports: dict[str, dict]) -> dict[str, dict[str, dict]]:
     return {b: g for b, g in groups.items() if len(g) >= 2}
 
 
-def headed(results: dict, table: str) -> str:
+def _headed(results: dict, table: str) -> str:
     p = results.get("provenance", {})
     return (f"`{p.get('command', '(command not recorded)').strip()}` · commit `{p.get('commit', '?')}` · "
             f"{p.get('date', '?')}\n\n{table}")
@@ -179,9 +179,9 @@ def results_page(reports: dict[str, dict]) -> str:
     out = ["# Results", "", "Written by `shoal-results` from `reports/*/results.json`; mean AMI (std over trials) at "
            "the largest robot count. Do not edit by hand.", ""]
     for name, res in reports.items():
-        out += [f"## {name}", "", headed(res, tables(res))]
+        out += [f"## {name}", "", _headed(res, tables(res))]
         if all(any(n.startswith(f"env{e}-paper") for n in res["datasets"]) for e in (1, 2)):
-            out += ["Beside the paper's Table I:", "", paper_table(res)]
+            out += ["Beside the paper's Table I:", "", _paper_table(res)]
     for base, group in seed_groups(reports).items():
         out += [f"## {base}, over training seeds", "", seeds_table(group)]
     return "\n".join(out)
@@ -190,11 +190,11 @@ def results_page(reports: dict[str, dict]) -> str:
 def fill_blocks(text: str, reports: dict[str, dict]) -> str:
     """Each `<!-- results NAME KIND -->` … `<!-- /results -->` block filled with report NAME's table (KIND:
     table1 or paper); a block naming a missing report is an error, not a stale table."""
-    kinds = {"table1": table1, "paper": paper_table}
+    kinds = {"table1": table1, "paper": _paper_table}
 
     def fill(m: re.Match) -> str:
         name, kind = m.group(1), m.group(2)
         if name not in reports or kind not in kinds:
             raise ValueError(f"results block {name} {kind}: no reports/{name}/results.json or unknown kind")
-        return f"{m.group(0).split(chr(10))[0]}\n{headed(reports[name], kinds[kind](reports[name]))}<!-- /results -->"
+        return f"{m.group(0).split(chr(10))[0]}\n{_headed(reports[name], kinds[kind](reports[name]))}<!-- /results -->"
     return re.sub(r"<!-- results (\S+) (\S+) -->\n.*?<!-- /results -->", fill, text, flags=re.S)

@@ -22,9 +22,9 @@ from eval.protocol import ProtocolConfig, score_method
 from eval.runcache import RunConfig, train_dataset
 from models.photometric import PhotometricConfig
 
-LOW_RES = CameraSpread(low_res_share=0.25, low_res_scale=0.5)   # a quarter of the team at half resolution
+_LOW_RES = CameraSpread(low_res_share=0.25, low_res_scale=0.5)   # a quarter of the team at half resolution
 VARIANTS = {"none": CameraSpread(), "mild": CAMERA_PRESETS["mild"], "strong": CAMERA_PRESETS["strong"],
-            "lowres": LOW_RES, "strong+lowres": replace(CAMERA_PRESETS["strong"], low_res_share=0.25)}
+            "lowres": _LOW_RES, "strong+lowres": replace(CAMERA_PRESETS["strong"], low_res_share=0.25)}
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ def variant_world(world: World, variant: str, drift_pct: float) -> WorldConfig:
                        cameras=VARIANTS[variant], drift=DriftConfig.percent(drift_pct))
 
 
-def ensure_variant(world: World, variant: str, drift_pct: float, root: Path, frames: int = 70) -> Path:
+def _ensure_variant(world: World, variant: str, drift_pct: float, root: Path, frames: int = 70) -> Path:
     """The world rendered with this variant's cameras and drift (once; an ideal one is the demo's world)."""
     tag = "" if variant == "none" and drift_pct == 0 else f"-{variant}" + (f"-drift{drift_pct:g}" if drift_pct else "")
     out = root / f"{world.name}{'' if frames == 70 else f'-f{frames}'}{tag}"
@@ -100,7 +100,7 @@ def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
     done = {(r["world"], r["frames"], r["variant"], r["photometric"], r["drift_pct"]) for r in rows}
     for w in worlds:
         for v in cfg.variants:
-            ds = ensure_variant(w, v, cfg.drift_pct, datasets, cfg.frames)
+            ds = _ensure_variant(w, v, cfg.drift_pct, datasets, cfg.frames)
             for mode in cfg.photometric:
                 if (w.name, cfg.frames, v, mode, cfg.drift_pct) in done:
                     continue

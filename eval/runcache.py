@@ -64,7 +64,7 @@ class DatasetRuns:
         return self.root / stream
 
 
-def robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
+def _robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
     """A finished robot's cell map (counts per cell) from its last checkpoint, checked to hold its final snapshot's
     cells in the same order (what the robot itself holds)."""
     cmap = load_robot_map(checkpoint_path(run_dir))
@@ -75,7 +75,7 @@ def robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
 
 def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(documents with the model's neighbour weight, counts) of a finished robot's cells: the LDA peer's input."""
-    cmap = robot_cell_map(run_dir, snap)
+    cmap = _robot_cell_map(run_dir, snap)
     return cmap.documents(cfg.robot.cells.neighbour_radius, cfg.robot.model.document_weight), cmap.csr()
 
 
@@ -84,10 +84,10 @@ def team_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig, neighbour_weig
     """A finished robot's cell documents as it re-infers them under the team topics (the flow-back row); the
     model's team neighbour weight unless one is given (the tuning sweeps)."""
     w = cfg.robot.model.team_document_weight if neighbour_weight is None else neighbour_weight
-    return robot_cell_map(run_dir, snap).documents(cfg.robot.cells.neighbour_radius, w)
+    return _robot_cell_map(run_dir, snap).documents(cfg.robot.cells.neighbour_radius, w)
 
 
-def stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True, rgb: bool = True,
+def _stream_frames(dataset: Path, stream: str, max_frames: int | None, labels: bool = True, rgb: bool = True,
                   true_poses: bool = False) -> Iterator[Frame]:
     return itertools.islice(iter_frames(dataset, stream, labels, rgb, true_poses), max_frames)
 
@@ -97,7 +97,7 @@ def all_frames(dataset: Path, streams: list[str], max_frames: int | None, labels
     """The single robot's stream: every part in sequence, as the paper's single-robot baseline. rgb=False: depth,
     pose and labels only (the ground truth; a frame with a bad colour image still counts there); true_poses: the
     true poses where a stream records them beside its own estimate (the ground truth's)."""
-    return itertools.chain.from_iterable(stream_frames(dataset, s, max_frames, labels, rgb, true_poses)
+    return itertools.chain.from_iterable(_stream_frames(dataset, s, max_frames, labels, rgb, true_poses)
                                          for s in streams)
 
 
@@ -134,7 +134,7 @@ def _train_job(dataset: Path, streams: list[str], name: str, out: Path, cfg: Run
     on disk, where load_runs reads them: nothing is sent back."""
     # a robot reads no labels (a bad label file would skip a frame it can use; reading them costs ~1.5 ms a frame)
     frames = (lambda: all_frames(dataset, streams, cfg.max_frames, labels=False)) if name == SINGLE else \
-        (lambda: stream_frames(dataset, streams[0], cfg.max_frames, labels=False))
+        (lambda: _stream_frames(dataset, streams[0], cfg.max_frames, labels=False))
     train_one(frames, name, out, cfg, vocab)
 
 

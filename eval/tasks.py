@@ -38,7 +38,7 @@ class TaskFailed(RuntimeError):
     """A task raised: the message names it, the error it raised is the cause."""
 
 
-def one_thread(fn: Callable, *args):
+def _one_thread(fn: Callable, *args):
     """fn(*args) on one torch and one BLAS thread. Tasks run side by side, one per core: two processes with a
     2-thread BLAS pool each spin against each other on 2 cores (an LDA fit took ~90 s beside another, 15 s alone).
     Every task runs so, in a worker or not, so a result never depends on how many ran at once (BLAS and eigh sum
@@ -57,7 +57,7 @@ def _on_worker(cwd: str, fn: Callable, *args):
     paths: runs/, cache/), on one thread. The worker must see the client's files at the same paths."""
     if os.getcwd() != cwd:
         os.chdir(cwd)
-    return one_thread(fn, *args)
+    return _one_thread(fn, *args)
 
 
 @contextmanager
@@ -87,7 +87,7 @@ def local_cluster(workers: int) -> Iterator["LocalCluster"]:
 
 
 @contextmanager
-def dask_client(workers: int, scheduler: str | None = None) -> Iterator["Client"]:
+def _dask_client(workers: int, scheduler: str | None = None) -> Iterator["Client"]:
     """A Dask client, closed on exit: of the cluster whose scheduler is at `scheduler` (tcp://HOST:PORT), or of a
     local_cluster(workers) of its own. An existing cluster's workers are best started without Dask's
     MALLOC_TRIM_THRESHOLD_ (`distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null` in their Dask
@@ -135,13 +135,13 @@ def run_tasks(tasks: list[Task], workers: int, progress: Callable[[str], None] =
             began[i] = time.perf_counter()
             job = call(t)
             try:
-                result = one_thread(*job)
+                result = _one_thread(*job)
             except Exception as e:
                 raise failed(t, e) from e
             finish(i, result)
         return out
     from distributed import as_completed
-    with dask_client(min(workers, len(tasks)), scheduler) as client:
+    with _dask_client(min(workers, len(tasks)), scheduler) as client:
         cwd, running, arrived = os.getcwd(), {}, as_completed(loop=client.loop)
         waiting = list(range(len(tasks)))
         try:

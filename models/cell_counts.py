@@ -28,7 +28,7 @@ class CellCounts:
     counts: sp.csr_matrix
 
 
-def words_to_world(words: Words, frame: Frame, cfg: CellConfig) -> tuple[np.ndarray, np.ndarray]:
+def _words_to_world(words: Words, frame: Frame, cfg: CellConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points of each word's pixel and the mask of words with usable depth."""
     xyz, valid = backproject(frame.depth, frame.camera, frame.pose, words.pixels)
     u, v = pixel_index(words.pixels, frame.camera)   # the pixel backproject read each word's depth from
@@ -49,7 +49,7 @@ def count_frame_words(words: Words, frame: Frame, vocab_size: int, cfg: CellConf
         raise ValueError(f"frame {frame.stream}:{frame.index}: pose has non-finite values")
     if len(words.ids) and (words.ids.min() < 0 or words.ids.max() >= vocab_size):
         raise ValueError(f"frame {frame.stream}:{frame.index}: word ids outside [0, {vocab_size})")
-    xyz, valid = words_to_world(words, frame, cfg)
+    xyz, valid = _words_to_world(words, frame, cfg)
     ids = pack_cells(cell_keys(xyz[valid], cfg.cell_size))
     uniq, inv = np.unique(ids, return_inverse=True)
     counts = sp.csr_matrix((np.ones(len(inv), np.float32), (inv, words.ids[valid])),
@@ -58,7 +58,7 @@ def count_frame_words(words: Words, frame: Frame, vocab_size: int, cfg: CellConf
     return CellCounts(uniq, cell_centres(uniq, cfg.cell_size), counts)
 
 
-def slot_indices(starts: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _slot_indices(starts: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat positions of the ranges [starts[i], starts[i] + lengths[i]) and, for each, its range number i."""
     lengths = np.asarray(lengths, np.int64)
     owner = np.repeat(np.arange(len(lengths)), lengths)
@@ -166,7 +166,7 @@ class CellMap:
 
     def merge_into_slots(self, rows: np.ndarray, owner: np.ndarray, words: np.ndarray, vals: np.ndarray) -> None:
         """Add (owner → rows[owner], word, count) entries to the slots of `rows` (unique), in place when they fit."""
-        old_pos, old_owner = slot_indices(self._start[rows], self._len[rows])
+        old_pos, old_owner = _slot_indices(self._start[rows], self._len[rows])
         key = np.concatenate([old_owner * self.V + self._words[old_pos], owner * self.V + words])
         uniq, inv = np.unique(key, return_inverse=True)
         summed = np.bincount(inv, weights=np.concatenate([self._vals[old_pos], vals])).astype(np.float32)
@@ -177,7 +177,7 @@ class CellMap:
             room = np.maximum(2 * new_len[move], 4)
             self._start[rows[move]] = self._alloc(room)
             self._cap[rows[move]] = room
-        pos, _ = slot_indices(self._start[rows], new_len)
+        pos, _ = _slot_indices(self._start[rows], new_len)
         self._words[pos] = (uniq % self.V).astype(np.int32)
         self._vals[pos] = summed
         self._len[rows] = new_len
@@ -188,7 +188,7 @@ class CellMap:
         """(len(rows), V) float32 counts of these rows."""
         rows = np.asarray(rows, np.int64)
         out = np.zeros((len(rows), self.V), np.float32)
-        pos, owner = slot_indices(self._start[rows], self._len[rows])
+        pos, owner = _slot_indices(self._start[rows], self._len[rows])
         out[owner, self._words[pos]] = self._vals[pos]
         return out
 
@@ -196,7 +196,7 @@ class CellMap:
         """(len(rows), V) float32 counts of these rows (default: every cell, in map order), a compact copy."""
         rows = np.arange(self._n) if rows is None else np.asarray(rows, np.int64)
         lengths = self._len[rows]
-        pos, _ = slot_indices(self._start[rows], lengths)
+        pos, _ = _slot_indices(self._start[rows], lengths)
         indptr = np.concatenate([[0], np.cumsum(lengths)])
         return sp.csr_matrix((self._vals[pos], self._words[pos], indptr), shape=(len(rows), self.V))
 
@@ -214,7 +214,7 @@ class CellMap:
         nb = self._nb[rows] if radius == self.radius else self.rows_of(neighbour_ids(self.ids[rows], radius))
         hit_row, hit_col = np.nonzero(nb >= 0)
         src = nb[hit_row, hit_col]
-        pos, owner = slot_indices(self._start[src], self._len[src])
+        pos, owner = _slot_indices(self._start[src], self._len[src])
         flat = hit_row[owner] * self.V + self._words[pos]
         n = len(rows) * self.V
         return np.bincount(flat, weights=self._vals[pos], minlength=n).astype(np.float32).reshape(len(rows), self.V)

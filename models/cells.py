@@ -39,10 +39,10 @@ def cell_centres(ids: np.ndarray, cell_size: float) -> np.ndarray:
 def neighbour_ids(ids: np.ndarray, radius: int = 1) -> np.ndarray:
     """(M, 6·radius) ids of the axis-aligned 'cross' neighbours (±1..radius along each axis), as ROST uses."""
     keys = unpack_cells(ids)
-    return np.stack([pack_cells(keys + o) for o in cross_offsets(radius)], axis=1)
+    return np.stack([pack_cells(keys + o) for o in _cross_offsets(radius)], axis=1)
 
 
-def cross_offsets(radius: int = 1) -> np.ndarray:
+def _cross_offsets(radius: int = 1) -> np.ndarray:
     """(6·radius, 3) offsets ±1..radius along each axis, in ± pairs (direction j's opposite is j ^ 1)."""
     offs = []
     for axis in range(3):
@@ -61,7 +61,7 @@ def grid_neighbours(ids: np.ndarray, radius: int = 1) -> np.ndarray:
     if len(ids) == 0:
         return np.zeros((0, 6 * radius), np.int64)
     order = np.argsort(ids, kind="stable")
-    nb = offset_ids(ids, cross_offsets(radius))   # -1 past the packable range, never a neighbour
+    nb = offset_ids(ids, _cross_offsets(radius))   # -1 past the packable range, never a neighbour
     pos = np.clip(np.searchsorted(ids[order], nb), 0, len(ids) - 1)
     return np.where((ids[order][pos] == nb) & (nb >= 0), order[pos], -1)
 

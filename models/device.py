@@ -10,7 +10,7 @@ import re
 
 import torch
 
-DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
+_DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
 _FORM = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
@@ -18,7 +18,7 @@ def check_device_setting(setting, name: str = "device") -> str:
     """The setting itself, if it is one of the forms (checked where a config is built; whether the machine has
     that device is asked only when the work starts, so a GPU run's config still loads on any machine)."""
     if not isinstance(setting, str) or not _FORM.fullmatch(setting):
-        raise ValueError(f"{name} must be {DEVICE_CHOICES}, got {setting!r}")
+        raise ValueError(f"{name} must be {_DEVICE_CHOICES}, got {setting!r}")
     return setting
 
 

@@ -18,7 +18,7 @@ from models.sparse_em import (expected_counts_sparse, gather_plan, responsibilit
 
 INIT_SHAPE, INIT_SCALE = 100.0, 0.01    # scikit-learn's gamma draw for both variational parameters
 DOC_ITERS, DOC_TOL = 100, 1e-3           # its per-document E-step limit and mean-change tolerance
-COMPACT = 0.9                            # cut the working rows down once fewer than this share still iterate
+_COMPACT = 0.9                            # cut the working rows down once fewer than this share still iterate
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class LdaConfig:
 PSI_SHIFT, PSI_BLOCK = 6.0, 1 << 15     # scikit-learn's ψ: recurrence up to x ≥ 6, then the asymptotic series
 
 
-def psi_into(x: np.ndarray, out: np.ndarray, work: np.ndarray, step: np.ndarray, small: np.ndarray) -> None:
+def _psi_into(x: np.ndarray, out: np.ndarray, work: np.ndarray, step: np.ndarray, small: np.ndarray) -> None:
     """ψ(x) of positive values into `out`, in x's dtype, as scikit-learn's LDA computes it (ψ(x) = ψ(x + 1) − 1/x
     until x ≥ 6, then ln x − 1/2x − 1/12x² + 1/120x⁴ − 1/252x⁶); `work`, `step`, `small` are scratch of x's size."""
     np.copyto(work, x)
@@ -69,24 +69,24 @@ def digamma_positive(x: np.ndarray) -> np.ndarray:
     work, step, small = np.empty(n, flat.dtype), np.empty(n, flat.dtype), np.empty(n, bool)
     for s in range(0, flat.size, PSI_BLOCK):
         e = min(s + PSI_BLOCK, flat.size)
-        psi_into(flat[s:e], out[s:e], work[:e - s], step[:e - s], small[:e - s])
+        _psi_into(flat[s:e], out[s:e], work[:e - s], step[:e - s], small[:e - s])
     return out.reshape(x.shape)
 
 
-def dirichlet_expectation(g: np.ndarray) -> np.ndarray:
+def _dirichlet_expectation(g: np.ndarray) -> np.ndarray:
     """exp E[log x] under Dirichlet(g), row by row."""
     e = digamma_positive(g)
     e -= digamma_positive(g.sum(axis=1, keepdims=True))
     return np.exp(e, out=e)
 
 
-def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E-step: (γ, exp E[log θ]) iterated from `gamma`; a document stops once its mean |Δγ| < DOC_TOL and keeps
     the γ it stopped at. Most documents stop late and a few at every step, so the working rows (and their CSR and
     gather plan) are cut down only once COMPACT of them still iterate: stopped rows in between are computed and
     their result dropped, which costs less than copying the matrix at every step (1.13–1.16× per fit)."""
     gamma, beta_t = gamma.copy(), np.ascontiguousarray(exp_beta.T)     # (V, K): word rows gather fast
-    exp_theta = dirichlet_expectation(gamma)
+    exp_theta = _dirichlet_expectation(gamma)
     rows, xw = np.arange(x.shape[0]), x
     g, et, going = gamma, exp_theta, np.ones(x.shape[0], bool)   # written back into gamma, exp_theta
     plan, ratio = gather_plan(xw), xw.copy()
@@ -99,10 +99,10 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
         if not going.all():
             new[~going] = g[~going]
         g = new
-        et = dirichlet_expectation(g)
+        et = _dirichlet_expectation(g)
         going &= change >= DOC_TOL
         n = int(going.sum())
-        if n == 0 or n < COMPACT * len(rows):
+        if n == 0 or n < _COMPACT * len(rows):
             gamma[rows], exp_theta[rows] = g, et
             if n == 0:
                 break
@@ -114,7 +114,7 @@ def infer_documents(x: sp.csr_matrix, exp_beta: np.ndarray, alpha: float, gamma:
     return gamma, exp_theta
 
 
-def topic_statistics(x: sp.csr_matrix, exp_theta: np.ndarray, exp_beta: np.ndarray) -> np.ndarray:
+def _topic_statistics(x: sp.csr_matrix, exp_theta: np.ndarray, exp_beta: np.ndarray) -> np.ndarray:
     """Expected topic–word counts of the M-step, (K, V)."""
     ratio = responsibility_weights(x, exp_theta, np.ascontiguousarray(exp_beta.T))
     return np.asarray((ratio.T @ exp_theta).T) * exp_beta
@@ -131,10 +131,10 @@ def batch_lda(docs, cfg: LdaConfig) -> tuple[np.ndarray, np.ndarray]:
     for _ in range(cfg.max_iter):
         if gamma is None or not cfg.warm_start:
             gamma = rng.gamma(INIT_SHAPE, INIT_SCALE, (x.shape[0], k)).astype(dtype)
-        exp_beta = dirichlet_expectation(lam)
-        gamma, exp_theta = infer_documents(x, exp_beta, 1.0 / k, gamma)
-        lam = 1.0 / k + topic_statistics(x, exp_theta, exp_beta)
-    gamma, _ = infer_documents(x, dirichlet_expectation(lam), 1.0 / k, np.ones((x.shape[0], k), dtype))
+        exp_beta = _dirichlet_expectation(lam)
+        gamma, exp_theta = _infer_documents(x, exp_beta, 1.0 / k, gamma)
+        lam = 1.0 / k + _topic_statistics(x, exp_theta, exp_beta)
+    gamma, _ = _infer_documents(x, _dirichlet_expectation(lam), 1.0 / k, np.ones((x.shape[0], k), dtype))
     return gamma / gamma.sum(axis=1, keepdims=True), lam
 
 

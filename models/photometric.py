@@ -25,7 +25,7 @@ import numpy as np
 from data.types import Frame
 
 MODES = ("none", "white-balance", "gain", "gain-gamma")
-LOG_LEVELS = np.log((np.arange(256) + 0.5) / 256.0)   # the log intensity of each 8-bit level
+_LOG_LEVELS = np.log((np.arange(256) + 0.5) / 256.0)   # the log intensity of each 8-bit level
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class PhotometricConfig:
         return self.mode == "none" and self.working_width == 0
 
 
-def channel_histograms(frames: Sequence[Frame]) -> np.ndarray:
+def _channel_histograms(frames: Sequence[Frame]) -> np.ndarray:
     """(3, 256) counts of each channel's 8-bit levels over the pixels with depth (the floor, not open water)."""
     hist = np.zeros((3, 256), np.float64)
     for fr in frames:
@@ -77,12 +77,12 @@ def channel_histograms(frames: Sequence[Frame]) -> np.ndarray:
     return hist
 
 
-def calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
+def _calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
     """(3, 256) uint8 lookup tables mapping this camera's levels to the team's, from its calibration frames."""
-    hist = channel_histograms(frames)
+    hist = _channel_histograms(frames)
     w = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
-    mean = w @ LOG_LEVELS
-    std = np.sqrt(np.maximum((w * (LOG_LEVELS[None] - mean[:, None]) ** 2).sum(axis=1), 1e-12))
+    mean = w @ _LOG_LEVELS
+    std = np.sqrt(np.maximum((w * (_LOG_LEVELS[None] - mean[:, None]) ** 2).sum(axis=1), 1e-12))
     target = np.asarray(cfg.target_log_mean, np.float64)
     if cfg.mode == "white-balance":   # the robot's own brightness kept, only the channels' balance moved
         target = target - target.mean() + mean.mean()
@@ -94,12 +94,12 @@ def calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
         off = target[c] - slope * mean[c]
         off = np.sign(off) * max(abs(off) - cfg.tolerance, 0.0)   # a dead band: terrain's own colour is kept
         shift = float(np.clip(off, -np.log(cfg.max_gain), np.log(cfg.max_gain)))
-        out = np.exp(slope * LOG_LEVELS + shift) * 256.0 - 0.5
+        out = np.exp(slope * _LOG_LEVELS + shift) * 256.0 - 0.5
         luts[c] = np.clip(np.round(out), 0, 255).astype(np.uint8)
     return luts
 
 
-def apply_luts(rgb: np.ndarray, luts: np.ndarray) -> np.ndarray:
+def _apply_luts(rgb: np.ndarray, luts: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 through each channel's lookup table."""
     return np.stack([luts[c][rgb[..., c]] for c in range(3)], axis=-1)
 
@@ -142,7 +142,7 @@ def flush(pending: list[Frame], luts: dict, cfg: PhotometricConfig) -> Iterator[
     """Calibrate a stream on its buffered first frames and hand them on, normalised."""
     if not pending:
         return
-    luts[pending[0].stream] = calibrate([working(fr, cfg) for fr in pending], cfg)
+    luts[pending[0].stream] = _calibrate([working(fr, cfg) for fr in pending], cfg)
     yield from (normalised(fr, luts[fr.stream], cfg) for fr in pending)
 
 
@@ -152,4 +152,4 @@ def working(fr: Frame, cfg: PhotometricConfig) -> Frame:
 
 def normalised(fr: Frame, luts: np.ndarray | None, cfg: PhotometricConfig) -> Frame:
     fr = working(fr, cfg)
-    return fr if luts is None else replace(fr, rgb=apply_luts(fr.rgb, luts))
+    return fr if luts is None else replace(fr, rgb=_apply_luts(fr.rgb, luts))

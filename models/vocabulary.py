@@ -123,7 +123,7 @@ def colour_word_ids(hsv: torch.Tensor, num_visual: int, hue_bins: int, intensity
 
 # --- building ---------------------------------------------------------------------------------------------
 
-def sample_training_features(frames: Iterable[Frame], backbone, cfg: VocabConfig) -> np.ndarray:
+def _sample_training_features(frames: Iterable[Frame], backbone, cfg: VocabConfig) -> np.ndarray:
     """Backbone features of up to max_frames training frames, subsampled deterministically to max_samples."""
     feats = []
     with torch.inference_mode():
@@ -143,7 +143,7 @@ def sample_training_features(frames: Iterable[Frame], backbone, cfg: VocabConfig
     return X
 
 
-def fit_reduction(X: np.ndarray, cfg: VocabConfig) -> tuple[np.ndarray, np.ndarray]:
+def _fit_reduction(X: np.ndarray, cfg: VocabConfig) -> tuple[np.ndarray, np.ndarray]:
     """Mean and PCA rows (deterministic: full SVD, sign-fixed)."""
     mean = X.mean(axis=0)
     if cfg.pca_dim <= 0 or cfg.pca_dim >= X.shape[1]:
@@ -154,7 +154,7 @@ def fit_reduction(X: np.ndarray, cfg: VocabConfig) -> tuple[np.ndarray, np.ndarr
     return mean, comps
 
 
-def fit_codebook(Z: np.ndarray, cfg: VocabConfig) -> np.ndarray:
+def _fit_codebook(Z: np.ndarray, cfg: VocabConfig) -> np.ndarray:
     from sklearn.cluster import KMeans
     if len(Z) < cfg.num_visual_words:
         raise ValueError(f"vocabulary: {len(Z)} training features < {cfg.num_visual_words} words")
@@ -164,9 +164,9 @@ def fit_codebook(Z: np.ndarray, cfg: VocabConfig) -> np.ndarray:
 
 
 def build_vocabulary(frames: Iterable[Frame], backbone, cfg: VocabConfig = VocabConfig()) -> Vocabulary:
-    X = sample_training_features(frames, backbone, cfg)
-    mean, comps = fit_reduction(X, cfg)
-    centres = fit_codebook((X - mean) @ comps.T, cfg)
+    X = _sample_training_features(frames, backbone, cfg)
+    mean, comps = _fit_reduction(X, cfg)
+    centres = _fit_codebook((X - mean) @ comps.T, cfg)
     return Vocabulary(mean.astype(np.float32), comps.astype(np.float32), centres.astype(np.float32), cfg)
 
 

@@ -17,11 +17,11 @@ from data.atomic_files import atomic_write
 from models.cell_counts import CellCounts, CellMap
 
 
-def write_npz(path: Path, arrays: dict) -> None:
+def _write_npz(path: Path, arrays: dict) -> None:
     atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
 
 
-def read_map_file(path: Path) -> dict:
+def _read_map_file(path: Path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -50,12 +50,12 @@ class MapJournal:
         pending = sum(int(c.nnz) for c in self._counts)
         if not self.files or self.segment_nnz + pending > self.base_nnz:
             name = f"base-{frames:09d}.npz"
-            write_npz(self.folder / name, cmap.state())
+            _write_npz(self.folder / name, cmap.state())
             files, self.base_nnz, self.segment_nnz = [name], cmap.nnz, 0
         elif pending:
             name = f"seg-{frames:09d}.npz"
             x = sp.vstack(self._counts).tocsr()
-            write_npz(self.folder / name, {"ids": np.concatenate(self._ids), "indptr": x.indptr, "indices": x.indices,
+            _write_npz(self.folder / name, {"ids": np.concatenate(self._ids), "indptr": x.indptr, "indices": x.indices,
                                            "data": x.data.astype(np.float32)})
             files, self.segment_nnz = self.files + [name], self.segment_nnz + pending
         else:
@@ -76,11 +76,11 @@ class MapJournal:
         """The map a checkpoint's file list describes; the journal continues from it."""
         if not files or not files[0].startswith("base-"):
             raise ValueError(f"checkpoint map files {files} do not start with a base file")
-        base = read_map_file(self.folder / files[0])
+        base = _read_map_file(self.folder / files[0])
         cmap = CellMap.from_state(dict(base, V=vocab_size, cell_size=cell_size))
         self.base_nnz, self.segment_nnz = cmap.nnz, 0
         for name in files[1:]:
-            z = read_map_file(self.folder / name)
+            z = _read_map_file(self.folder / name)
             x = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=(len(z["ids"]), vocab_size))
             cmap.extend(z["ids"], x)
             self.segment_nnz += int(x.nnz)

@@ -40,7 +40,7 @@ def checkpoint_path(out_dir: str | Path) -> Path:
     return Path(out_dir) / CKPT_DIR / f"{CKPT_NAME}.ckpt"
 
 
-def resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabulary:
+def _resolve_vocabulary(cfg: RobotConfig, vocab: Optional[Vocabulary]) -> Vocabulary:
     if vocab is not None:
         return vocab
     if not cfg.vocab_path:
@@ -56,7 +56,7 @@ def trainer_devices(dev: torch.device) -> tuple[str, list[int] | int]:
     return "cpu", 1
 
 
-def lightning_trainer(progress: bool, callbacks=(), root: Path | None = None,
+def _lightning_trainer(progress: bool, callbacks=(), root: Path | None = None,
                       device: torch.device = torch.device("cpu")) -> L.Trainer:
     """One pass over the stream on `device`: no logger, validation or Lightning checkpoints (ours are
     incremental)."""
@@ -67,18 +67,18 @@ def lightning_trainer(progress: bool, callbacks=(), root: Path | None = None,
                      default_root_dir=str(root) if root is not None else None)
 
 
-def make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback, device: torch.device) -> L.Trainer:
+def _make_trainer(cfg: RobotConfig, out: Path, snap_cb: SnapshotCallback, device: torch.device) -> L.Trainer:
     ckpt = ResumeCheckpoint(cfg.train.checkpoint_every, checkpoint_path(out))
-    return lightning_trainer(cfg.train.progress, [snap_cb, ckpt], out, device)
+    return _lightning_trainer(cfg.train.progress, [snap_cb, ckpt], out, device)
 
 
-def reader_stats(frames: FrameSource) -> dict:
+def _reader_stats(frames: FrameSource) -> dict:
     """The frame reader's skip counts per reason (e.g. data.dataset.StreamDataset.skipped), when it keeps them."""
     skipped = getattr(frames, "skipped", None)
     return {} if skipped is None else {"reader_skipped": {str(k): int(v) for k, v in dict(skipped).items()}}
 
 
-def normalised_source(frames: FrameSource, cfg: PhotometricConfig) -> FrameSource:
+def _normalised_source(frames: FrameSource, cfg: PhotometricConfig) -> FrameSource:
     """The robot's frames after its photometric step (the source itself when that step is off)."""
     if cfg.off:
         return frames
@@ -102,19 +102,19 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     device = resolve_device(cfg.device, "device")   # a GPU this machine lacks: an error before any work
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    voc = resolve_vocabulary(cfg, vocab)
+    voc = _resolve_vocabulary(cfg, vocab)
     torch.set_num_threads(cfg.train.threads)
     module = OnlineTopicModule(voc.size, voc.hash, cfg, team_source=team_source)
     ckpt_path = checkpoint_path(out)
     module.journal = MapJournal(ckpt_path.parent / MAP_DIR)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
-    stream = RobotStream(normalised_source(frames, cfg.photometric), WordExtractor(voc, cfg.words, device=device),
+    stream = RobotStream(_normalised_source(frames, cfg.photometric), WordExtractor(voc, cfg.words, device=device),
                          cfg.cells, start=start)
-    snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: reader_stats(frames))
+    snap_cb = SnapshotCallback(cfg.train.snapshot_every, out, hooks, run_stats=lambda: _reader_stats(frames))
     (out / "config.json").write_text(json.dumps(dict(cfg.to_dict(), vocab_hash=voc.hash), indent=1))
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    trainer = make_trainer(cfg, out, snap_cb, device)
+    trainer = _make_trainer(cfg, out, snap_cb, device)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*(does not have many workers|IterableDataset|"
                                 "that has `__len__`|Total length of|checkpoint callback).*")
@@ -143,14 +143,14 @@ def train_on_payloads(payloads: list, cfg: RobotConfig, vocab_size: int, vocab_h
     module = OnlineTopicModule(vocab_size, vocab_hash, cfg)
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    trainer = lightning_trainer(progress=False, device=resolve_device(cfg.device, "device"))
+    trainer = _lightning_trainer(progress=False, device=resolve_device(cfg.device, "device"))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")
         trainer.fit(module, train_dataloaders=stream_loader(payloads))
     return module
 
 
-def dataset_frames(dataset: str, stream: str):
+def _dataset_frames(dataset: str, stream: str):
     """Frames of one stream of a shoal-rgbd dataset folder (the data package's reader)."""
     from data.dataset import StreamDataset
     # re-iterable, skips (and counts) unreadable frames; a robot never reads labels (nor skips on a bad label file)
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
             from train.fleet.publisher import fleet_hook
             fleet = fleet_hook(a.fleet, a.stream, state_dir=out, insecure=a.insecure)
         try:
-            snap = run_robot(dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
+            snap = run_robot(_dataset_frames(a.dataset, a.stream), cfg, out, vocab=voc,
                              export=a.export or None, resume=not a.no_resume,
                              hooks=[fleet.on_snapshot] if fleet else None,
                              team_source=fleet.latest_team if fleet else None)

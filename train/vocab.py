@@ -24,7 +24,7 @@ from models.backbone import BackboneConfig, load_backbone
 from models.photometric import PhotometricConfig, normalise_frames
 from models.vocabulary import VocabConfig, Vocabulary, cached_vocabulary
 
-TRAINING_WORLD_SEED = 1000   # evaluation worlds use small seeds; this one is reserved for the training-world codebook
+_TRAINING_WORLD_SEED = 1000   # evaluation worlds use small seeds; this one is reserved for the training-world codebook
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ def mission_frames(datasets: Sequence[str | Path], frames_per_stream: int,
         yield from (f for f in group if f is not None)
 
 
-def dataset_key(datasets: Sequence[str | Path]) -> str:
+def _dataset_key(datasets: Sequence[str | Path]) -> str:
     """Identity of the survey: each dataset's resolved path and its dataset.json."""
     h = hashlib.sha256()
     for d in datasets:
@@ -62,7 +62,7 @@ def mission_vocabulary(datasets: Sequence[str | Path], cfg: MissionVocabConfig =
         raise ValueError("mission vocabulary: no dataset given")
     n_streams = sum(len(read_info(d).streams) for d in datasets)
     codebook = replace(cfg.codebook, max_frames=max(cfg.codebook.max_frames, cfg.frames_per_stream * n_streams))
-    key = f"mission:{dataset_key(datasets)}:{cfg.frames_per_stream}" + ("" if photometric.off else f":{photometric}")
+    key = f"mission:{_dataset_key(datasets)}:{cfg.frames_per_stream}" + ("" if photometric.off else f":{photometric}")
     backbone = load_backbone(BackboneConfig(cut=codebook.backbone_cut))
     return cached_vocabulary(key, lambda: mission_frames(datasets, cfg.frames_per_stream, photometric), backbone,
                              codebook, cache_dir)
@@ -77,8 +77,8 @@ def vocabulary_for_dataset(dataset: str | Path, cfg: MissionVocabConfig = Missio
 # --- the simulated training worlds' codebook (the earlier default, kept for comparison) ----------------------
 
 @dataclass(frozen=True)
-class TrainingWorldConfig:
-    seed: int = TRAINING_WORLD_SEED
+class _TrainingWorldConfig:
+    seed: int = _TRAINING_WORLD_SEED
     envs: tuple = (1, 2)
     preset: str = "small"
     robots: int = 4               # one robot per quadrant, so every quadrant's classes are seen
@@ -86,7 +86,7 @@ class TrainingWorldConfig:
     imagery: tuple = ("sim",)     # ("sim", "photo"): a generic codebook from mixed imagery
 
 
-def training_frames(tw: TrainingWorldConfig):
+def _training_frames(tw: _TrainingWorldConfig):
     """Frames of the training worlds, interleaved across robots, environments and imagery (deterministic)."""
     from data.simulate import simulate_streams
     from data.world import WorldConfig
@@ -100,12 +100,12 @@ def training_frames(tw: TrainingWorldConfig):
         yield from (f for f in group if f is not None)
 
 
-def training_vocabulary(cfg: VocabConfig = VocabConfig(), tw: TrainingWorldConfig = TrainingWorldConfig(),
+def training_vocabulary(cfg: VocabConfig = VocabConfig(), tw: _TrainingWorldConfig = _TrainingWorldConfig(),
                         cache_dir: str = "cache/vocab") -> Vocabulary:
     key = f"training-world:{tw}" if tw.imagery == ("sim",) else f"training-world:{tw}:mixed"
     n = len(tw.imagery) * len(tw.envs) * tw.robots * tw.frames_per_robot
     cfg = replace(cfg, max_frames=max(cfg.max_frames, n))
-    return cached_vocabulary(key, lambda: training_frames(tw), load_backbone(BackboneConfig(cut=cfg.backbone_cut)),
+    return cached_vocabulary(key, lambda: _training_frames(tw), load_backbone(BackboneConfig(cut=cfg.backbone_cut)),
                              cfg, cache_dir)
 
 

@@ -74,14 +74,14 @@ def frames_used(mission) -> int:
     return sum(r["frames_used"] for r in mission.report["robots"].values())
 
 
-def via_dataset(dataset: Path, out: Path, cfg: MissionConfig, gt) -> Row:
+def _via_dataset(dataset: Path, out: Path, cfg: MissionConfig, gt) -> Row:
     t = time.perf_counter()
     m = run_mission([dataset], fresh(out), cfg)
     return Row(dataset.name, "dataset", score(m, gt), frames_used(m), 0,
                {"mission": time.perf_counter() - t, **phases(m)})
 
 
-def via_bags(dataset: Path, out: Path, cfg: MissionConfig, gt, export: ExportConfig) -> Row:
+def _via_bags(dataset: Path, out: Path, cfg: MissionConfig, gt, export: ExportConfig) -> Row:
     """Every stream → a bag → an imported one-stream dataset → the mission on all of them."""
     fresh(out)
     t = time.perf_counter()
@@ -107,11 +107,11 @@ def table(rows: list[Row]) -> str:
         diff = "" if r.via == "dataset" else f"{r.ami - ref[r.world, r.seed]:+.4f}"
         secs = ", ".join(f"{k} {v:.1f}" for k, v in r.seconds.items())
         lines.append(f"| {r.world} | {r.seed} | {r.via} | {r.ami:.4f} | {diff} | {r.frames} | {r.skipped} | {secs} |")
-    lines += seed_means(rows)
+    lines += _seed_means(rows)
     return "\n".join(lines)
 
 
-def seed_means(rows: list[Row]) -> list[str]:
+def _seed_means(rows: list[Row]) -> list[str]:
     """Mean ± std over the robots' training seeds per world and path: one seed moves a mission by about as much as
     jpeg does, so the bar is judged on means where several seeds ran."""
     groups: dict = {}
@@ -156,10 +156,10 @@ def main(argv=None) -> int:
                 run = replace(cfg, runs=replace(cfg.runs, robot=replace(
                     cfg.runs.robot, train=replace(cfg.runs.robot.train, seed=seed))))
                 out = a.out / ds.name / f"seed{seed}"
-                rows.append(replace(via_dataset(ds, out / "dataset", run, gt), seed=seed))
+                rows.append(replace(_via_dataset(ds, out / "dataset", run, gt), seed=seed))
                 for storage in a.storage:
                     export = ExportConfig(storage, a.colour, a.depth, a.jpeg_quality)
-                    rows.append(replace(via_bags(ds, out / storage, run, gt, export), seed=seed))
+                    rows.append(replace(_via_bags(ds, out / storage, run, gt, export), seed=seed))
             log(f"{ds.name} done\n" + table(rows))
     except ValueError as e:
         print(f"bench_bags: {e}", file=sys.stderr)

@@ -29,12 +29,12 @@ from train.fleet.messages import Encoder, decode_snapshot
 from train.fleet.framing import unpack_message
 from train.snapshot import Snapshot
 
-BENCH_KEY = bytes(range(32))   # any key: only the tag's size matters here
+_BENCH_KEY = bytes(range(32))   # any key: only the tag's size matters here
 
 C = CompressionConfig
 SMALL = dict(dtype="float16", compact_ids=True, send_coords=False, deflate=True)
 SORTED = dict(theta_top=1, send_extra=False, deflate=True)   # the map as sorted steps, labels and log2 totals
-SETTINGS: dict[str, CompressionConfig] = {
+_SETTINGS: dict[str, CompressionConfig] = {
     "float32 (uncompressed)": C(),
     "float16": C(dtype="float16"),
     "float16+deflate": C(dtype="float16", deflate=True),
@@ -121,13 +121,13 @@ def load_series(run: Path, pattern: str = "r[0-9]*") -> dict[str, list[Snapshot]
     return series
 
 
-def transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int], Snapshot]:
+def _transmit(series: list[Snapshot], cfg: CompressionConfig) -> tuple[list[int], Snapshot]:
     """Encode a robot's series, decode each message as a node would; (message sizes, last decoded snapshot)."""
     enc, keyframes, sizes, last = Encoder("bench", cfg), {}, [], None
     for s in series:
-        signed = sign(enc.encode(s), BENCH_KEY)   # as the fleet sends it: the 32-byte HMAC tag is counted
+        signed = sign(enc.encode(s), _BENCH_KEY)   # as the fleet sends it: the 32-byte HMAC tag is counted
         sizes.append(len(signed))
-        h, a = unpack_message(verify(signed, BENCH_KEY), len(signed), max_body=sys.maxsize)  # ours: no bomb
+        h, a = unpack_message(verify(signed, _BENCH_KEY), len(signed), max_body=sys.maxsize)  # ours: no bomb
         snap = decode_snapshot(h, a, keyframes.get(h["base_seq"]) if h["kind"] == "delta" else None)
         if h["kind"] == "key":
             keyframes[h["seq"]] = snap
@@ -147,13 +147,13 @@ def agreement(fused, reference) -> float:
 def sweep(series: dict[str, list[Snapshot]], gt, method: str, only: list[str] | None = None) -> list[dict]:
     """Every setting (or those whose name contains one of `only`; the uncompressed reference always first)."""
     rows, reference = [], None
-    names = [n for i, n in enumerate(SETTINGS) if i == 0 or not only or any(o in n for o in only)]
+    names = [n for i, n in enumerate(_SETTINGS) if i == 0 or not only or any(o in n for o in only)]
     for name in names:
-        cfg = SETTINGS[name]
+        cfg = _SETTINGS[name]
         t0 = time.perf_counter()
         sizes, last = [], []
         for robot in sorted(series):
-            s, snap = transmit(series[robot], cfg)
+            s, snap = _transmit(series[robot], cfg)
             sizes += s
             last.append(snap)
         fused = fuse_snapshots(last, method)
@@ -174,7 +174,7 @@ def sweep(series: dict[str, list[Snapshot]], gt, method: str, only: list[str] | 
     return rows
 
 
-def smallest_within(rows: list[dict], tol: float = 0.02, need_agreement: bool = True) -> dict:
+def _smallest_within(rows: list[dict], tol: float = 0.02, need_agreement: bool = True) -> dict:
     """Smallest setting whose AMI is within ±tol (relative) of uncompressed; with need_agreement also whose map
     agrees with the uncompressed one (agreement ≥ 1 - tol), so a lucky score on a changed map does not count."""
     ref = rows[0]["ami"]
@@ -183,7 +183,7 @@ def smallest_within(rows: list[dict], tol: float = 0.02, need_agreement: bool = 
     return min(ok, key=lambda r: r["bytes_per_exchange"])
 
 
-def plot_curve(rows: list[dict], best: dict, title: str, path: Path) -> None:
+def _plot_curve(rows: list[dict], best: dict, title: str, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -221,14 +221,14 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         series = load_series(a.run, a.robots)
-        gt = load_ground_truth(a.gt) if a.gt else (dataset_ground_truth(a.dataset, series) if a.dataset else None)
+        gt = load_ground_truth(a.gt) if a.gt else (_dataset_ground_truth(a.dataset, series) if a.dataset else None)
     except ValueError as e:
         print(f"bench_bandwidth: {e}", file=sys.stderr)
         return 2
     print(f"{len(series)} robots, {sum(len(s) for s in series.values())} snapshots; AMI "
           f"{'vs ground truth' if gt is not None else 'vs the uncompressed fused map'}")
     rows = sweep(series, gt, a.method, a.only)
-    best, by_score = smallest_within(rows), smallest_within(rows, need_agreement=False)
+    best, by_score = _smallest_within(rows), _smallest_within(rows, need_agreement=False)
     ref = rows[0]
     for what, r in (("AMI within 2% and same map (agreement >= 0.98)", best), ("AMI within 2% only", by_score)):
         print(f"smallest with {what}: {r['setting']} — {r['bytes_per_exchange']:.0f} B/exchange "
@@ -237,12 +237,12 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "bandwidth.json").write_text(json.dumps({"rows": rows, "best": best["setting"],
                                                            "best_by_ami_only": by_score["setting"]}, indent=1))
-    plot_curve(rows, best, f"{a.run.name}: {len(series)} robots, {a.method}", a.out / "bandwidth_curve.png")
+    _plot_curve(rows, best, f"{a.run.name}: {len(series)} robots, {a.method}", a.out / "bandwidth_curve.png")
     print(f"wrote {a.out / 'bandwidth_curve.png'} and {a.out / 'bandwidth.json'}")
     return 0
 
 
-def dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
+def _dataset_ground_truth(dataset: str, series: dict[str, list[Snapshot]]):
     """Majority class per cell over the label votes of every stream of the dataset pooled (as the experiment)."""
     from data.dataset import read_info
     from eval.groundtruth import ground_truth_from_dataset

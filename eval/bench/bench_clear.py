@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parents[2]  # this checkout's root: its `clear` is the one timed
-DENSE_MAX = 4000  # a dense n×n float64 graph beyond this is itself gigabytes
+_HERE = Path(__file__).resolve().parents[2]  # this checkout's root: its `clear` is the one timed
+_DENSE_MAX = 4000  # a dense n×n float64 graph beyond this is itself gigabytes
 # (views, objects, probability a view sees an object, fraction of links flipped): n ≈ 2000 each; the last two are
 # large universes (~200 objects) at 1 % noise, the problem of issue 35: many components of many sizes
-REFERENCE_PROBLEMS = [(200, 120, 0.085, 0.1), (200, 120, 0.085, 0.3), (100, 200, 0.1, 0.2), (200, 40, 0.25, 0.2),
+_REFERENCE_PROBLEMS = [(200, 120, 0.085, 0.1), (200, 120, 0.085, 0.3), (100, 200, 0.1, 0.2), (200, 40, 0.25, 0.2),
                       (200, 20, 0.5, 0.3), (100, 200, 0.1, 0.01), (200, 200, 0.05, 0.01)]
 
 
@@ -61,7 +61,7 @@ def time_one(spec: dict, solver: str, repeats: int) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def in_subprocess(spec: dict, solver: str, args, root: Path = HERE) -> dict:
+def _in_subprocess(spec: dict, solver: str, args, root: Path = _HERE) -> dict:
     """time_one in a fresh interpreter that imports `clear` from `root` (and the reference from its folder)."""
     path = [str(root)] + ([str(Path(args.reference).resolve())] if solver == "reference" else [])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(path), OMP_NUM_THREADS=str(args.threads),
@@ -78,30 +78,30 @@ def in_subprocess(spec: dict, solver: str, args, root: Path = HERE) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def reference_table(args) -> None:
+def _reference_table(args) -> None:
     compare = Path(args.compare).resolve() if args.compare else None
     print(f"| views × objects (p seen), flipped | n | reference s | dense s | sparse s | auto s | reference / auto "
           f"| F1 ref / auto |" + (" compare auto s | reference / compare |" if compare else "") +
           f"   ({args.threads} threads)")
     print("|---|---|---|---|---|---|---|---|" + ("---|---|" if compare else ""))
     ratios = []
-    for views, objects, obs, flip in REFERENCE_PROBLEMS:
+    for views, objects, obs, flip in _REFERENCE_PROBLEMS:
         spec = {"kind": "dense", "views": views, "objects": objects, "obs": obs, "flip": flip}
         n = len(problem(spec)[2])
-        rows = {s: in_subprocess(spec, s, args) for s in ("reference", "dense", "sparse", "auto")}
+        rows = {s: _in_subprocess(spec, s, args) for s in ("reference", "dense", "sparse", "auto")}
         ratio = rows["reference"]["seconds"] / rows["auto"]["seconds"]
         ratios.append(ratio)
         t = {s: f"{r['seconds']:.3f}" for s, r in rows.items()}
         line = (f"| {views} × {objects} ({obs}), {flip} | {n} | {t['reference']} | {t['dense']} | {t['sparse']} | "
                 f"{t['auto']} | {ratio:.1f}× | {rows['reference']['f1']:.3f} / {rows['auto']['f1']:.3f} |")
         if compare:
-            c = in_subprocess(spec, "auto", args, root=compare)
+            c = _in_subprocess(spec, "auto", args, root=compare)
             line += f" {c['seconds']:.2f} | {rows['reference']['seconds'] / c['seconds']:.1f}× |"
         print(line, flush=True)
     print(f"\ngeometric mean reference / auto: {np.exp(np.mean(np.log(ratios))):.1f}×, least {min(ratios):.1f}×")
 
 
-def timing_table(args) -> None:
+def _timing_table(args) -> None:
     compare = Path(args.compare).resolve() if args.compare else None
     head = "| n | dense s | sparse s | auto s | sparse peak RSS MB | m | F1 |" + (" compare auto s | auto / compare |"
                                                                              if compare else "")
@@ -109,12 +109,12 @@ def timing_table(args) -> None:
     print("|" + "---|" * (head.count("|") - 1))
     for n in args.sizes:
         spec = {"kind": "sparse", "n": n}
-        rows = {s: in_subprocess(spec, s, args) for s in ("dense", "sparse", "auto") if s != "dense" or n <= DENSE_MAX}
+        rows = {s: _in_subprocess(spec, s, args) for s in ("dense", "sparse", "auto") if s != "dense" or n <= _DENSE_MAX}
         d = f"{rows['dense']['seconds']:.2f}" if "dense" in rows else "–"
         s, a = rows["sparse"], rows["auto"]
         line = f"| {n} | {d} | {s['seconds']:.2f} | {a['seconds']:.2f} | {s['peak_rss_mb']:.0f} | {a['m']} | {a['f1']:.3f} |"
         if compare:
-            c = in_subprocess(spec, "auto", args, root=compare)
+            c = _in_subprocess(spec, "auto", args, root=compare)
             line += f" {c['seconds']:.2f} | {a['seconds'] / c['seconds']:.2f} |"
         print(line, flush=True)
 
@@ -152,10 +152,10 @@ def main(argv=None) -> None:
     if args.reference and not args.skip_reference:
         if not (Path(args.reference) / "CLEAR.py").is_file():
             ap.error(f"--reference {args.reference}: no CLEAR.py there (see the module docstring)")
-        reference_table(args)
+        _reference_table(args)
         print()
     if not args.skip_timing:
-        timing_table(args)
+        _timing_table(args)
         print()
     if not args.skip_quality:
         quality_table(args.flips, args.seeds)

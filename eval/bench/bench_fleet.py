@@ -46,7 +46,7 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def robot_copies(run: Path, n: int) -> list[Snapshot]:
+def _robot_copies(run: Path, n: int) -> list[Snapshot]:
     """n robots: the run's final snapshots in turn, copy c shifted by c map widths along x (distinct cells)."""
     base = [Snapshot.load(p / "final_snapshot.npz") for p in sorted(run.glob("r[0-9]*"))]
     if not base:
@@ -65,12 +65,12 @@ def robot_copies(run: Path, n: int) -> list[Snapshot]:
     return out
 
 
-def snapshot_params(s: Snapshot) -> dict:
+def _snapshot_params(s: Snapshot) -> dict:
     """The mission parameters a signed node's config states, here those of the robots' snapshots."""
     return {"vocab_hash": s.vocab_hash, "vocab_size": int(s.descriptor.topic_word.shape[1]), "cell_size": s.cell_size}
 
 
-def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrains: int = 8, seed: int = 0):
+def _synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrains: int = 8, seed: int = 0):
     """n robots with k topics each over v words: noisy copies of `terrains` shared word distributions."""
     rng = np.random.default_rng(seed)
     protos = rng.dirichlet(np.full(v, 0.05), terrains)
@@ -86,10 +86,10 @@ def synthetic_robots(n: int, k: int = 20, v: int = 277, cells: int = 200, terrai
     return out
 
 
-def fusion_latency(snaps: list[Snapshot], tmp: Path, fusion: FusionConfig = FusionConfig()) -> dict:
+def _fusion_latency(snaps: list[Snapshot], tmp: Path, fusion: FusionConfig = FusionConfig()) -> dict:
     """Every snapshot signed and received by a node, then one fusion with the node's own function."""
     import matplotlib.pyplot  # noqa: F401 — a running node imported it at its first fusion; not this one's cost
-    cfg = replace(demo_config(0, str(tmp / "keys"), **snapshot_params(snaps[0])), fuse_every_s=0.0,
+    cfg = replace(demo_config(0, str(tmp / "keys"), **_snapshot_params(snaps[0])), fuse_every_s=0.0,
                   fusion=asdict(fusion))
     write_keys(tmp / "keys", [s.robot for s in snaps])
     keys = Keyring(cfg.auth)
@@ -110,7 +110,7 @@ def fusion_latency(snaps: list[Snapshot], tmp: Path, fusion: FusionConfig = Fusi
 def _publisher(cfg_path: str, robots: list[str], run: str, n_total: int, messages: int, gap_s: float) -> None:
     """One light process: `robots` publishers, each sending `messages` snapshots (its copy, frame index rising)."""
     cfg = FleetConfig.load(cfg_path)
-    snaps = {s.robot: s for s in robot_copies(Path(run), n_total) if s.robot in robots}
+    snaps = {s.robot: s for s in _robot_copies(Path(run), n_total) if s.robot in robots}
     keys = Keyring(cfg.auth)
     sessions = {r: open_session(cfg.transport, "robot") for r in robots}
     pubs = {r: sessions[r].declare_publisher(snapshot_key(cfg.mission, r)) for r in robots}
@@ -129,7 +129,7 @@ def load_test(run: Path, n: int, messages: int, tmp: Path, per_process: int = 10
     port = free_port()
     cfg = FleetConfig(mission="load", transport=TransportConfig(listen=[f"tcp/127.0.0.1:{port}"]), fuse_every_s=5.0,
                       team_topics=False, auth=AuthConfig(str(tmp / "keys")), compression=demo_config(0).compression,
-                      **snapshot_params(robot_copies(run, 1)[0]))
+                      **_snapshot_params(_robot_copies(run, 1)[0]))
     robots = [f"b{i:04d}" for i in range(n)]
     write_keys(tmp / "keys", robots)
     cfg_path = cfg.save(tmp / "fleet.json")
@@ -188,8 +188,8 @@ def main(argv=None) -> int:
     if a.one:   # one measurement in this (fresh) process, printed as JSON
         with tempfile.TemporaryDirectory() as d:
             n = int(a.one[1])
-            snaps = robot_copies(a.run, n) if a.one[0] == "copies" else synthetic_robots(n)
-            print(json.dumps(fusion_latency(snaps, Path(d), fusion)))
+            snaps = _robot_copies(a.run, n) if a.one[0] == "copies" else _synthetic_robots(n)
+            print(json.dumps(_fusion_latency(snaps, Path(d), fusion)))
         return 0
     rows = []
     print(f"fusion settings: {a.set or 'defaults'}\n\n| kind | robots | topics | cells | receive, ms per message "

@@ -27,11 +27,11 @@ ROOT = Path(__file__).resolve().parents[2]   # this checkout: its `clear` is the
 
 # (views, objects, probability a view sees an object, fraction of links flipped): bench_clear's first n ≈ 2,000
 # problem, and a fusion's size (8 robots of 16 topics, most terrains seen by most robots)
-CLEAR_PROBLEMS = {"200 views × 120": (200, 120, 0.085, 0.1), "8 views × 16": (8, 16, 0.9, 0.1)}
-PATHS = ("dense", "sparse", "auto")
+_CLEAR_PROBLEMS = {"200 views × 120": (200, 120, 0.085, 0.1), "8 views × 16": (8, 16, 0.9, 0.1)}
+_PATHS = ("dense", "sparse", "auto")
 
 
-class ClockedFrames:
+class _ClockedFrames:
     """Pre-rendered frames, noting when the robot asks for each one (the robot's time is between the asks)."""
 
     def __init__(self, frames: list):
@@ -43,13 +43,13 @@ class ClockedFrames:
             yield f
 
 
-def robot_row(frames: list, vocab, device: str, warmup: int) -> dict:
+def _robot_row(frames: list, vocab, device: str, warmup: int) -> dict:
     """One robot over `frames` on `device`: frames/s after `warmup` frames, and the map it ends with."""
     from models.words import WordsConfig
     from train.config import RobotConfig, TrainConfig
     from train.online import run_robot
     cfg = RobotConfig(words=WordsConfig(cache_dir=""), train=TrainConfig(progress=False), device=device)
-    clocked = ClockedFrames(frames)
+    clocked = _ClockedFrames(frames)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         snap = run_robot(clocked, cfg, Path(tmp) / "run", vocab=vocab)
@@ -59,7 +59,7 @@ def robot_row(frames: list, vocab, device: str, warmup: int) -> dict:
             "cells": int(len(snap.local_map.cell_ids)), "topics_used": int(snap.extra["topics_used"])}
 
 
-def clear_row(spec: tuple, path: str, device: str, repeats: int) -> dict:
+def _clear_row(spec: tuple, path: str, device: str, repeats: int) -> dict:
     """Best of `repeats` clear.match calls (numpy graph in, labels back on the host), after one warm-up call."""
     import clear
     views, objects, obs, flip = spec
@@ -77,12 +77,12 @@ def clear_row(spec: tuple, path: str, device: str, repeats: int) -> dict:
     return {"seconds": best, "n": int(len(truth)), "f1": float(clear.pairwise_scores(labels, truth)["f1"])}
 
 
-def clear_table(devices: list[str], repeats: int) -> dict:
-    return {name: {p: {d: clear_row(spec, p, d, repeats) for d in devices} for p in PATHS}
-            for name, spec in CLEAR_PROBLEMS.items()}
+def _clear_table(devices: list[str], repeats: int) -> dict:
+    return {name: {p: {d: _clear_row(spec, p, d, repeats) for d in devices} for p in _PATHS}
+            for name, spec in _CLEAR_PROBLEMS.items()}
 
 
-def clear_in_subprocess(threads: int, repeats: int) -> dict:
+def _clear_in_subprocess(threads: int, repeats: int) -> dict:
     """clear_table in a fresh interpreter whose BLAS and OpenMP pools hold `threads` threads: they are sized when
     torch and scipy load, so this process cannot change its own (unset, dense CLEAR ran 7× slower here)."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads),
@@ -125,7 +125,7 @@ def main(argv=None) -> None:
     devices = ["cpu"] + (["cuda"] if cuda else [])
     if a.clear_json:
         torch.set_num_threads(a.threads)
-        print(json.dumps(clear_table(devices, a.repeats)))
+        print(json.dumps(_clear_table(devices, a.repeats)))
         return
     gpu = torch.cuda.get_device_name(0) if cuda else "absent (torch sees no CUDA GPU): the cuda column is not measured"
     print(f"torch {torch.__version__} (CUDA build {torch.version.cuda or 'none'}); GPU: {gpu}")
@@ -140,7 +140,7 @@ def main(argv=None) -> None:
                                   render_cfg=RenderConfig(width=a.width, height=a.height), single_robot=True)["r00"]
         from train.vocab import training_vocabulary
         frames, vocab = [stream.frame(i) for i in range(a.frames)], training_vocabulary()
-        rows["robot"] = {d: robot_row(frames, vocab, d, a.warmup) for d in devices}
+        rows["robot"] = {d: _robot_row(frames, vocab, d, a.warmup) for d in devices}
         cpu, dev = rows["robot"]["cpu"], rows["robot"].get("cuda")
         lines.append(f"| robot frames/s ({a.frames} frames {a.width}×{a.height}, after {a.warmup}) | "
                      f"{cpu['frames_per_s']:.1f} | {cell(dev, 'frames_per_s', '.1f')} | "
@@ -148,9 +148,9 @@ def main(argv=None) -> None:
         lines.append(f"| robot cells / topics used at the end | {cpu['cells']} / {cpu['topics_used']} | "
                      + ("–" if dev is None else f"{dev['cells']} / {dev['topics_used']}") + " | |")
     if not a.skip_clear:
-        rows["clear"] = clear_in_subprocess(a.threads, a.repeats)
-        for name in CLEAR_PROBLEMS:
-            for p in PATHS:
+        rows["clear"] = _clear_in_subprocess(a.threads, a.repeats)
+        for name in _CLEAR_PROBLEMS:
+            for p in _PATHS:
                 cpu, dev = rows["clear"][name][p]["cpu"], rows["clear"][name][p].get("cuda")
                 lines.append(f"| CLEAR {name} (n = {cpu['n']}), {p}: s (F1) | {cpu['seconds']:.3f} ({cpu['f1']:.3f}) | "
                              + ("–" if dev is None else f"{dev['seconds']:.3f} ({dev['f1']:.3f})")

@@ -53,7 +53,7 @@ class TimedFrames:
         return np.diff(asked) - np.asarray(self.excluded_s[: len(asked) - 1])
 
 
-def cnn_probe(backbone, rgb: np.ndarray, repeats: int = 5):
+def _cnn_probe(backbone, rgb: np.ndarray, repeats: int = 5):
     """A fixed workload like the robot's own (the CNN on one fixed frame): its best-of-`repeats` time in ms at a
     moment of the run tells how fast the machine is then, so drift (a neighbour's load, clock changes) over a
     long run can be told from cost that grows with the map."""
@@ -88,7 +88,7 @@ def windows(sec: np.ndarray, points: list[int], width: int, probe_ms: dict | Non
     return out
 
 
-def curve_points(n: int) -> list[int]:
+def _curve_points(n: int) -> list[int]:
     pts = [p for p in (100, 300, 1000, 3000, 10000, 30000) if p < n]
     return pts + [n - 1]
 
@@ -113,8 +113,8 @@ def main(argv=None) -> None:
     cfg = RobotConfig(words=WordsConfig(cache_dir="", threads=a.threads), train=TrainConfig(progress=False))
     from models.backbone import BackboneConfig, load_backbone
     torch.set_num_threads(a.threads)
-    probe = cnn_probe(load_backbone(BackboneConfig(cut=voc.cfg.backbone_cut)), stream.frame(0).rgb)
-    points = curve_points(a.frames)
+    probe = _cnn_probe(load_backbone(BackboneConfig(cut=voc.cfg.backbone_cut)), stream.frame(0).rgb)
+    points = _curve_points(a.frames)
     timed = TimedFrames(stream, a.frames, probe, window_edges(points, a.window))
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

@@ -28,20 +28,20 @@ from train.stream import RobotStream
 from train.vocab import training_vocabulary
 
 
-def single_robot_frames(env: int, preset: str, seed: int):
+def _single_robot_frames(env: int, preset: str, seed: int):
     from data.simulate import simulate_streams
     from data.world import WorldConfig
     return simulate_streams(WorldConfig(env=env, preset=preset, seed=seed), single_robot=True)["r00"]
 
 
-def stream_payloads(env: int, preset: str, seed: int, vocab, cells: CellConfig, cache: Path):
+def _stream_payloads(env: int, preset: str, seed: int, vocab, cells: CellConfig, cache: Path):
     """Per-frame cell counts and the per-cell ground truth of one stream (cached: rendering dominates)."""
     key = hashlib.sha256(f"{env}-{preset}-{seed}-{vocab.hash}-{FEATURES_VERSION}-{cells}-FramePayload".encode()
                          ).hexdigest()[:16]
     path = cache / f"payloads-{key}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
-    frames = single_robot_frames(env, preset, seed)
+    frames = _single_robot_frames(env, preset, seed)
     payloads = list(RobotStream(frames, WordExtractor(vocab, WordsConfig()), cells))
     gt = cell_ground_truth(frames, cells.cell_size)   # labels are used for scoring only
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -49,14 +49,14 @@ def stream_payloads(env: int, preset: str, seed: int, vocab, cells: CellConfig, 
     return payloads, gt
 
 
-def run_neural(payloads, cfg: RobotConfig, vocab):
+def _run_neural(payloads, cfg: RobotConfig, vocab):
     t0 = time.perf_counter()
     module = train_on_payloads(payloads, cfg, vocab.size, vocab.hash)
     snap = module.make_snapshot()
     return snap.local_map.cell_ids, snap.local_map.labels(), time.perf_counter() - t0, snap.extra
 
 
-def run_lda(payloads, K: int, V: int, tcfg: TrainConfig, cell_size: float):
+def _run_lda(payloads, K: int, V: int, tcfg: TrainConfig, cell_size: float):
     """sklearn online LDA fed exactly the replay batches the neural model sees (same rng, same schedule)."""
     from sklearn.decomposition import LatentDirichletAllocation
     t0 = time.perf_counter()
@@ -95,15 +95,15 @@ def main(argv=None) -> None:
     print("| env | K | cells | neural AMI | topics used | neural s | LDA AMI | LDA s |")
     print("|---|---|---|---|---|---|---|---|")
     for env in a.envs:
-        payloads, gt = stream_payloads(env, a.preset, a.seed, vocab, base.cells, Path(a.cache))
+        payloads, gt = _stream_payloads(env, a.preset, a.seed, vocab, base.cells, Path(a.cache))
         for K in a.K:
             cfg = replace(base, model=replace(base.model, num_topics=K))
-            ids, lab, secs, extra = run_neural(payloads, cfg, vocab)
+            ids, lab, secs, extra = _run_neural(payloads, cfg, vocab)
             s_n = score_map(ids, lab, gt)
             if a.no_lda:
                 lda_cols = "– | –"
             else:
-                ids_l, lab_l, secs_l = run_lda(payloads, K, vocab.size, cfg.train, cfg.cells.cell_size)
+                ids_l, lab_l, secs_l = _run_lda(payloads, K, vocab.size, cfg.train, cfg.cells.cell_size)
                 lda_cols = f"{score_map(ids_l, lab_l, gt).ami:.3f} | {secs_l:.0f}"
             print(f"| {env} | {K} | {s_n.n_cells} | {s_n.ami:.3f} | {extra['topics_used']} | {secs:.0f} | {lda_cols} |",
                   flush=True)

@@ -82,7 +82,7 @@ class Mission:
 
 
 @dataclass
-class Judged:
+class _Judged:
     """A verdict, and for a message that decoded: its snapshot and whether it is a keyframe (with its seq)."""
     verdict: Verdict
     snapshot: Snapshot | None = None
@@ -96,7 +96,7 @@ class Admission:
         self.keys = Keyring(cfg.auth) if cfg.auth.enabled else None
         self.robots: dict[str, RobotState] = {}
 
-    def judge(self, key: str, payload: bytes, latest: dict[str, Snapshot]) -> Judged:
+    def judge(self, key: str, payload: bytes, latest: dict[str, Snapshot]) -> _Judged:
         """What to do with one message, given the newest accepted snapshot per robot."""
         now = self.clock()
         try:
@@ -105,18 +105,18 @@ class Admission:
             h, arrays = unpack_message(payload, self.cfg.max_message_bytes, self.cfg.limits.max_body_bytes)
             check_snapshot_header(h, self.cfg.limits)   # types and stated sizes, before anything reads them
         except MessageError as e:
-            return Judged(Verdict(False, e.reason, robot_from_key(key), str(e)))
+            return _Judged(Verdict(False, e.reason, robot_from_key(key), str(e)))
         robot = h["robot"]
         bad = self.belongs(key, h)
         if bad is not None:
-            return Judged(Verdict(False, bad[0], robot, bad[1]))
+            return _Judged(Verdict(False, bad[0], robot, bad[1]))
         verified = self.keys is not None and signed   # unsigned ones (auth.require false) never move replay state
         replay = self.replayed(robot, h) if verified else None
         if replay is not None:
-            return Judged(Verdict(False, "replayed", robot, replay))
+            return _Judged(Verdict(False, "replayed", robot, replay))
         state = self.owner(robot, h["instance"], now)
         if state is None:
-            return Judged(Verdict(False, "duplicate_robot", robot,
+            return _Judged(Verdict(False, "duplicate_robot", robot,
                                   f"instance {h['instance']} while {self.robots[robot].instance} is live"))
         if verified:
             state.epoch, state.seq = h["epoch"], h["seq"]
@@ -124,17 +124,17 @@ class Admission:
         try:
             snap = decode_snapshot(h, arrays, base, self.cfg.limits)
         except MessageError as e:
-            return Judged(Verdict(False, e.reason, robot, str(e)))
+            return _Judged(Verdict(False, e.reason, robot, str(e)))
         bad = self.mission.misfit(snap)
         if bad is not None:
-            return Judged(Verdict(False, bad[0], robot, bad[1]))
+            return _Judged(Verdict(False, bad[0], robot, bad[1]))
         state.last_seen = now
         keyframe = h["seq"] if h["kind"] == "key" else None
         cur = latest.get(robot)
         if cur is not None and snap.frame_index <= cur.frame_index:
-            return Judged(Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}"),
+            return _Judged(Verdict(False, "stale", robot, f"frame {snap.frame_index} <= held {cur.frame_index}"),
                           snap, keyframe, len(payload))
-        return Judged(Verdict(True, "accepted", robot), snap, keyframe, len(payload))
+        return _Judged(Verdict(True, "accepted", robot), snap, keyframe, len(payload))
 
     def belongs(self, key: str, h: dict) -> tuple[str, str] | None:
         """(reason, detail) unless the header is of this mission, of the robot the key expression names, and

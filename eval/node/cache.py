@@ -22,7 +22,7 @@ log = logging.getLogger("shoal.fuse")
 
 
 @dataclass
-class Recovered:
+class _Recovered:
     """What a previous node run accepted (the mission's settings are restored into the Mission passed in)."""
     robots: dict[str, RobotState] = field(default_factory=dict)
     latest: dict[str, Snapshot] = field(default_factory=dict)
@@ -59,9 +59,9 @@ class NodeCache:
     def drop_team(self, round_: int) -> None:
         (self.dir / f"team-{round_}.npz").unlink(missing_ok=True)
 
-    def recover(self, mission: Mission, now: float) -> Recovered:
+    def recover(self, mission: Mission, now: float) -> _Recovered:
         """Everything a previous node run accepted (empty when there is no readable state.json)."""
-        out = Recovered()
+        out = _Recovered()
         p = self.dir / "state.json"
         if not p.exists():
             return out

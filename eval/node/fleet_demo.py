@@ -23,7 +23,7 @@ from eval.node.localfleet import (ROOT, demo_config, ensure_dataset, ensure_grou
 from train.fleet.keyfiles import write_keys
 
 
-def print_timeline(path: Path, seen: int, t0: float) -> int:
+def _print_timeline(path: Path, seen: int, t0: float) -> int:
     if not path.exists():
         return seen
     lines = path.read_text().splitlines()
@@ -35,7 +35,7 @@ def print_timeline(path: Path, seen: int, t0: float) -> int:
     return len(lines)
 
 
-def stop_all(procs: dict[str, subprocess.Popen]) -> None:
+def _stop_all(procs: dict[str, subprocess.Popen]) -> None:
     """Kill the robots, SIGTERM the node (it writes a final fusion and report), and reap every process."""
     for name, p in procs.items():
         if name != "node" and p.poll() is None:
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
                       "--vocab", str(vocab), "--fleet", str(cfg_path), "--snapshot-every", str(a.snapshot_every),
                       "--no-resume"])
         while time.monotonic() < deadline and any(procs[s].poll() is None for s in streams):
-            seen = print_timeline(node_out / "timeline.jsonl", seen, t0)
+            seen = _print_timeline(node_out / "timeline.jsonl", seen, t0)
             time.sleep(1.0)
         failed = [s for s in streams if procs[s].poll() not in (0, None)]
         if failed:
@@ -129,10 +129,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted: stopping robots and node", flush=True)
     finally:
-        stop_all(procs)
+        _stop_all(procs)
         for f in logs:
             f.close()
-    print_timeline(node_out / "timeline.jsonl", seen, t0)
+    _print_timeline(node_out / "timeline.jsonl", seen, t0)
     rep = json.loads((node_out / "report.json").read_text()) if (node_out / "report.json").exists() else {}
     per = rep.get("bytes_per_robot", {})
     if per:

@@ -249,7 +249,7 @@ class FusionNode:
                 "last_fusion": self.last_result}
 
 
-def close_transport(session, sub) -> None:
+def _close_transport(session, sub) -> None:
     """Undeclare the subscriber (if any) and always close the session, even when undeclaring fails."""
     try:
         if sub is not None:
@@ -310,7 +310,7 @@ def run_node(cfg: FleetConfig, out: str | Path, duration_s: float | None = None,
                 if team_pub is not None:
                     team_pub.undeclare()
             finally:
-                close_transport(session, sub)
+                _close_transport(session, sub)
             while not inbox.empty():
                 node.receive(*inbox.get_nowait())
             if node.dirty:

@@ -22,10 +22,10 @@ def write_fusion(out: Path, fused, result: dict, report: dict) -> None:
     with open(out / "timeline.jsonl", "a") as f:
         f.write(json.dumps(dict(result, wall=time.time())) + "\n")
     write_json(out / "report.json", dict(report, last_fusion=result))
-    plot_fused(fused, result, out / "fused.png")
+    _plot_fused(fused, result, out / "fused.png")
 
 
-def plot_fused(fused, result: dict, path: Path) -> None:
+def _plot_fused(fused, result: dict, path: Path) -> None:
     """Top view of the deduplicated fused map, one colour per global label."""
     import matplotlib
     matplotlib.use("Agg")

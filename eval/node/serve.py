@@ -16,7 +16,7 @@ from eval.node.node import run_node
 from train.fleet.config import FleetConfig
 
 
-def open_recorder(args, scored: bool):
+def _open_recorder(args, scored: bool):
     """The Rerun recorder --rerun asks for (rerun loads only then), or None; an AMI plot only when scored."""
     if not args.rerun:
         return None
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"fuse.py: {e}", file=sys.stderr)
         return 2
-    recorder = open_recorder(args, scored=gt is not None or bool(cfg.ground_truth))
+    recorder = _open_recorder(args, scored=gt is not None or bool(cfg.ground_truth))
     try:
         node = run_node(cfg, args.out, args.duration, gt, args.ready_file, recorder=recorder)
     except ValueError as e:   # refused at start: no keys, no mission parameters

@@ -16,7 +16,7 @@ from eval.experiment import ExperimentConfig, run_experiment
 from eval.protocol import ProtocolConfig
 
 
-def ensure_world(env: int, seed: int, root: Path) -> Path:
+def _ensure_world(env: int, seed: int, root: Path) -> Path:
     out = root / f"env{env}-small-seed{seed}"
     if not (out / "dataset.json").is_file():
         print(f"building simulated world: env {env}, small preset, seed {seed} → {out}", flush=True)
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", type=Path, default=Path("datasets"))
     a = ap.parse_args(argv)
     t0 = time.time()
-    dirs = [ensure_world(env, a.seed, a.datasets) for env in (1, 2)]
+    dirs = [_ensure_world(env, a.seed, a.datasets) for env in (1, 2)]
     run_experiment(dirs, a.out, ExperimentConfig(ProtocolConfig(trials=a.trials)),
                    "shoal-demo " + shlex.join(sys.argv[1:] if argv is None else argv))
     print((a.out / "table1.md").read_text())

@@ -25,7 +25,7 @@ from eval.runcache import RunConfig, train_dataset
 from train.snapshot import Snapshot
 
 
-def robot_topic_cells(snaps: list[Snapshot]) -> tuple[np.ndarray, np.ndarray]:
+def _robot_topic_cells(snaps: list[Snapshot]) -> tuple[np.ndarray, np.ndarray]:
     """Every robot's cells with a label unique to (robot, local topic)."""
     ids = np.concatenate([s.local_map.cell_ids for s in snaps])
     labels = np.concatenate([r * (s.descriptor.num_topics + 1) + s.local_map.labels() for r, s in enumerate(snaps)])
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     runs = train_dataset(a.dataset, cfg, progress=lambda s: None)
     gt = ground_truth_for(a.dataset, runs, cfg, progress=lambda s: None)
     snaps = [runs.final[s] for s in sorted(runs.final)[:a.robots]]
-    ids, topics = robot_topic_cells(snaps)
+    ids, topics = _robot_topic_cells(snaps)
     fused = fuse_snapshots(snaps, RECOMMENDED, FusionConfig())
     rows = [("no matching (topics kept apart)", score_map(ids, topics, gt).ami, len(np.unique(topics))),
             (f"{RECOMMENDED}", score_map(fused.cell_ids, fused.labels, gt).ami, fused.num_labels),

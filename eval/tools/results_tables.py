@@ -13,7 +13,7 @@ from pathlib import Path
 from eval.report import fill_blocks, results_page
 
 
-def load_reports(root: Path) -> dict[str, dict]:
+def _load_reports(root: Path) -> dict[str, dict]:
     return {p.parent.name: json.loads(p.read_text()) for p in sorted(root.glob("*/results.json"))}
 
 
@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     ap.add_argument("--docs", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--readme", type=Path, default=Path("README.md"))
     a = ap.parse_args(argv)
-    reports = load_reports(a.reports)
+    reports = _load_reports(a.reports)
     if not reports:
         print(f"error: no {a.reports}/*/results.json (run shoal-demo or shoal-experiment first)", file=sys.stderr)
         return 2

@@ -33,10 +33,10 @@ from eval.protocol import robot_subset, score_method, single_scores
 from eval.runcache import RunConfig, team_documents, train_dataset
 from eval.tasks import add_scheduler_argument, log
 
-TAUS = (None, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
+_TAUS = (None, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8)  # None = the label-free stable τ (clear-corr-auto)
 
 
-def candidates(taus=TAUS, only_default_kind: bool = False, interleaves=None) -> list[tuple[str, FusionConfig]]:
+def candidates(taus=_TAUS, only_default_kind: bool = False, interleaves=None) -> list[tuple[str, FusionConfig]]:
     """Every τ × own-topic merge × weighting × interleave (threshold, min share); `only_default_kind` keeps the
     default's merge and weighting, `interleaves` None the default's interleave."""
     d = FusionConfig()
@@ -55,7 +55,7 @@ def describe(c: tuple[str, FusionConfig], team_weight: float | None = None, smoo
             + ("" if smoothing is None else f" smoothing={smoothing:g}"))
 
 
-def interleave_pair(text: str) -> tuple[float, float]:
+def _interleave_pair(text: str) -> tuple[float, float]:
     try:
         t, s = (float(v) for v in text.split(":"))
     except ValueError:
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     ap.add_argument("--taus", type=float, nargs="+", default=None,
                     help="fixed τ values (default: 0.3 … 0.8); the stable τ (auto) is always a candidate")
     ap.add_argument("--only-default-kind", action="store_true", help="keep the default merge and weighting")
-    ap.add_argument("--interleave", type=interleave_pair, nargs="+", default=None,
+    ap.add_argument("--interleave", type=_interleave_pair, nargs="+", default=None,
                     help="interleave merge settings THRESHOLD:MIN_SHARE to cross with the τ candidates (0:0 = off)")
     ap.add_argument("--flowback", action="store_true",
                     help="score each candidate's flow-back map (team topics re-infer the cells) instead of its fusion")
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
                     help="with --flowback: Potts weights on the team labels over each robot's cell grid, crossed "
                          "with the candidates (default: the model's team_label_smoothing)")
     a = ap.parse_args(argv)
-    per_k = candidates((None, *a.taus) if a.taus else TAUS, a.only_default_kind, a.interleave)
+    per_k = candidates((None, *a.taus) if a.taus else _TAUS, a.only_default_kind, a.interleave)
     if (a.team_weights or a.team_smoothing or a.medoid) and not a.flowback:
         ap.error("--team-weights, --team-smoothing and --medoid need --flowback")
     if a.medoid:
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     scores = np.zeros((len(cands), len(a.dataset), len(a.robots)))
     for d, ds in enumerate(a.dataset):
         for K in a.K:
-            score_dataset(ds, K, a, [(i, c, w, b) for i, (k, c, w, b) in enumerate(cands) if k == K], scores[:, d])
+            _score_dataset(ds, K, a, [(i, c, w, b) for i, (k, c, w, b) in enumerate(cands) if k == K], scores[:, d])
     mean = scores.mean(axis=(1, 2))
     print("| candidate | " + " | ".join(f"{ds.name} n={n}" for ds in a.dataset for n in a.robots) + " | mean |")
     print("|---|" + "---|" * (len(a.dataset) * len(a.robots) + 1))
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionConfig], float | None, float | None]],
+def _score_dataset(ds: Path, K: int, a, cands: list[tuple[int, tuple[str, FusionConfig], float | None, float | None]],
                   scores: np.ndarray) -> None:
     """Adds each (index, candidate, team weight, smoothing)'s mean AMI per robot count into scores[index, robot
     count], for robots with K topics; logs the paper's references at all robots (and the single robot with

@@ -35,7 +35,7 @@ from train.fleet.framing import FLAG_SIGNED, MAGIC, PREFIX, MessageError
 TAG_BYTES = 32        # HMAC-SHA256 (uplink)
 SIG_BYTES = 64        # Ed25519 (downlink)
 KEY_BYTES = 32
-ROBOT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ROBOT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 log = logging.getLogger("shoal.fleet")
 
 
@@ -77,7 +77,7 @@ def check_keys(cfg: AuthConfig, who: str) -> None:
 
 def key_path(key_dir: str | Path, robot: str) -> Path:
     """Where robot `robot`'s key lives."""
-    if not ROBOT_ID.match(robot):
+    if not _ROBOT_ID.match(robot):
         raise ValueError(f"robot id {robot!r} cannot name a key file (letters, digits, '_', '.', '-')")
     return Path(key_dir) / "robots" / f"{robot}.key"
 
@@ -87,7 +87,7 @@ def node_key_paths(key_dir: str | Path) -> tuple[Path, Path]:
     return Path(key_dir) / "node.key", Path(key_dir) / "node.pub"
 
 
-def load_hex(path: str | Path, n: int = KEY_BYTES) -> bytes:
+def _load_hex(path: str | Path, n: int = KEY_BYTES) -> bytes:
     try:
         key = bytes.fromhex(Path(path).read_text().strip())
     except (OSError, ValueError) as e:
@@ -110,7 +110,7 @@ def read_revoked(path: str | Path) -> frozenset[str]:
     return frozenset(x.split("#")[0].strip() for x in text.splitlines()) - {""}
 
 
-def file_stamp(path: str) -> tuple | None:
+def _file_stamp(path: str) -> tuple | None:
     """What changes when a file is replaced (another inode) or edited in place (size, mtime, ctime); None if gone."""
     try:
         st = os.stat(path)
@@ -119,8 +119,8 @@ def file_stamp(path: str) -> tuple | None:
     return st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
-KEEP = object()    # _read's `missing`: a file that has gone keeps the value read before
-UNREAD = object()  # a stamp no file has: the next use reads the file again (forget)
+_KEEP = object()    # _read's `missing`: a file that has gone keeps the value read before
+_UNREAD = object()  # a stamp no file has: the next use reads the file again (forget)
 
 
 class Keyring:
@@ -143,17 +143,17 @@ class Keyring:
     def _read(self, path: str, parse, missing):
         """parse(path), cached until the file's stamp changes; `missing` when the file is gone (KEEP: the last
         value); ValueError when it cannot be parsed (KEEP: the last value, if any)."""
-        stamp = file_stamp(path)
+        stamp = _file_stamp(path)
         hit = self._files.get(path)
         if hit is not None and hit[0] == stamp:
             return hit[1]
-        if stamp is None and missing is not KEEP:
+        if stamp is None and missing is not _KEEP:
             self._files.pop(path, None)
             return missing
         try:
             value = parse(path)   # a file that has gone (KEEP): parse's error names it
         except ValueError as e:
-            if missing is not KEEP or hit is None:
+            if missing is not _KEEP or hit is None:
                 self._files.pop(path, None)
                 raise
             log.warning("%s: keeping the key read before", e)
@@ -166,7 +166,7 @@ class Keyring:
 
     def forget(self) -> None:
         """Read every file again at its next use (SIGHUP: an edit that a file system's timestamps did not show)."""
-        self._files = {p: (UNREAD, v) for p, (_, v) in self._files.items()}
+        self._files = {p: (_UNREAD, v) for p, (_, v) in self._files.items()}
 
     def revoked(self, robot: str) -> bool:
         try:
@@ -180,10 +180,10 @@ class Keyring:
         `revoked` when it is on the revocation list."""
         if self.revoked(robot):
             raise MessageError("revoked", f"robot {robot} is on the revocation list")
-        if not ROBOT_ID.match(robot):
+        if not _ROBOT_ID.match(robot):
             return None
         try:
-            return self._read(os.path.join(self._robots, f"{robot}.key"), load_hex, None)
+            return self._read(os.path.join(self._robots, f"{robot}.key"), _load_hex, None)
         except ValueError as e:
             log.warning("auth: %s", e)
             return None
@@ -192,17 +192,17 @@ class Keyring:
         """The key this robot signs with (re-read when its file changes): a clear error at start-up when missing."""
         p = key_path(self.cfg.key_dir, robot)
         try:
-            return self._read(str(p), load_hex, KEEP)
+            return self._read(str(p), _load_hex, _KEEP)
         except ValueError:
             raise ValueError(f"auth: no key for robot {robot!r} at {p} "
                              f"(shoal-keys --key-dir {self.cfg.key_dir} --robots {robot})") from None
 
     def node_private(self) -> Ed25519PrivateKey:
-        return self._read(self._node[0], lambda p: Ed25519PrivateKey.from_private_bytes(load_hex(p)[:KEY_BYTES]),
-                          KEEP)
+        return self._read(self._node[0], lambda p: Ed25519PrivateKey.from_private_bytes(_load_hex(p)[:KEY_BYTES]),
+                          _KEEP)
 
     def node_public(self) -> Ed25519PublicKey:
-        return self._read(self._node[1], lambda p: Ed25519PublicKey.from_public_bytes(load_hex(p)[:KEY_BYTES]), KEEP)
+        return self._read(self._node[1], lambda p: Ed25519PublicKey.from_public_bytes(_load_hex(p)[:KEY_BYTES]), _KEEP)
 
 
 def tag(key: bytes, data: bytes) -> bytes:

@@ -10,7 +10,7 @@ from train.fleet.compression import CompressionConfig
 from train.fleet.values import log4_decode, log4_encode, log4_pack, log4_unpack, log8_decode, log8_encode
 
 
-def keep_words(row: np.ndarray, cfg: CompressionConfig) -> np.ndarray:
+def _keep_words(row: np.ndarray, cfg: CompressionConfig) -> np.ndarray:
     """Indices (sorted) of the words a topic row keeps: top-N and/or the fewest covering `word_mass`."""
     order = np.argsort(-row, kind="stable")
     n = len(row) if cfg.top_words == 0 else min(cfg.top_words, len(row))
@@ -38,7 +38,7 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
         else:
             out["tw_dense"] = code(sub / scale[:, None])
         return out
-    kept = [keep_words(r, cfg) for r in sub]
+    kept = [_keep_words(r, cfg) for r in sub]
     idx = np.concatenate(kept) if kept else np.zeros(0, np.int64)
     vals = np.concatenate([sub[i, k] / scale[i] for i, k in enumerate(kept)]) if kept else np.zeros(0)
     out["tw_nnz"] = np.array([len(k) for k in kept], dtype=np.uint32)
@@ -50,7 +50,7 @@ def encode_rows(tw: np.ndarray, rows: np.ndarray, cfg: CompressionConfig) -> dic
 CHUNK = 1 << 20   # values decoded at a time: float64 temporaries stay at 8 MiB whatever K × V
 
 
-def row_values(a: np.ndarray) -> np.ndarray:
+def _row_values(a: np.ndarray) -> np.ndarray:
     """Descriptor values of a message array: log8 codes (uint8) or floats."""
     return log8_decode(a) if a.dtype == np.uint8 else a.astype(np.float64)
 
@@ -60,7 +60,7 @@ def need(ok: bool, what: str) -> None:
         raise ValueError(what)
 
 
-def topic_list(a: dict[str, np.ndarray], name: str, K: int) -> np.ndarray:
+def _topic_list(a: dict[str, np.ndarray], name: str, K: int) -> np.ndarray:
     """A message's list of topics (`topic_rows`, `tw_rows`): 1-D unsigned, below K, none listed twice (a repeated
     row would be decoded once per listing: work unbounded by the message's size)."""
     r = a[name]
@@ -72,14 +72,14 @@ def topic_list(a: dict[str, np.ndarray], name: str, K: int) -> np.ndarray:
     return r
 
 
-def write_rows(tw: np.ndarray, rows: np.ndarray, scale: np.ndarray, word_major: np.ndarray, decode) -> None:
+def _write_rows(tw: np.ndarray, rows: np.ndarray, scale: np.ndarray, word_major: np.ndarray, decode) -> None:
     """tw[rows] = decode(word_major).T × scale, a few rows at a time (word_major: V × rows codes or values)."""
     step = max(1, CHUNK // tw.shape[1])
     for i in range(0, len(rows), step):
         tw[rows[i:i + step]] = decode(word_major[:, i:i + step]).T * scale[i:i + step, None]
 
 
-def write_sparse(a: dict[str, np.ndarray], tw: np.ndarray, rows: np.ndarray, scale: np.ndarray) -> None:
+def _write_sparse(a: dict[str, np.ndarray], tw: np.ndarray, rows: np.ndarray, scale: np.ndarray) -> None:
     """Sparse rows: tw_nnz words per row, their indices tw_idx and values tw_val, in row order."""
     V = tw.shape[1]
     nnz, idx, val = a["tw_nnz"], a["tw_idx"], a["tw_val"]
@@ -93,35 +93,35 @@ def write_sparse(a: dict[str, np.ndarray], tw: np.ndarray, rows: np.ndarray, sca
     for i in range(0, len(rows), step):
         sl = slice(starts[i], starts[min(i + step, len(rows))])
         at = (np.repeat(rows[i:i + step], nnz[i:i + step]), idx[sl].astype(np.int64))
-        tw[at] = row_values(val[sl]) * np.repeat(scale[i:i + step], nnz[i:i + step])
+        tw[at] = _row_values(val[sl]) * np.repeat(scale[i:i + step], nnz[i:i + step])
 
 
 def decode_rows(a: dict[str, np.ndarray], tw: np.ndarray) -> None:
     """Write the rows a message carries into `tw` (K, V) in place; every array's shape is checked first."""
     V = tw.shape[1]
-    rows = topic_list(a, "tw_rows", tw.shape[0])
+    rows = _topic_list(a, "tw_rows", tw.shape[0])
     scale = a["tw_scale"]
     need(scale.shape == rows.shape and scale.dtype.kind == "f", f"tw_scale must be {len(rows)} floats")
     scale = scale.astype(np.float64)
     if "tw_log4_t" in a:
-        write_rows(tw, rows, scale, log4_unpack(a["tw_log4_t"], V, len(rows)), log4_decode)
+        _write_rows(tw, rows, scale, log4_unpack(a["tw_log4_t"], V, len(rows)), log4_decode)
     elif "tw_log8_t" in a:
         codes = a["tw_log8_t"]
         need(codes.dtype == np.uint8 and codes.shape == (V, len(rows)), f"tw_log8_t must be {V}×{len(rows)} uint8")
-        write_rows(tw, rows, scale, codes, log8_decode)
+        _write_rows(tw, rows, scale, codes, log8_decode)
     elif "tw_dense" in a:
         dense = a["tw_dense"]
         need(dense.shape == (len(rows), V) and dense.dtype.kind in "uf", f"tw_dense must be {len(rows)}×{V}")
-        write_rows(tw, rows, scale, dense.T, row_values)
+        _write_rows(tw, rows, scale, dense.T, _row_values)
     else:
-        write_sparse(a, tw, rows, scale)
+        _write_sparse(a, tw, rows, scale)
 
 
 def used_topic_weights(a: dict[str, np.ndarray], tw: np.ndarray) -> np.ndarray:
     """(K,) weights from the used topics a message lists; every other topic gets weight 0 and a zero row
     (also one a delta's keyframe still held, since the robot stopped using it)."""
     K = tw.shape[0]
-    used = topic_list(a, "topic_rows", K)
+    used = _topic_list(a, "topic_rows", K)
     if a["topic_weights"].shape != used.shape:
         raise ValueError(f"{len(a['topic_weights'])} topic weights for {len(used)} used topics")
     if not np.isin(a["tw_rows"].astype(np.int64), used).all():

@@ -23,14 +23,14 @@ def team_codes(team: TeamTopics) -> dict[str, np.ndarray]:
     return {"tw_log8_t": np.ascontiguousarray(log8_encode(tw / scale[:, None]).T), "tw_scale": scale.astype(np.float32)}
 
 
-def topics_from_codes(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
+def _topics_from_codes(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return floored_distributions(log8_decode(codes).T * scale.astype(np.float64)[:, None])
 
 
 def as_received(team: TeamTopics) -> TeamTopics:
     """The team topics as a robot decodes them from the downlink (what its re-inference uses)."""
     a = team_codes(team)
-    return TeamTopics(team.round, team.vocab_hash, topics_from_codes(a["tw_log8_t"], a["tw_scale"]))
+    return TeamTopics(team.round, team.vocab_hash, _topics_from_codes(a["tw_log8_t"], a["tw_scale"]))
 
 
 def encode_team(team: TeamTopics, mission: str) -> bytes:
@@ -56,4 +56,4 @@ def decode_team(data: bytes, mission: str, limits: FleetLimits = FleetLimits(),
     if vocab_size is not None and codes.shape[0] != vocab_size:
         raise MessageError("wrong_vocab_size", f"team topics over {codes.shape[0]} words, not the mission's "
                            f"{vocab_size}")
-    return TeamTopics(header["round"], header["vocab_hash"], topics_from_codes(codes, scale))
+    return TeamTopics(header["round"], header["vocab_hash"], _topics_from_codes(codes, scale))

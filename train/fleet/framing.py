@@ -24,24 +24,24 @@ MAGIC = b"SHOL"
 MSG_SCHEMA = "shoal-msg/2"  # a snapshot message; 2: only used topics are sent (topic_rows)
 
 
-VERSION = 1
+_VERSION = 1
 
 
 PREFIX = struct.Struct("<4sHHIII")
 
 
-FLAG_ZLIB = 1
+_FLAG_ZLIB = 1
 
 
-FLAG_LZMA = 4              # zlib'd header, one LZMA2 stream per array
+_FLAG_LZMA = 4              # zlib'd header, one LZMA2 stream per array
 
 
 # a 1 MiB dictionary: messages are small, and preset 9's default 64 MiB one made each encode allocate ~0.7 GB
 # (15× slower, the same bytes)
-LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 20}]
+_LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 20}]
 
 
-MAX_HEADER = 1 << 20       # a compressed header inflates to at most this
+_MAX_HEADER = 1 << 20       # a compressed header inflates to at most this
 
 
 FLAG_SIGNED = 2            # a tag follows the body: HMAC up, Ed25519 down (train/fleet/auth.py)
@@ -50,13 +50,13 @@ FLAG_SIGNED = 2            # a tag follows the body: HMAC up, Ed25519 down (trai
 DEFAULT_MAX_BYTES = 4 << 20
 
 
-INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
+_INFLATE_RATIO = 8          # a zlib body may inflate to this many times the message bound, no more
 
 
-MAX_ARRAYS = 32            # arrays one message may list (a snapshot has at most 16)
+_MAX_ARRAYS = 32            # arrays one message may list (a snapshot has at most 16)
 
 
-DTYPES = {np.dtype(k + str(n)).str for k in "uif" for n in (1, 2, 4, 8) if k + str(n) != "f1"}   # '<f4', '|u1', …
+_DTYPES = {np.dtype(k + str(n)).str for k in "uif" for n in (1, 2, 4, 8) if k + str(n) != "f1"}   # '<f4', '|u1', …
 
 
 class MessageError(ValueError):
@@ -71,24 +71,24 @@ def pack_message(header: dict, arrays: dict[str, np.ndarray], deflate: bool = Fa
     """Frame a header and named arrays (no validation: also used by tests to build bad messages)."""
     raw = [np.ascontiguousarray(a).tobytes() for a in arrays.values()]
     if deflate and codec == "lzma":
-        parts = [lzma.compress(b, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS) for b in raw]
+        parts = [lzma.compress(b, format=lzma.FORMAT_RAW, filters=_LZMA_FILTERS) for b in raw]
         rows = [[k, a.dtype.str, list(a.shape), len(c)] for (k, a), c in zip(arrays.items(), parts)]
         hb = zlib.compress(json.dumps(dict(header, arrays=rows), separators=(",", ":")).encode(), 9)
-        body, flags = b"".join(parts), FLAG_LZMA
+        body, flags = b"".join(parts), _FLAG_LZMA
     else:
         rows = [[k, a.dtype.str, list(a.shape)] for k, a in arrays.items()]
         hb = json.dumps(dict(header, arrays=rows), separators=(",", ":")).encode()
         body = zlib.compress(b"".join(raw), 6) if deflate else b"".join(raw)
-        flags = FLAG_ZLIB if deflate else 0
+        flags = _FLAG_ZLIB if deflate else 0
     crc = zlib.crc32(hb + body)
-    return PREFIX.pack(MAGIC, VERSION, flags, len(hb), len(body), crc) + hb + body
+    return PREFIX.pack(MAGIC, _VERSION, flags, len(hb), len(body), crc) + hb + body
 
 
-def unlzma(data: bytes, size: int) -> bytes:
+def _unlzma(data: bytes, size: int) -> bytes:
     """One array's LZMA2 stream, which must decode to exactly `size` bytes (never more: no bomb)."""
     if size < 0:
         raise ValueError(f"negative array size {size}")
-    d = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
+    d = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=_LZMA_FILTERS)
     out = d.decompress(data, max_length=size + 1)
     if len(out) != size or not d.eof or d.unused_data:
         raise ValueError(f"an LZMA array decodes to {len(out)} bytes, not the {size} its shape announces")
@@ -106,15 +106,15 @@ def inflate(body: bytes, limit: int) -> bytes:
     return out
 
 
-def array_rows(header: dict, per_array: bool) -> list[tuple[str, np.dtype, list[int], int | None]]:
+def _array_rows(header: dict, per_array: bool) -> list[tuple[str, np.dtype, list[int], int | None]]:
     """The header's [name, dtype, shape(, compressed bytes)] rows, checked: bad_header for a wrong type,
     oversized past MAX_ARRAYS, malformed for a dtype that is not a plain number, a negative size or a repeated
     name. Each row: (name, dtype, shape, compressed bytes or None)."""
     rows = header.get("arrays")
     if not isinstance(rows, list):
         raise MessageError("bad_header", f"header field 'arrays' must be a list, got {rows!r:.60}")
-    if len(rows) > MAX_ARRAYS:
-        raise MessageError("oversized", f"{len(rows)} arrays (at most {MAX_ARRAYS})")
+    if len(rows) > _MAX_ARRAYS:
+        raise MessageError("oversized", f"{len(rows)} arrays (at most {_MAX_ARRAYS})")
     out = []
     for row in rows:
         if not (isinstance(row, list) and len(row) == 3 + per_array and all(isinstance(x, str) for x in row[:2])
@@ -122,7 +122,7 @@ def array_rows(header: dict, per_array: bool) -> list[tuple[str, np.dtype, list[
             raise MessageError("bad_header", f"array row {row!r:.80} is not [name, dtype, [ints]"
                                + (", compressed bytes]" if per_array else "]"))
         name, dt, shape = row[:3]
-        if dt not in DTYPES:
+        if dt not in _DTYPES:
             raise ValueError(f"array {name} has dtype {dt!r}, not a plain number")
         if any(x < 0 for x in shape) or any(x < 0 for x in row[3:]):   # a negative size would lift the bounds
             raise ValueError(f"array {name} has a negative size {row[2:]}")
@@ -148,8 +148,8 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
     magic, version, flags, hlen, blen, crc = PREFIX.unpack_from(data)
     if magic != MAGIC:
         raise MessageError("wrong_schema", f"magic {magic!r} is not {MAGIC!r}")
-    if version != VERSION:
-        raise MessageError("wrong_schema", f"wire version {version}, this node reads {VERSION}")
+    if version != _VERSION:
+        raise MessageError("wrong_schema", f"wire version {version}, this node reads {_VERSION}")
     if len(data) != PREFIX.size + hlen + blen:
         kind = "truncated" if len(data) < PREFIX.size + hlen + blen else "malformed"
         raise MessageError(kind, f"{len(data)} bytes but prefix announces {PREFIX.size + hlen + blen}")
@@ -157,16 +157,16 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
     if zlib.crc32(payload) != crc:
         raise MessageError("checksum", "crc32 mismatch")
     try:
-        per_array = bool(flags & FLAG_LZMA)
-        header = json.loads((inflate(payload[:hlen], MAX_HEADER) if per_array else payload[:hlen]).decode())
+        per_array = bool(flags & _FLAG_LZMA)
+        header = json.loads((inflate(payload[:hlen], _MAX_HEADER) if per_array else payload[:hlen]).decode())
         body = payload[hlen:]
-        bound = INFLATE_RATIO * max_bytes if max_body is None else max_body
-        if flags & FLAG_ZLIB:
+        bound = _INFLATE_RATIO * max_bytes if max_body is None else max_body
+        if flags & _FLAG_ZLIB:
             body = inflate(body, bound)
         if (header.get("schema"), header.get("snapshot_schema")) != tuple(schemas):
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
         arrays, off, total = {}, 0, 0
-        for name, dt, shape, m in array_rows(header, per_array):
+        for name, dt, shape, m in _array_rows(header, per_array):
             n = math.prod(shape) * dt.itemsize   # Python ints: a product of huge dimensions cannot wrap
             total += n
             if total > bound:
@@ -174,7 +174,7 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
             m = n if m is None else m   # bytes this array takes in the body
             if off + m > len(body):
                 raise ValueError(f"array {name} runs past the body")
-            raw = unlzma(body[off:off + m], n) if per_array else body
+            raw = _unlzma(body[off:off + m], n) if per_array else body
             arrays[name] = np.frombuffer(raw, dtype=dt, count=n // dt.itemsize,
                                          offset=0 if per_array else off).reshape(shape)
             off += m

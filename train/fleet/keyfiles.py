@@ -30,7 +30,7 @@ SECRET, PUBLIC = 0o600, 0o644
 log = logging.getLogger("shoal.fleet")
 
 
-def write_file(path: Path, text: str, mode: int = SECRET) -> Path:
+def _write_file(path: Path, text: str, mode: int = SECRET) -> Path:
     """`text` to `path` atomically, the file created with `mode` (the umask may only narrow it) and on disk
     before it replaces the old one."""
     def write(tmp: Path) -> None:
@@ -43,7 +43,7 @@ def write_file(path: Path, text: str, mode: int = SECRET) -> Path:
     return atomic_write(path, write)
 
 
-def tighten(path: Path) -> bool:
+def _tighten(path: Path) -> bool:
     """A kept secret that others may read is made 0600 again; True if it was."""
     if path.stat().st_mode & 0o077:
         os.chmod(path, SECRET)
@@ -56,17 +56,17 @@ def revoked(key_dir: Path) -> frozenset[str]:
     return read_revoked(p) if p.exists() else frozenset()
 
 
-def write_revoked(key_dir: Path, robots: frozenset[str]) -> Path:
-    return write_file(revoked_path(key_dir), "\n".join(["# robots whose messages the node refuses (shoal-keys "
+def _write_revoked(key_dir: Path, robots: frozenset[str]) -> Path:
+    return _write_file(revoked_path(key_dir), "\n".join(["# robots whose messages the node refuses (shoal-keys "
                                                         "--revoke)", *sorted(robots)]), PUBLIC)
 
 
-def rotate_node(key_dir: str | Path) -> list[Path]:
+def _rotate_node(key_dir: str | Path) -> list[Path]:
     """A fresh node key pair; the robots' keys are untouched (each robot needs the new node.pub)."""
     priv, pub = node_key_paths(key_dir)
     k = Ed25519PrivateKey.generate()
-    return [write_file(priv, k.private_bytes_raw().hex()),
-            write_file(pub, k.public_key().public_bytes_raw().hex(), PUBLIC)]
+    return [_write_file(priv, k.private_bytes_raw().hex()),
+            _write_file(pub, k.public_key().public_bytes_raw().hex(), PUBLIC)]
 
 
 def write_keys(key_dir: str | Path, robots: list[str]) -> list[Path]:
@@ -79,10 +79,10 @@ def write_keys(key_dir: str | Path, robots: list[str]) -> list[Path]:
         raise ValueError(f"revoked: {', '.join(back)} (shoal-keys --rotate ID gives a revoked robot a fresh key "
                          "and reinstates it)")
     priv, _ = node_key_paths(key_dir)
-    out = rotate_node(key_dir) if not priv.exists() else []
-    out += [write_file(p, secrets.token_hex(KEY_BYTES)) for p in paths if not p.exists()]
+    out = _rotate_node(key_dir) if not priv.exists() else []
+    out += [_write_file(p, secrets.token_hex(KEY_BYTES)) for p in paths if not p.exists()]
     for p in [priv, *paths]:
-        if tighten(p):
+        if _tighten(p):
             log.warning("%s was readable by others: now 0600 (the key may have leaked: rotate it)", p)
     return out
 
@@ -92,11 +92,11 @@ def rotate(key_dir: str | Path, robots: list[str]) -> list[Path]:
     taken off the list after its new key is written (a crash in between leaves it revoked)."""
     key_dir = Path(key_dir)
     paths = [key_path(key_dir, r) for r in dict.fromkeys(robots)]
-    out = [write_file(p, secrets.token_hex(KEY_BYTES)) for p in paths]
+    out = [_write_file(p, secrets.token_hex(KEY_BYTES)) for p in paths]
     with exclusive_lock(revoked_path(key_dir)):   # two operators at once lose neither change
         was = revoked(key_dir)
         if was & set(robots):
-            out.append(write_revoked(key_dir, was - set(robots)))
+            out.append(_write_revoked(key_dir, was - set(robots)))
     return out
 
 
@@ -106,7 +106,7 @@ def revoke(key_dir: str | Path, robots: list[str]) -> list[Path]:
     key_dir = Path(key_dir)
     paths = [key_path(key_dir, r) for r in robots]   # a bad id fails before anything is written
     with exclusive_lock(revoked_path(key_dir)):
-        out = [write_revoked(key_dir, revoked(key_dir) | set(robots))]
+        out = [_write_revoked(key_dir, revoked(key_dir) | set(robots))]
     for p in paths:
         with contextlib.suppress(FileNotFoundError):
             p.unlink()
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         elif a.revoke:
             written, what = revoke(a.key_dir, a.revoke), f"revoked {', '.join(a.revoke)}"
         else:
-            written, what = rotate_node(a.key_dir), "the node's new key pair"
+            written, what = _rotate_node(a.key_dir), "the node's new key pair"
     except (ValueError, OSError) as e:
         ap.error(str(e))
     print(f"shoal-keys: {what}: {', '.join(str(p) for p in written) or 'nothing to write'}")

@@ -39,16 +39,16 @@ def is_number(v) -> bool:
     return is_int(v) or (isinstance(v, float) and math.isfinite(v))
 
 
-def is_key(v) -> bool:
+def _is_key(v) -> bool:
     return isinstance(v, list) and len(v) == 3 and all(is_int(x) for x in v)
 
 
-TYPES = {"int": is_int, "number": is_number, "str": lambda v: isinstance(v, str),
-         "object": lambda v: isinstance(v, dict), "3 ints": is_key}
+_TYPES = {"int": is_int, "number": is_number, "str": lambda v: isinstance(v, str),
+         "object": lambda v: isinstance(v, dict), "3 ints": _is_key}
 SNAPSHOT_FIELDS = {"schema": "str", "snapshot_schema": "str", "mission": "str", "robot": "str", "instance": "str",
                    "epoch": "int", "seq": "int", "kind": "str", "base_seq": "int", "frame_index": "int",
                    "t": "number", "vocab_hash": "str", "cell_size": "number", "K": "int", "V": "int"}
-SNAPSHOT_OPTIONAL = {"extra": "object", "key_first": "3 ints", "key_origin": "3 ints", "wt_scale": "number",
+_SNAPSHOT_OPTIONAL = {"extra": "object", "key_first": "3 ints", "key_origin": "3 ints", "wt_scale": "number",
                      "map_stride": "int", "blocks": "int", "team_round": "int"}
 TEAM_FIELDS = {"schema": "str", "mission": "str", "round": "int", "vocab_hash": "str"}
 
@@ -59,7 +59,7 @@ def check_types(h: dict, required: dict, optional: dict | None = None) -> None:
         if name not in h:
             if name in required:
                 raise MessageError("bad_header", f"header field {name!r} is missing")
-        elif not TYPES[kind](h[name]):
+        elif not _TYPES[kind](h[name]):
             raise MessageError("bad_header", f"header field {name!r} must be {kind}, got {h[name]!r:.60}")
 
 
@@ -74,7 +74,7 @@ def bounded(name: str, value: int, lo: int, hi: int) -> int:
 
 def check_snapshot_header(h: dict, limits: FleetLimits) -> None:
     """A snapshot header's schema and stated sizes, before its arrays are touched."""
-    check_types(h, SNAPSHOT_FIELDS, SNAPSHOT_OPTIONAL)
+    check_types(h, SNAPSHOT_FIELDS, _SNAPSHOT_OPTIONAL)
     if h["kind"] not in ("key", "delta"):
         raise MessageError("malformed", f"kind {h['kind']!r} is neither key nor delta")
     bounded("K", h["K"], 1, limits.max_topics)

@@ -17,7 +17,7 @@ from train.snapshot import LocalMap
 CHUNK = 1 << 20            # θ values rebuilt at a time (float64 temporaries of 8 MiB)
 
 
-BLOCK_ARRAYS = ("wt_log4", "theta_idx", "team_labels")   # a coarse map's arrays with one row per block
+_BLOCK_ARRAYS = ("wt_log4", "theta_idx", "team_labels")   # a coarse map's arrays with one row per block
 
 
 def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[dict, dict[str, np.ndarray]]:
@@ -30,7 +30,7 @@ def encode_cells(m: LocalMap, sel: np.ndarray, cfg: CompressionConfig) -> tuple[
     meta, out = {}, {}
     keys = unpack_cells(ids)
     if sorted_map and cfg.map_stride > 1:
-        return encode_blocks(m, sel, cfg.map_stride)
+        return _encode_blocks(m, sel, cfg.map_stride)
     steps = np.diff(keys, axis=0)
     lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
     if sorted_map and len(keys) and np.abs(steps).max(initial=0) < 32768:
@@ -99,7 +99,7 @@ def map_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> Blocks:
     return Blocks(bids, inv, mask, votes.argmax(axis=1), mean_total, team)
 
 
-def encode_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
+def _encode_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> tuple[dict, dict[str, np.ndarray]]:
     """A sorted map coarsened to s × s column blocks: block keys as steps, each block's label, word-total bin and
     team label (Blocks), and a mask of which of its s² cells exist."""
     b = map_blocks(m, sel, stride)
@@ -118,7 +118,7 @@ def encode_blocks(m: LocalMap, sel: np.ndarray, stride: int) -> tuple[dict, dict
     return meta, out
 
 
-def check_cells(M: int, K: int, limits: FleetLimits) -> int:
+def _check_cells(M: int, K: int, limits: FleetLimits) -> int:
     """M, once a map of M cells × K topics is within the limits (before any per-cell array is built)."""
     if M > limits.max_cells or M * K > limits.max_map_values:
         raise MessageError("oversized", f"{M} cells × K={K} in one map (at most {limits.max_cells} cells and "
@@ -126,12 +126,12 @@ def check_cells(M: int, K: int, limits: FleetLimits) -> int:
     return M
 
 
-def mask_cells(masks: np.ndarray, stride: int) -> int:
+def _mask_cells(masks: np.ndarray, stride: int) -> int:
     """How many cells the block masks stand for (one bit plane at a time: no B × s² temporary)."""
     return sum(int(((masks >> b) & 1).sum()) for b in range(stride * stride))
 
 
-def expand_blocks(bkeys: np.ndarray, masks: np.ndarray, stride: int, K: int = 1,
+def _expand_blocks(bkeys: np.ndarray, masks: np.ndarray, stride: int, K: int = 1,
                   limits: FleetLimits = FleetLimits()) -> tuple[np.ndarray, np.ndarray]:
     """Block keys + cell masks → (cell keys, index of each cell's block). The cells they stand for are counted
     against the limits first (a few bytes of masks would otherwise stand for millions of cells)."""
@@ -139,13 +139,13 @@ def expand_blocks(bkeys: np.ndarray, masks: np.ndarray, stride: int, K: int = 1,
         raise ValueError(f"block masks must be a 1-D unsigned array, got {masks.dtype} of shape {masks.shape}")
     if masks.size and (masks.min() < 1 or masks.max() >= 1 << stride * stride):
         raise ValueError(f"block masks must be 1..{(1 << stride * stride) - 1}")
-    check_cells(mask_cells(masks, stride), K, limits)
+    _check_cells(_mask_cells(masks, stride), K, limits)
     blk, b = np.nonzero((masks[:, None] >> np.arange(stride * stride, dtype=masks.dtype)) & 1)
     keys = np.stack([bkeys[blk, 0] * stride + b // stride, bkeys[blk, 1] * stride + b % stride, bkeys[blk, 2]], axis=1)
     return keys, blk
 
 
-def step_keys(h: dict, steps: np.ndarray) -> np.ndarray:
+def _step_keys(h: dict, steps: np.ndarray) -> np.ndarray:
     """Cell keys from key_first and per-axis steps (3 × (M − 1) signed planes)."""
     if steps.ndim != 2 or steps.shape[0] != 3 or steps.dtype.kind != "i":
         raise ValueError(f"cell_steps must be 3 signed planes, got {steps.dtype} of shape {steps.shape}")
@@ -153,44 +153,44 @@ def step_keys(h: dict, steps: np.ndarray) -> np.ndarray:
     return np.concatenate([first, first + np.cumsum(steps.T.astype(np.int64), axis=0)])
 
 
-def block_cells(h: dict, a: dict[str, np.ndarray], K: int, limits: FleetLimits) -> tuple[np.ndarray, dict]:
+def _block_cells(h: dict, a: dict[str, np.ndarray], K: int, limits: FleetLimits) -> tuple[np.ndarray, dict]:
     """A coarse map's cell keys, and its arrays with every per-block one expanded to the block's cells."""
     stride, n, steps = int(h["map_stride"]), int(h["blocks"]), a["cell_steps"]
     if not 1 < stride <= 4 or not 0 <= n <= limits.max_cells or steps.ndim != 2 \
             or steps.shape[1] != max(n - 1, 0):
         raise ValueError(f"{steps.shape} block steps for {n} blocks of stride {stride}")
-    keys = step_keys(h, steps)[:n]   # an empty map: key_first is a placeholder
-    per_block = [a[k] for k in BLOCK_ARRAYS if k in a]
+    keys = _step_keys(h, steps)[:n]   # an empty map: key_first is a placeholder
+    per_block = [a[k] for k in _BLOCK_ARRAYS if k in a]
     if not len(a["block_masks"]) == len(keys) == n or any(len(v) != n for v in per_block):
         raise ValueError(f"{len(a['block_masks'])} block masks and {len(keys)} block keys for {n} blocks "
                          f"of stride {stride} (and {[len(v) for v in per_block]} block values)")
-    keys, blk = expand_blocks(keys, a["block_masks"], stride, K, limits)
-    return keys, {k: (v[blk] if k in BLOCK_ARRAYS else v) for k, v in a.items()}
+    keys, blk = _expand_blocks(keys, a["block_masks"], stride, K, limits)
+    return keys, {k: (v[blk] if k in _BLOCK_ARRAYS else v) for k, v in a.items()}
 
 
-def map_cell_ids(h: dict, a: dict[str, np.ndarray], K: int, limits: FleetLimits) -> tuple[np.ndarray, dict]:
+def _map_cell_ids(h: dict, a: dict[str, np.ndarray], K: int, limits: FleetLimits) -> tuple[np.ndarray, dict]:
     """The map's cell ids (their number checked against the limits before anything per cell is built) and its
     arrays (a coarse map's expanded to its cells)."""
     if "cell_steps" in a and "block_masks" in a:
-        keys, a = block_cells(h, a, K, limits)
+        keys, a = _block_cells(h, a, K, limits)
         return pack_cells(keys), a
     if "cell_steps" in a:
-        check_cells(a["cell_steps"].shape[-1] + 1, K, limits)
-        return pack_cells(step_keys(h, a["cell_steps"])), a
+        _check_cells(a["cell_steps"].shape[-1] + 1, K, limits)
+        return pack_cells(_step_keys(h, a["cell_steps"])), a
     if "cell_keys" in a:
         ck = a["cell_keys"]
         if ck.ndim != 2 or ck.shape[1] != 3 or ck.dtype.kind != "u":
             raise ValueError(f"cell_keys must be M × 3 unsigned, got {ck.dtype} of shape {ck.shape}")
-        check_cells(len(ck), K, limits)
+        _check_cells(len(ck), K, limits)
         return pack_cells(ck.astype(np.int64) + np.asarray(h["key_origin"], np.int64)), a
     ids = a["cell_ids"]
     if ids.ndim != 1 or ids.dtype.kind != "i":
         raise ValueError(f"cell_ids must be 1-D signed, got {ids.dtype} of shape {ids.shape}")
-    check_cells(len(ids), K, limits)
+    _check_cells(len(ids), K, limits)
     return ids.astype(np.int64), a
 
 
-def check_cell_arrays(a: dict[str, np.ndarray], M: int, K: int) -> None:
+def _check_cell_arrays(a: dict[str, np.ndarray], M: int, K: int) -> None:
     """Every per-cell array has one row per cell (and θ's columns fit K)."""
     shapes = {"theta": (M, K), "word_totals": (M,), "wt_log4": (M,), "coords": (M, 3), "team_labels": (M,)}
     bad = [k for k, s in shapes.items() if k in a and a[k].shape != s]
@@ -204,7 +204,7 @@ def check_cell_arrays(a: dict[str, np.ndarray], M: int, K: int) -> None:
         raise ValueError(f"{bad} do not fit {M} cells × K={K}")
 
 
-def topk_theta(idx: np.ndarray, val: np.ndarray | None, K: int) -> np.ndarray:
+def _topk_theta(idx: np.ndarray, val: np.ndarray | None, K: int) -> np.ndarray:
     """(n, K) float32 θ rows from each cell's top-k topics and their values (implied 1 for k = 1)."""
     idx = idx.astype(np.int64)
     if idx.size and idx.max() >= K:
@@ -218,7 +218,7 @@ def topk_theta(idx: np.ndarray, val: np.ndarray | None, K: int) -> np.ndarray:
     return (theta / np.maximum(theta.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def decode_theta(a: dict[str, np.ndarray], M: int, K: int) -> np.ndarray:
+def _decode_theta(a: dict[str, np.ndarray], M: int, K: int) -> np.ndarray:
     """θ (M, K) float32: sent whole, or rebuilt from top-k a few cells at a time (bounded temporaries)."""
     if "theta" in a:
         return a["theta"].astype(np.float32)
@@ -226,20 +226,20 @@ def decode_theta(a: dict[str, np.ndarray], M: int, K: int) -> np.ndarray:
     step = max(1, CHUNK // K)
     idx, val = a["theta_idx"], a.get("theta_val")
     for i in range(0, M, step):
-        theta[i:i + step] = topk_theta(idx[i:i + step], None if val is None else val[i:i + step], K)
+        theta[i:i + step] = _topk_theta(idx[i:i + step], None if val is None else val[i:i + step], K)
     return theta
 
 
 def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float,
                  limits: FleetLimits = FleetLimits()) -> LocalMap:
-    ids, a = map_cell_ids(h, a, K, limits)
+    ids, a = _map_cell_ids(h, a, K, limits)
     M = len(ids)
-    check_cell_arrays(a, M, K)
+    _check_cell_arrays(a, M, K)
     if "wt_log4" in a and (a["wt_log4"].dtype != np.uint8 or a["wt_log4"].max(initial=0) > WT_LOG4_MAX):
         raise ValueError(f"word-total bins must be uint8 ≤ {WT_LOG4_MAX}")
     wt = 4.0 ** a["wt_log4"].astype(np.float64) if "wt_log4" in a else \
         a["word_totals"].astype(np.float64) * float(h["wt_scale"])
-    theta = decode_theta(a, M, K)
+    theta = _decode_theta(a, M, K)
     coords = a["coords"].astype(np.float32) if "coords" in a else cell_centres(ids, cell_size).astype(np.float32)
     team = None
     if "team_labels" in a:
@@ -251,7 +251,7 @@ def decode_cells(h: dict, a: dict[str, np.ndarray], K: int, cell_size: float,
 def overlay_map(base: LocalMap, new: LocalMap, limits: FleetLimits = FleetLimits()) -> LocalMap:
     """Base cells, overwritten/extended by the cells a delta carries (together within the limits)."""
     keep = ~np.isin(base.cell_ids, new.cell_ids)
-    check_cells(int(keep.sum()) + len(new.cell_ids), base.theta.shape[1], limits)
+    _check_cells(int(keep.sum()) + len(new.cell_ids), base.theta.shape[1], limits)
     cat = lambda f: np.concatenate([f(base)[keep], f(new)])  # noqa: E731
     team = None   # deltas never cross team rounds (_can_delta), so both carry team labels or neither
     if base.team_labels is not None and new.team_labels is not None:

@@ -55,7 +55,7 @@ def _can_delta(base: Snapshot, snap: Snapshot) -> bool:
             and np.isin(base.local_map.cell_ids, snap.local_map.cell_ids).all())
 
 
-def changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
+def _changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
     a, b = snap.descriptor.topic_word.astype(np.float64), base.descriptor.topic_word.astype(np.float64)
     na, nb = a.sum(1), b.sum(1)
     shape_change = np.abs(a / np.maximum(na, 1e-12)[:, None] - b / np.maximum(nb, 1e-12)[:, None]).sum(1)
@@ -63,7 +63,7 @@ def changed_rows(base: Snapshot, snap: Snapshot, tol: float) -> np.ndarray:
     return np.flatnonzero((shape_change > tol) | (mass_change > tol))
 
 
-def changed_cells(base: Snapshot, snap: Snapshot, cfg: CompressionConfig) -> np.ndarray:
+def _changed_cells(base: Snapshot, snap: Snapshot, cfg: CompressionConfig) -> np.ndarray:
     """Indices into snap's cells that are new, or whose argmax or team label changed, or whose θ (L1) or word
     total moved by more than delta_tol (a sorted map: whose word-total bin changed — all it sends); with
     delta_cells "new", only the new ones."""
@@ -103,8 +103,8 @@ def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: 
         rows, cells = used, np.arange(len(snap.local_map.cell_ids))
     else:
         newly_used = np.flatnonzero(base.descriptor.topic_weights == 0)  # the keyframe holds a zero row there
-        rows = np.intersect1d(np.union1d(changed_rows(base, snap, cfg.delta_tol), newly_used), used)
-        cells = changed_cells(base, snap, cfg)
+        rows = np.intersect1d(np.union1d(_changed_rows(base, snap, cfg.delta_tol), newly_used), used)
+        cells = _changed_cells(base, snap, cfg)
     arrays = {"topic_rows": used.astype(np.uint16 if K <= 65536 else np.uint32),
               "topic_weights": snap.descriptor.topic_weights[used].astype(np.float32)}
     arrays.update(encode_rows(snap.descriptor.topic_word, rows, cfg))
@@ -118,7 +118,7 @@ def encode_snapshot(snap: Snapshot, mission: str, instance: str, seq: int, cfg: 
     return pack_message(header, arrays, deflate=cfg.deflate, codec=cfg.codec)
 
 
-def start_descriptor(h: dict, base: Snapshot | None) -> np.ndarray:
+def _start_descriptor(h: dict, base: Snapshot | None) -> np.ndarray:
     """The (K, V) descriptor the message's rows are written into: zeros, or a copy of a delta's keyframe."""
     if h["kind"] == "key":
         return np.zeros((h["K"], h["V"]), np.float32)
@@ -136,7 +136,7 @@ def decode_snapshot(header: dict, arrays: dict[str, np.ndarray], base: Snapshot 
     h = header
     check_snapshot_header(h, limits)
     try:
-        tw = start_descriptor(h, base)
+        tw = _start_descriptor(h, base)
         decode_rows(arrays, tw)
         weights = used_topic_weights(arrays, tw)
         cells = decode_cells(h, arrays, h["K"], float(h["cell_size"]), limits)

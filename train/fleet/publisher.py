@@ -48,7 +48,7 @@ class FleetPublisher:
         self.out = BudgetedPublisher(self._put, cfg.budget_bytes_per_s, cfg.burst_bytes, cfg.budget_policy,
                                      cfg.max_delay_s)
         self._team: TeamTopics | None = None
-        self._round = read_int(self.state_dir / TEAM_ROUND) if self.state_dir is not None else -1   # newest seen
+        self._round = _read_int(self.state_dir / TEAM_ROUND) if self.state_dir is not None else -1   # newest seen
         self._team_lock = threading.Lock()
         self.downlink = {"received": 0, "bytes": 0, "rejected": 0, "stale": 0}
         self.sub = None
@@ -80,7 +80,7 @@ class FleetPublisher:
                 return False
             self._team, self._round = team, team.round
             if self.state_dir is not None:
-                write_int(self.state_dir / TEAM_ROUND, team.round)
+                _write_int(self.state_dir / TEAM_ROUND, team.round)
             self.downlink["received"] += 1
             return True
 
@@ -140,7 +140,7 @@ class FleetPublisher:
             self.session.close()
 
 
-def read_int(f: Path) -> int:
+def _read_int(f: Path) -> int:
     """The number a run-folder file holds; -1 when there is none (a first start)."""
     try:
         return int(f.read_text().strip())
@@ -148,14 +148,14 @@ def read_int(f: Path) -> int:
         return -1
 
 
-def write_int(f: Path, n: int) -> None:
+def _write_int(f: Path, n: int) -> None:
     atomic_write(f, lambda p: p.write_text(f"{n}\n"))
 
 
 def next_epoch(state_dir: Path, now_ms: int) -> int:
     """This instance's epoch: the clock, or one past the last instance's when the clock is behind it."""
-    epoch = max(int(now_ms), read_int(state_dir / "fleet_epoch") + 1)
-    write_int(state_dir / "fleet_epoch", epoch)
+    epoch = max(int(now_ms), _read_int(state_dir / "fleet_epoch") + 1)
+    _write_int(state_dir / "fleet_epoch", epoch)
     return epoch
 
 

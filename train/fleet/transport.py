@@ -40,7 +40,7 @@ class TransportConfig:
         return config_from_dict(cls, d, "transport")
 
 
-def zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
+def _zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
     """role 'node' listens on cfg.listen; role 'robot' listens nowhere and connects to cfg.connect or cfg.listen."""
     if role not in ("node", "robot"):
         raise ValueError(f"role must be node or robot, got {role!r}")
@@ -60,7 +60,7 @@ def zenoh_config(cfg: TransportConfig, role: str) -> zenoh.Config:
 
 
 def open_session(cfg: TransportConfig, role: str) -> zenoh.Session:
-    return zenoh.open(zenoh_config(cfg, role))
+    return zenoh.open(_zenoh_config(cfg, role))
 
 
 def snapshot_key(mission: str, robot: str) -> str:
@@ -112,7 +112,7 @@ class TokenBucket:
 
 
 @dataclass
-class PublishStats:
+class _PublishStats:
     sent: int = 0
     dropped: int = 0
     delayed: int = 0
@@ -135,7 +135,7 @@ class BudgetedPublisher:
             raise ValueError(f"budget policy must be drop, delay or latest, got {policy!r}")
         self.put, self.policy, self.max_delay_s, self.sleep = put, policy, max_delay_s, sleep
         self.bucket = TokenBucket(rate, burst, clock) if rate is not None else None  # rate <= 0 raises there
-        self.stats = PublishStats()
+        self.stats = _PublishStats()
         self._pending: bytes | None = None
         self._cv = threading.Condition()
         self._closed = False

@@ -12,34 +12,34 @@ LOG4_RANGE = np.log(1e4)   # log4 (15 levels, within a factor 1.39): a coarser c
 WT_LOG4_MAX = 60           # 4^60 still fits float32
 
 
-def log_encode(v: np.ndarray, top: int, span: float) -> np.ndarray:
+def _log_encode(v: np.ndarray, top: int, span: float) -> np.ndarray:
     """Values in [0, 1] → uint8 codes: 0 below e^-span, else 1..top evenly in ln v."""
     ln = np.log(np.maximum(v, 1e-300))
     q = np.round(1 + (top - 1) * (ln + span) / span)
     return np.where(ln < -span, 0, np.clip(q, 1, top)).astype(np.uint8)
 
 
-def log_decode(q: np.ndarray, top: int, span: float) -> np.ndarray:
+def _log_decode(q: np.ndarray, top: int, span: float) -> np.ndarray:
     q = q.astype(np.float64)
     return np.where(q > 0, np.exp((q - 1) / (top - 1) * span - span), 0.0)
 
 
 def log8_encode(v: np.ndarray) -> np.ndarray:
     """8-bit codes over LOG8_RANGE (±3.2 % relative error)."""
-    return log_encode(v, 255, LOG8_RANGE)
+    return _log_encode(v, 255, LOG8_RANGE)
 
 
 def log8_decode(q: np.ndarray) -> np.ndarray:
-    return log_decode(q, 255, LOG8_RANGE)
+    return _log_decode(q, 255, LOG8_RANGE)
 
 
 def log4_encode(v: np.ndarray) -> np.ndarray:
     """4-bit codes (0..15) over LOG4_RANGE (rounding: within a factor exp(LOG4_RANGE / 28) = 1.39)."""
-    return log_encode(v, 15, LOG4_RANGE)
+    return _log_encode(v, 15, LOG4_RANGE)
 
 
 def log4_decode(q: np.ndarray) -> np.ndarray:
-    return log_decode(q, 15, LOG4_RANGE)
+    return _log_decode(q, 15, LOG4_RANGE)
 
 
 def log4_pack(codes: np.ndarray) -> np.ndarray:
