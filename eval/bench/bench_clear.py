@@ -52,6 +52,7 @@ def time_one(spec: dict, solver: str, repeats: int) -> dict:
         call = lambda: clear.match(inp, sizes, method=solver).labels
     labels = call()   # warm-up: first-call costs (lazy imports, allocator) are not the solver's
     seconds, spent, runs = float("inf"), 0.0, 0
+    # (this loop is not shared with bench_gpu: the file runs alone in another checkout's interpreter, --compare)
     while runs < repeats or (spent < 1.0 and runs < 200):   # millisecond solves: enough runs for a stable best
         start = time.perf_counter()
         labels = call()
