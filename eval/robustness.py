@@ -14,6 +14,7 @@ from typing import Callable
 
 from data.cameras import CAMERA_PRESETS, CameraSpread, DriftConfig
 from data.make_world import make_dataset
+from data.render import RenderConfig
 from data.world import WorldConfig
 from eval.experiment import ExperimentConfig, team_inputs
 from eval.groundtruth import ground_truth_for
@@ -104,7 +105,7 @@ def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
             for mode in cfg.photometric:
                 if (w.name, cfg.frames, v, mode, cfg.drift_pct) in done:
                     continue
-                pcfg = photometric_for(mode, VARIANTS[v], 320, cfg)
+                pcfg = photometric_for(mode, VARIANTS[v], RenderConfig().width, cfg)   # make_dataset's camera
                 progress(f"{w.name} {v} drift {cfg.drift_pct:g} %: photometric {mode} "
                          f"(working width {pcfg.working_width or 'native'})")
                 rows.append({"world": w.name, "frames": cfg.frames, "variant": v, "drift_pct": cfg.drift_pct,
