@@ -64,9 +64,10 @@ def _chebyshev_filter(m: sp.csr_matrix, x: np.ndarray, degree: int, cut: float, 
 
 def _rayleigh_ritz(m: sp.csr_matrix, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ritz values/vectors of M on span(X), ascending, and each pair's residual norm ‖Mv − θv‖."""
-    q, _ = np.linalg.qr(x)
+    # torch's LAPACK, not numpy's: OpenBLAS's threads stall on a busy machine (0.4 s for a QR that takes 2 ms)
+    q = torch.linalg.qr(torch.from_numpy(np.ascontiguousarray(x))).Q.numpy()
     mq = m @ q
-    theta, w = np.linalg.eigh(q.T @ mq)
+    theta, w = (t.numpy() for t in torch.linalg.eigh(torch.from_numpy(q.T @ mq)))
     v, mv = q @ w, mq @ w
     return theta, v, np.linalg.norm(mv - v * theta, axis=0)
 

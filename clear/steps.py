@@ -12,11 +12,12 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components
 
 from .eigen import EigenBlocks, batched_eigh, partial_dense_eigh
-from .matching import view_index
+from .matching import csr_from_dense, view_index
 
 PARTIAL_EIGH_MIN = 512       # CPU components from this size: only the wanted pairs (measured, eval/bench/bench_clear.py)
 PIVOT_GRAM_MAX_ITEMS = 1024  # up to this, pivot search precomputes |U Uᵀ| instead of one matvec per pivot (above, the
                              # n² product costs more than the m matvecs it saves: 0.2 s of 0.6 at n = 4000, m = 40)
+SPARSE_EMBEDDING_SHARE = 0.2  # above that many items, pivot costs from a sparse U when under this share is nonzero
 
 
 # --- step 1 -------------------------------------------------------------------------------------------
@@ -169,89 +170,87 @@ def pick_pivots(u: torch.Tensor, m: int) -> torch.Tensor:
     return pivots
 
 
-def _embedding_components(u: torch.Tensor) -> tuple[np.ndarray, list[tuple[torch.Tensor, torch.Tensor]]]:
+def _embedding_components(u: np.ndarray) -> tuple[np.ndarray, dict]:
     """U is block diagonal up to the order of its rows and columns (each eigenvector lives on one connected
-    component): every row's block, and each block's (rows, U restricted to its rows and columns)."""
+    component): every row's block, and each block's (rows, columns, U restricted to them)."""
     n, m = u.shape
-    r, c = np.nonzero(u.numpy())
+    r, c = np.nonzero(u)
     pattern = sp.coo_matrix((np.ones(r.size, dtype=np.int8), (r, n + c)), shape=(n + m, n + m))
     _, labels = connected_components(pattern, directed=False)
     row_block, col_block = labels[:n], labels[n:]
-    members = lambda lab: dict(zip(*_groups_of(lab)))  # noqa: E731
-    rows_of, cols_of = members(row_block), members(col_block)
-    empty = torch.zeros(0, dtype=torch.long)
-    blocks = {}
-    for b, rows in rows_of.items():
-        cols = cols_of.get(b, empty)
-        blocks[b] = (rows, cols, u[rows][:, cols])
-    return row_block, blocks
+    rows_of, cols_of = _groups_of(row_block), _groups_of(col_block)
+    empty = np.zeros(0, dtype=np.int64)
+    return row_block, {b: (rows, cols_of.get(b, empty), u[np.ix_(rows, cols_of.get(b, empty))])
+                       for b, rows in rows_of.items()}
 
 
-def _groups_of(labels: np.ndarray) -> tuple[np.ndarray, list[torch.Tensor]]:
-    """The distinct labels and, for each, the (ascending) indices that carry it."""
+def _groups_of(labels: np.ndarray) -> dict[int, np.ndarray]:
+    """For each distinct label, the (ascending) indices that carry it."""
     order = np.argsort(labels, kind="stable")
     values, starts = np.unique(labels[order], return_index=True)
-    return values, [torch.from_numpy(x) for x in np.split(order, starts[1:])]
+    return dict(zip(values.tolist(), np.split(order, starts[1:])))
 
 
 def pick_pivots_by_component(u: torch.Tensor, m: int) -> torch.Tensor:
     """pick_pivots for a CPU embedding of many items: a pivot's row overlaps only the rows of its own block
-    (`_embedding_components`), so each step adds to that block's scores alone (every other row gains exactly 0)."""
-    row_block, blocks = _embedding_components(u)
-    n = u.shape[0]
-    pivots = torch.zeros(m, dtype=torch.long)
-    taken = torch.zeros(n, dtype=torch.bool)
-    taken[0] = True
-    score = torch.zeros(n, dtype=u.dtype)
-    inf = torch.tensor(float("inf"), dtype=u.dtype)
+    (`_embedding_components`), so each step adds to that block's scores alone (every other row gains exactly 0).
+    In numpy: 200 steps of a few tiny operations each, where torch's per-call overhead dominated."""
+    un = u.numpy()
+    row_block, blocks = _embedding_components(un)
+    pivots = np.zeros(m, dtype=np.int64)
+    score = np.zeros(un.shape[0], dtype=un.dtype)
+    score[0] = np.inf   # a taken row scores +inf, so argmin skips it (inf + x stays inf)
     last = 0
     for k in range(1, m):
         rows, cols, block = blocks[row_block[last]]
-        score[rows] += (block @ u[last, cols]).abs()
-        last = int(torch.argmin(torch.where(taken, inf, score)))
+        score[rows] += np.abs(block @ un[last, cols])
+        last = int(score.argmin())
         pivots[k] = last
-        taken[last] = True
-    return pivots
+        score[last] = np.inf
+    return torch.from_numpy(pivots)
 
 
 # --- step 8 -------------------------------------------------------------------------------------------
 def _pivot_costs(u: torch.Tensor, pivots: torch.Tensor) -> torch.Tensor:
-    """F = 1 − U Cᵀ with C the pivot rows."""
+    """F = 1 − U Cᵀ with C the pivot rows. A large CPU embedding is mostly zeros (block diagonal by component):
+    there a sparse U takes the product in a third of the dense one's time."""
+    if u.device.type == "cpu" and u.shape[0] > PIVOT_GRAM_MAX_ITEMS:
+        un = u.numpy()
+        if np.count_nonzero(un) < SPARSE_EMBEDDING_SHARE * un.size:
+            return torch.from_numpy(1 - csr_from_dense(un) @ un[pivots.numpy()].T)
     return 1 - u @ u[pivots].T
 
 
 def greedy_assign(cost: torch.Tensor, view_sizes) -> torch.Tensor:
     """Per view, distinct columns by the reference's greedy rule: each unassigned row bids for its cheapest
-    free column, the cheapest bid (then the lowest row) wins a contested column, repeat. All views at once."""
+    free column, the cheapest bid (then the lowest row) wins a contested column, repeat. All views at once, on
+    the rows still unassigned: a row's bid is recomputed only when its column was taken."""
     n, m = cost.shape
-    dev, vid = cost.device, view_index(view_sizes, device=cost.device)
-    nv, kmax = len(view_sizes), max(view_sizes)
-    starts = torch.cumsum(torch.as_tensor((0,) + tuple(view_sizes[:-1]), device=dev), 0)
-    pos = torch.arange(n, device=dev) - starts[vid]
+    dev = cost.device
+    vid = view_index(view_sizes, device=dev)
+    free = torch.ones(len(view_sizes) * m, dtype=torch.bool, device=dev)  # (view, column) flattened
+    labels = torch.full((n,), -1, dtype=torch.long, device=dev)
+    rows = torch.arange(n, device=dev)   # within a view the global row order is the view's own
+    bid, col = cost.min(dim=1)           # every column is free at first
     inf = torch.tensor(float("inf"), dtype=cost.dtype, device=dev)
-    padded = torch.full((nv, kmax, m), float("inf"), dtype=cost.dtype, device=dev)
-    padded[vid, pos] = cost
-    active = torch.zeros(nv, kmax, dtype=torch.bool, device=dev)
-    active[vid, pos] = True
-    free = torch.ones(nv, m, dtype=torch.bool, device=dev)
-    labels = torch.full((nv, kmax), -1, dtype=torch.long, device=dev)
-    rows = torch.arange(kmax, device=dev).expand(nv, kmax)
-    for _ in range(kmax):  # every round assigns at least one row per view that still has some
-        bid, col = torch.where(free[:, None, :], padded, inf).min(dim=2)
-        bid = torch.where(active, bid, inf)
-        best = torch.full((nv, m), float("inf"), dtype=cost.dtype, device=dev).scatter_reduce(
-            1, col, bid, reduce="amin")
-        cheapest = active & (bid == best.gather(1, col))
-        first = torch.full((nv, m), kmax, dtype=torch.long, device=dev).scatter_reduce(
-            1, col, torch.where(cheapest, rows, kmax), reduce="amin")
-        win = cheapest & (rows == first.gather(1, col))
-        labels[win] = col[win]
-        active &= ~win
-        wv, wr = torch.nonzero(win, as_tuple=True)
-        free[wv, col[wv, wr]] = False
-        if not bool(active.any()):
-            break
-    return labels[vid, pos]
+    while rows.numel():
+        key = vid[rows] * m + col
+        best = torch.full((free.numel(),), float("inf"), dtype=cost.dtype, device=dev).scatter_reduce(
+            0, key, bid, reduce="amin")
+        cheapest = bid == best[key]
+        first = torch.full((free.numel(),), n, dtype=torch.long, device=dev).scatter_reduce(
+            0, key, torch.where(cheapest, rows, n), reduce="amin")
+        win = cheapest & (rows == first[key])
+        labels[rows[win]] = col[win]
+        free[key[win]] = False
+        keep = ~win
+        rows, col, bid, key = rows[keep], col[keep], bid[keep], key[keep]
+        stale = torch.nonzero(~free[key]).reshape(-1)   # their column went this round: bid again
+        if stale.numel():
+            r = rows[stale]
+            open_ = free.view(-1, m)[vid[r]]
+            bid[stale], col[stale] = torch.where(open_, cost[r], inf).min(dim=1)
+    return labels
 
 
 def hungarian_assign(cost: torch.Tensor, view_sizes) -> torch.Tensor:

@@ -8,7 +8,8 @@ import torch
 from .eigen import EigenBlocks, batched_eigh, subspace_eigh
 from .steps import component_labels, group_components
 
-DENSE_BLOCK_MAX = 800  # components up to this size are solved densely
+DENSE_BLOCK_MAX = 400  # components up to this size are solved densely, larger ones by subspace iteration
+                       # (crossover 300–500 items on one core: docs/decisions/sparse-crossover.md)
 
 
 # --- step 1 -------------------------------------------------------------------------------------------
@@ -40,30 +41,36 @@ def normalise_laplacian_sparse(laplacian: sp.csr_matrix, degree: np.ndarray) -> 
 
 
 # --- step 4 -------------------------------------------------------------------------------------------
-def _dense_blocks(coo: sp.coo_matrix, group: np.ndarray) -> torch.Tensor:
-    """(B, s, s) dense stack of the L_nrm blocks (L_nrm in COO form) of B equally sized components, scattered
-    from the nonzeros."""
-    bsz, s = group.shape
-    block_of = np.full(coo.shape[0], -1)
-    pos = np.zeros(coo.shape[0], dtype=np.int64)
-    block_of[group] = np.arange(bsz)[:, None]
-    pos[group] = np.arange(s)[None, :]
-    inside = block_of[coo.row] >= 0  # a component's nonzeros never leave it, so checking the row suffices
-    out = np.zeros((bsz, s, s))
-    out[block_of[coo.row[inside]], pos[coo.row[inside]], pos[coo.col[inside]]] = coo.data[inside]
-    return torch.from_numpy(out)
+def _dense_blocks(coo: sp.coo_matrix, groups: list[np.ndarray]):
+    """For each group of B equally sized components of s items, the (B, s, s) dense stack of their L_nrm blocks
+    (L_nrm in COO form), scattered from the nonzeros; one sort of the nonzeros serves every group."""
+    n = coo.shape[0]
+    group_of, block_of, pos = np.full(n, len(groups)), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    for g, group in enumerate(groups):
+        group_of[group] = g
+        block_of[group] = np.arange(group.shape[0])[:, None]
+        pos[group] = np.arange(group.shape[1])[None, :]
+    owner = group_of[coo.row]   # a component's nonzeros never leave it, so the row's group is the entry's
+    order = np.argsort(owner, kind="stable")
+    bounds = np.searchsorted(owner[order], np.arange(len(groups) + 1))
+    for g, group in enumerate(groups):
+        pick = order[bounds[g]:bounds[g + 1]]
+        r, c = coo.row[pick], coo.col[pick]
+        out = np.zeros((group.shape[0], group.shape[1], group.shape[1]))
+        out[block_of[r], pos[r], pos[c]] = coo.data[pick]
+        yield torch.from_numpy(out)
 
 
 def block_eigendecomposition_sparse(lap_nrm: sp.csr_matrix, adjacency: sp.csr_matrix, need: int,
                                     threshold: float | None) -> list[EigenBlocks]:
     """Per connected component, the eigenpairs of L_nrm that steps 5–6 may use: small components densely
     (batched), large ones by subspace iteration."""
-    out, coo = [], lap_nrm.tocoo()
-    for group in group_components(component_labels(adjacency)):
+    out, groups = [], group_components(component_labels(adjacency))
+    small = [g for g in groups if g.shape[1] <= DENSE_BLOCK_MAX]
+    for group, stack in zip(small, _dense_blocks(lap_nrm.tocoo(), small)):
+        out.append(batched_eigh(stack, torch.from_numpy(group), min(group.shape[1], need), threshold))
+    for group in groups[len(small):]:   # group_components orders by size: the large ones come last
         s = group.shape[1]
-        if s <= DENSE_BLOCK_MAX:
-            out.append(batched_eigh(_dense_blocks(coo, group), torch.from_numpy(group), min(s, need), threshold))
-            continue
         for comp in group:
             vals, vecs = subspace_eigh(lap_nrm[comp][:, comp], min(s, need), threshold)
             out.append(EigenBlocks(torch.from_numpy(comp[None, :]), torch.from_numpy(vals[None, :]),

@@ -112,6 +112,30 @@ def test_greedy_assign_rule():
     assert greedy_assign(cost, [2]).tolist() == [1, 0]
 
 
+def _greedy_by_the_rule(cost: np.ndarray, view_sizes) -> list[int]:
+    """The reference's greedy rule, one view and one round at a time, as its text says."""
+    labels, start = [], 0
+    for k in view_sizes:
+        f, out, free = cost[start:start + k], [-1] * k, set(range(cost.shape[1]))
+        while -1 in out:
+            bids = {r: min(sorted(free), key=lambda c: f[r, c]) for r in range(k) if out[r] == -1}
+            for c in sorted(set(bids.values())):
+                bidders = [r for r in sorted(bids) if bids[r] == c]
+                out[min(bidders, key=lambda r: f[r, c])] = c   # cheapest bid, then the lowest row
+                free.discard(c)
+        labels += out
+        start += k
+    return labels
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_greedy_assign_is_the_rule_on_random_costs_with_ties(seed):
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(1, 9, size=7).tolist()
+    cost = np.round(rng.random((sum(sizes), 10)), 1)  # one decimal: many equal costs in a row and a column
+    assert greedy_assign(torch.from_numpy(cost), sizes).tolist() == _greedy_by_the_rule(cost, sizes)
+
+
 def test_device_argument_keeps_outputs_there():
     r = clear.match(np.eye(3), [1, 1, 1], device="cpu")
     assert r.labels.device.type == "cpu" and r.labels.dtype == torch.long

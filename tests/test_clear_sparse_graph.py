@@ -8,7 +8,7 @@ import torch
 import clear
 import clear.steps_sparse
 from clear.matching import csr_from_dense
-from clear.steps import embed, pick_pivots, pick_pivots_by_component
+from clear.steps import _pivot_costs, embed, pick_pivots, pick_pivots_by_component
 from eval.matching import FusionConfig, match_topics
 
 
@@ -123,6 +123,17 @@ def test_pivots_by_component_are_the_plain_rules_pivots():
               [(5, 2), (9, 4), (1, 1), (7, 3)]]
     u = embed(torch.block_diag(*blocks)[torch.randperm(22, generator=torch.Generator().manual_seed(0))])
     assert torch.equal(pick_pivots_by_component(u, 10), pick_pivots(u, 10))
+
+
+def test_pivot_costs_from_a_sparse_embedding_are_the_dense_products(monkeypatch):
+    blocks = [torch.randn(s, k, dtype=torch.float64, generator=torch.Generator().manual_seed(s)) for s, k in
+              [(5, 2), (9, 4), (1, 1), (7, 3), (12, 5), (6, 2), (8, 3)]]
+    u = embed(torch.block_diag(*blocks)[torch.randperm(48, generator=torch.Generator().manual_seed(1))])
+    assert np.count_nonzero(u.numpy()) < clear.steps.SPARSE_EMBEDDING_SHARE * u.numel()
+    pivots = pick_pivots(u, 20)
+    dense = _pivot_costs(u, pivots)
+    monkeypatch.setattr(clear.steps, "PIVOT_GRAM_MAX_ITEMS", 10)   # 48 items: the sparse product
+    assert torch.allclose(_pivot_costs(u, pivots), dense, atol=1e-12, rtol=0)
 
 
 def test_csr_from_dense_is_scipys_conversion():
