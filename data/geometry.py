@@ -16,7 +16,9 @@ def pixel_index(uv: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]
 
 
 def backproject(depth: np.ndarray, camera: Camera, pose: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) of pixel centres uv (N, 2, columns u=x, v=y) with their z-depth.
+    """World points (N, 3) of the pixels that pixel centres uv (N, 2, columns u=x, v=y) fall on (pixel_index),
+    with their z-depth: each point is projected from the very pixel its depth (and a label) is read at, not from
+    half a pixel beside it (a block centre such as 1.5 reads pixel 2).
 
     Returns (xyz, valid); pixels with no finite positive depth are marked invalid (their xyz is 0).
     """
@@ -25,8 +27,8 @@ def backproject(depth: np.ndarray, camera: Camera, pose: np.ndarray, uv: np.ndar
     z = depth[v, u].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     z = np.where(valid, z, 0.0)
-    x = (uv[:, 0] - camera.cx) / camera.fx * z
-    y = (uv[:, 1] - camera.cy) / camera.fy * z
+    x = (u - camera.cx) / camera.fx * z
+    y = (v - camera.cy) / camera.fy * z
     pts = np.stack([x, y, z, np.ones_like(z)], axis=1) @ np.asarray(pose, dtype=np.float64).T
     xyz = np.where(valid[:, None], pts[:, :3], 0.0)
     return xyz, valid

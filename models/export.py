@@ -75,8 +75,8 @@ class OnboardTopicMap(nn.Module):
         valid &= (u >= self.border) & (u < depth.shape[1] - self.border) & (v >= self.border) & \
             (v < depth.shape[0] - self.border)   # as models.words.inside_border
         z = torch.where(valid, z, torch.zeros_like(z))
-        x = (u - camera[2]) / camera[0] * z
-        y = (v - camera[3]) / camera[1] * z
+        x = (ui.double() - camera[2]) / camera[0] * z   # from the pixel the depth is read at (as backproject)
+        y = (vi.double() - camera[3]) / camera[1] * z
         pts = torch.stack([x, y, z, torch.ones_like(z)], dim=1) @ pose.double().t()
         keys = torch.floor(pts[:, :3] / self.cell_size).long() + self.off
         return keys[:, 0] * self.b2 + keys[:, 1] * self.b1 + keys[:, 2], valid

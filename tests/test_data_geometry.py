@@ -19,3 +19,10 @@ def test_backproject_reads_depth_at_pixel_index():
     xyz, valid = backproject(depth, CAM, np.eye(4), uv)
     u, v = pixel_index(uv, CAM)
     assert valid.all() and np.allclose(xyz[:, 2], depth[v, u])
+
+
+def test_a_block_centre_is_projected_from_the_pixel_its_depth_is_read_at():
+    # a 2x2 block's centre 2.5 reads pixel 2: its point is pixel 2's, not one half a pixel beside it
+    depth = np.full((4, 6), 3.0, np.float32)
+    xyz, _ = backproject(depth, CAM, np.eye(4), np.array([[2.5, 1.5], [2.0, 2.0]]))
+    assert np.allclose(xyz[0], xyz[1]) and np.allclose(xyz[0], [(2 - CAM.cx) / CAM.fx * 3.0, 0.0, 3.0])
