@@ -28,6 +28,7 @@ _DENSE_MAX = 4000  # a dense n×n float64 graph beyond this is itself gigabytes
 # large universes (~200 objects) at 1 % noise, the problem of issue 35: many components of many sizes
 _REFERENCE_PROBLEMS = [(200, 120, 0.085, 0.1), (200, 120, 0.085, 0.3), (100, 200, 0.1, 0.2), (200, 40, 0.25, 0.2),
                       (200, 20, 0.5, 0.3), (100, 200, 0.1, 0.01), (200, 200, 0.05, 0.01)]
+_LARGE_UNIVERSE = [spec for spec in _REFERENCE_PROBLEMS if spec[1] >= 200]   # `--problems large`: ~200 objects
 
 
 def problem(spec: dict):
@@ -86,7 +87,7 @@ def _reference_table(args) -> None:
           f"   ({args.threads} threads)")
     print("|---|---|---|---|---|---|---|---|" + ("---|---|" if compare else ""))
     ratios = []
-    for views, objects, obs, flip in _REFERENCE_PROBLEMS:
+    for views, objects, obs, flip in (_LARGE_UNIVERSE if args.problems == "large" else _REFERENCE_PROBLEMS):
         spec = {"kind": "dense", "views": views, "objects": objects, "obs": obs, "flip": flip}
         n = len(problem(spec)[2])
         rows = {s: _in_subprocess(spec, s, args) for s in ("reference", "dense", "sparse", "auto")}
@@ -142,6 +143,8 @@ def main(argv=None) -> None:
     ap.add_argument("--reference", help="folder holding the reference's CLEAR.py and util.py (branch python)")
     ap.add_argument("--compare", help="root of another shoal checkout to time beside this one")
     ap.add_argument("--sizes", type=int, nargs="+", default=[50, 200, 500, 1000, 2000, 4000, 10000, 20000])
+    ap.add_argument("--problems", choices=("all", "large"), default="all",
+                    help="reference problems: all, or only the large universes (~200 objects)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--flips", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.4])

@@ -2,6 +2,7 @@
 
 python eval/bench/bench_fleet.py --run runs/env1-paper-seed0-<hash> [--robots 12 50 100 200] [--publishers 100]
 python eval/bench/bench_fleet.py --synthetic 1000 [--set sparse_graph_from=100000]   # the large fusion alone
+python eval/bench/bench_fleet.py --synthetic 1000 --clear-reference REF/CLEAR_Python    # and CLEAR against the port
 
 1. Fusion latency against robots: the run's final snapshots, copied with shifted cells and new ids up to N robots,
    sent through the wire format (the fleet demo's compression, signed) into the node's receive path, then one
@@ -11,6 +12,8 @@ python eval/bench/bench_fleet.py --synthetic 1000 [--set sparse_graph_from=10000
 3. Loopback load test: `--publishers` robot publishers (light processes replaying the snapshots, no CNN, 10 robots
    each, one Zenoh session per robot) into a node process; accepted/rejected counters, its peak RSS, and whether
    every robot's last snapshot arrived.
+4. With `--clear-reference`: CLEAR against the reference's Python port on the large-universe problems (n ≈ 2,000,
+   ~200 objects), both warmed up, side by side (eval/bench/bench_clear.py's table; REF as its docstring says).
 """
 from __future__ import annotations
 
@@ -171,6 +174,18 @@ def _node_main(cfg_path: str, out: str, ready: str) -> None:
     (Path(out) / "load_report.json").write_text(json.dumps(rep))
 
 
+def _clear_against_reference(ref: str) -> str:
+    """CLEAR against the reference's port on the large-universe problems: bench_clear.py's own table, run as a
+    script (its problems, warm-ups and subprocess timing), printed here beside the fusion rows."""
+    cmd = [sys.executable, str(ROOT / "eval" / "bench" / "bench_clear.py"), "--reference", str(Path(ref).resolve()),
+           "--problems", "large", "--threads", "1", "--skip-timing", "--skip-quality"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_clear.py failed:\n{r.stderr[-2000:]}")
+    print("\nCLEAR against the reference's port (large universes, one thread):\n" + r.stdout, flush=True)
+    return r.stdout
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, help="a run folder (robots' final snapshots); without it, the synthetic row only")
@@ -179,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--publishers", type=int, default=100, help="robots in the loopback load test (0: skip)")
     ap.add_argument("--messages", type=int, default=3, help="snapshots each publisher sends")
     ap.add_argument("--one", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--clear-reference", metavar="REF", help="also time CLEAR against the reference's port in REF "
+                    "on the large-universe problems (bench_clear.py's table, one thread)")
     ap.add_argument("--out", type=Path, default=Path("reports/fleet-scale.json"))
     add_set_argument(ap, "fusion (FusionConfig)", "sparse_graph_k=64")
     a = ap.parse_args(argv)
@@ -212,8 +229,9 @@ def main(argv=None) -> int:
         print(f"load test: {load['robots']} robot publishers × {a.messages} snapshots in {load['seconds']:.0f} s: "
               f"counters {load['counters']}, {load['fusions']} fusions, node peak RSS {load['node_peak_rss_mb']:.0f} MB, "
               f"every robot's last snapshot arrived: {load['every_last_snapshot_arrived']}", flush=True)
+    clear_table = _clear_against_reference(a.clear_reference) if a.clear_reference else None
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps({"fusion": rows, "load_test": load}, indent=1))
+    a.out.write_text(json.dumps({"fusion": rows, "load_test": load, "clear_vs_reference": clear_table}, indent=1))
     print(f"wrote {a.out}")
     return 0
 
