@@ -6,6 +6,7 @@
 --cameras gives every robot its own camera (data/cameras.py: CAMERA_PRESETS; fine-tune with
 --set cameras.gain=0.2, cameras.low_res_share=0.25); --drift PCT its own dead-reckoning error (or
 --set drift.heading_bias_deg=0.3). Both are drawn per robot from the world seed; both are off by default.
+--set paths.overlap=0.2 (and paths.revisit=true) lays the robots' parts over their neighbours' (data/paths.py).
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from data.atomic_files import atomic_write
 from data.cameras import CAMERA_PRESETS, DriftConfig
 from data.config_dicts import add_set_argument, overridden
 from data.dataset import DatasetInfo, write_dataset
-from data.paths import DEFAULT_FRAMES
+from data.paths import DEFAULT_FRAMES, PathConfig
 from data.simulate import simulate_streams
 from data.world import WorldConfig
 
@@ -51,11 +52,14 @@ def make_dataset(cfg: WorldConfig, out: Path, n_robots: int = 12, frames: int | 
 
 
 def _world_config_json(cfg: WorldConfig) -> str:
-    """How the world was made; the camera and drift settings only when on, so today's worlds' files are unchanged."""
+    """How the world was made; the camera, drift and layout settings only when on, so today's worlds' files are
+    unchanged."""
     d = asdict(cfg)
     for k in ("cameras", "drift"):
         if getattr(cfg, k).off:
             del d[k]
+    if cfg.paths == PathConfig():
+        del d["paths"]
     return json.dumps(d, indent=1, sort_keys=True, default=str)
 
 

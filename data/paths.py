@@ -1,5 +1,10 @@
 """Lawnmower coverage plans: the 12-robot team (4 quadrants × 3 parts) and the single-robot baseline.
 
+By default the parts are disjoint (the paper's layout). `PathConfig.overlap` extends every part into its
+neighbours (strips above and below, within and across quadrants, and the quadrant across the east–west boundary),
+and `revisit` ends each part with a pass back across its lanes, so tracks meet and a robot's navigation drift meets
+its neighbours' (docs/robustness.md).
+
 Poses are 4×4 camera-to-world, OpenCV camera convention (z forward = world −z when looking down,
 image up = direction of travel). World x east, y north, z up.
 """
@@ -10,7 +15,8 @@ from typing import Optional
 
 import numpy as np
 
-from data.world import World
+# `World` in the annotations is data.world.World, not imported: data.world holds a PathConfig (WorldConfig.paths),
+# and a module importing the other both ways would be a cycle (annotations are never evaluated here)
 
 DEFAULT_FRAMES = {"paper": 250, "small": 70}
 
@@ -22,6 +28,13 @@ class PathConfig:
     margin_m: float = 3.0         # keep the camera footprint inside the world
     tilt_jitter_deg: float = 1.5  # small roll/pitch wobble of a real vehicle
     seed: int = 0
+    overlap: float = 0.0          # each part's lanes reach this × a part's height into every neighbouring part
+    revisit: bool = False         # end each part with a pass back across its lanes (the track crosses itself)
+
+    def __post_init__(self):
+        if not (isinstance(self.overlap, (int, float)) and 0.0 <= self.overlap <= 0.5):
+            raise ValueError(f"PathConfig.overlap must be in [0, 0.5] (a fraction of a part's height), "
+                             f"got {self.overlap!r}")
 
 
 @dataclass
@@ -32,18 +45,31 @@ class RobotPlan:
     parts: list           # (quadrant, part) pairs covered, in order
 
 
-def _part_rect(world: World, quadrant: int, part: int, parts_per_quadrant: int, margin: float) -> tuple:
-    """(x0, y0, x1, y1) of one part: quadrants 0 SW, 1 SE, 2 NW, 3 NE, each cut into strips south→north."""
+def _part_rect(world: World, quadrant: int, part: int, parts_per_quadrant: int, margin: float,
+               overlap: float = 0.0) -> tuple:
+    """(x0, y0, x1, y1) of one part's lanes: quadrants 0 SW, 1 SE, 2 NW, 3 NE, each cut into strips south→north.
+    overlap: every edge facing a neighbour (not the world's edge, where the footprint must stay inside) moves out
+    by overlap × the part's height; 0 is the disjoint layout exactly."""
     xmin, ymin, _, _ = world.bounds
     half = world.size / 2
     qx, qy = xmin + (quadrant % 2) * half, ymin + (quadrant // 2) * half
     h = half / parts_per_quadrant
     y0 = qy + part * h
-    return (qx + margin, y0 + min(margin, h / 4), qx + half - margin, y0 + h - min(margin, h / 4))
+    x0, y0_, x1, y1 = qx + margin, y0 + min(margin, h / 4), qx + half - margin, y0 + h - min(margin, h / 4)
+    if overlap == 0:
+        return (x0, y0_, x1, y1)
+    e = overlap * h
+    west = quadrant % 2 == 0            # a west quadrant's east side faces the east quadrant, and vice versa
+    south_edge = quadrant // 2 == 0 and part == 0
+    north_edge = quadrant // 2 == 1 and part == parts_per_quadrant - 1
+    return (x0 if west else x0 - e, y0_ if south_edge else y0_ - e,
+            x1 + e if west else x1, y1 if north_edge else y1 + e)
 
 
-def _lawnmower_waypoints(rect: tuple, frames: int) -> np.ndarray:
-    """Boustrophedon lanes along x; the lane count makes lane spacing ≈ frame spacing along the path."""
+def _lawnmower_waypoints(rect: tuple, frames: int, revisit: bool = False) -> np.ndarray:
+    """Boustrophedon lanes along x; the lane count makes lane spacing ≈ frame spacing along the path. revisit: then
+    to the part's middle and back across every lane to the first (the path, and so the frame spacing, grows by
+    about the part's height plus half its width: the frames per robot stay the same)."""
     x0, y0, x1, y1 = rect
     w, h = x1 - x0, y1 - y0
     lanes = max(1, int(round(np.sqrt(max(h, 1e-6) * frames / max(w, 1e-6)))))
@@ -52,6 +78,9 @@ def _lawnmower_waypoints(rect: tuple, frames: int) -> np.ndarray:
     for i, y in enumerate(ys):
         xs = (x0, x1) if i % 2 == 0 else (x1, x0)
         pts += [(xs[0], y), (xs[1], y)]
+    if revisit:
+        xm = (x0 + x1) / 2
+        pts += [(xm, ys[-1]), (xm, ys[0])]
     return np.asarray(pts, np.float64)
 
 
@@ -95,7 +124,7 @@ def _follow_terrain_z(world: World, xy: np.ndarray, altitude: float) -> np.ndarr
 def _poses_along(world: World, rect_list: list, frames_each: int, cfg: PathConfig, rng: np.random.Generator) -> np.ndarray:
     out = []
     for rect in rect_list:
-        pos, heading = _sample_path(_lawnmower_waypoints(rect, frames_each), frames_each)
+        pos, heading = _sample_path(_lawnmower_waypoints(rect, frames_each, cfg.revisit), frames_each)
         z = _follow_terrain_z(world, pos, cfg.altitude_m)
         jit = np.radians(cfg.tilt_jitter_deg) * rng.standard_normal((frames_each, 2))
         out += [_camera_pose(p[0], p[1], zz, h, j[0], j[1]) for p, zz, h, j in zip(pos, z, heading, jit)]
@@ -113,7 +142,7 @@ def team_plan(world: World, n_robots: int = 12, frames: Optional[int] = None,
     for r in range(n_robots):
         q, p = divmod(r, ppq)
         rng = np.random.default_rng([cfg.seed, world.cfg.seed, r])
-        poses = _poses_along(world, [_part_rect(world, q, p, ppq, cfg.margin_m)], frames, cfg, rng)
+        poses = _poses_along(world, [_part_rect(world, q, p, ppq, cfg.margin_m, cfg.overlap)], frames, cfg, rng)
         name = f"r{r:02d}"
         plans[name] = RobotPlan(name, poses, np.arange(frames) / cfg.rate_hz, [(q, p)])
     return plans
@@ -124,7 +153,7 @@ def single_robot_plan(world: World, frames_per_part: Optional[int] = None, parts
     """The baseline: one robot runs all 4 × parts_per_quadrant parts in sequence (same frames as the team)."""
     frames_per_part = frames_per_part or DEFAULT_FRAMES.get(world.cfg.preset, 250)
     parts = [(q, p) for q in range(4) for p in range(parts_per_quadrant)]
-    rects = [_part_rect(world, q, p, parts_per_quadrant, cfg.margin_m) for q, p in parts]
+    rects = [_part_rect(world, q, p, parts_per_quadrant, cfg.margin_m, cfg.overlap) for q, p in parts]
     rng = np.random.default_rng([cfg.seed, world.cfg.seed, 1000])
     poses = _poses_along(world, rects, frames_per_part, cfg, rng)
     return RobotPlan("r00", poses, np.arange(len(poses)) / cfg.rate_hz, parts)

@@ -47,11 +47,13 @@ class _SimulatedStream(IterableDataset):
 
 
 def simulate_streams(cfg: WorldConfig, n_robots: int = 12, frames: Optional[int] = None,
-                     render_cfg: RenderConfig = RenderConfig(), path_cfg: PathConfig = PathConfig(),
+                     render_cfg: RenderConfig = RenderConfig(), path_cfg: Optional[PathConfig] = None,
                      world: Optional[World] = None, single_robot: bool = False) -> dict[str, _SimulatedStream]:
     """{"r00": stream, ...}. single_robot=True gives the baseline: one robot over all 12 parts in sequence. Each
-    robot's camera and navigation drift come from cfg.cameras and cfg.drift (data/cameras.py; off by default)."""
+    robot's camera and navigation drift come from cfg.cameras and cfg.drift (data/cameras.py; off by default), the
+    layout from cfg.paths unless path_cfg is given."""
     world = world or make_world(cfg)
+    path_cfg = path_cfg or cfg.paths
     renderer = Renderer(world, cfg=render_cfg)
     if single_robot:
         plans = {"r00": single_robot_plan(world, frames, cfg=path_cfg)}

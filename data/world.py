@@ -15,6 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from data.cameras import CameraSpread, DriftConfig
+from data.paths import PathConfig
 
 CLASS_NAMES = (
     "sand_pale", "sand_grey", "rock", "rubble", "seagrass", "seaweed",
@@ -76,6 +77,7 @@ class WorldConfig:
     imagery: str = "sim"                # "sim" (procedural classes) or "photo" (real photographs, drawn by seed)
     cameras: CameraSpread = field(default_factory=CameraSpread)   # per-robot cameras (data/cameras.py); off
     drift: DriftConfig = field(default_factory=DriftConfig)       # per-robot navigation drift; off
+    paths: PathConfig = field(default_factory=PathConfig)         # the robots' layout (data/paths.py); disjoint
 
     def __post_init__(self):
         if self.env not in (1, 2):
