@@ -43,6 +43,27 @@ def plot_ami_vs_robots(summary: dict, single: dict, title: str, path: Path) -> P
     return _save(fig, path)
 
 
+def plot_ami_vs_drift(rows: list[dict], path: Path) -> Path:
+    """The robustness sweep's rows: AMI against navigation drift, a line per world × layout × cameras × photometric
+    mode (the flow-back solid, the single robot dashed in the same colour)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    keys = list(dict.fromkeys((r["world"], r.get("overlap", 0.0), r["variant"], r["photometric"]) for r in rows))
+    for i, k in enumerate(keys):
+        mine = sorted((r for r in rows if (r["world"], r.get("overlap", 0.0), r["variant"], r["photometric"]) == k),
+                      key=lambda r: r["drift_pct"])
+        label = f"{k[0]}, overlap {k[1]:g}" + ("" if k[2] == "none" else f", {k[2]}") + \
+            ("" if k[3] == "none" else f", {k[3]}")
+        for col, style in (("flowback", "-"), ("single", "--")):
+            pts = [(r["drift_pct"], r[col]) for r in mine if r.get(col) is not None]
+            if pts:
+                x, y = zip(*pts)
+                ax.plot(x, y, style, marker="o", ms=3, c=f"C{i % 10}", label=label if col == "flowback" else None)
+    ax.set(xlabel="navigation drift (% of distance)", ylabel="AMI", title="flow-back, 12 robots (dashed: single)")
+    ax.legend(fontsize=6)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def plot_ami_vs_frames(tl: dict, single_tl: dict | None, title: str, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for m, vals in tl.items():

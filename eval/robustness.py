@@ -1,9 +1,10 @@
 """The robustness sweep: what non-ideal robots cost the map, with and without the robots' photometric step.
 
-For each world (env, imagery, seed) and each variant (camera mismatch, a share of low-resolution cameras, navigation
-drift) the world is rendered once (data/cameras.py), every robot trained once per photometric setting (cached
-runs), and the recommended method (the flow-back) over the whole team and the single robot are scored against the
-true ground truth, where the team believes each cell is. The command: eval/tools/robustness.py.
+For each world (env, imagery, seed), layout (the robots' parts disjoint or overlapping: data/paths.py), navigation
+drift level and camera variant (camera mismatch, a share of low-resolution cameras) the world is rendered once
+(data/cameras.py), every robot trained once per photometric setting (cached runs), and the recommended method (the
+flow-back) over the whole team and the single robot are scored against the true ground truth, where the team
+believes each cell is. The command: eval/tools/robustness.py.
 """
 from __future__ import annotations
 
@@ -14,9 +15,11 @@ from typing import Callable
 
 from data.cameras import CAMERA_PRESETS, CameraSpread, DriftConfig
 from data.make_world import make_dataset
+from data.paths import PathConfig
 from data.render import RenderConfig
 from data.world import WorldConfig
 from eval.experiment import ExperimentConfig, team_inputs
+from eval.figures import plot_ami_vs_drift
 from eval.groundtruth import ground_truth_for
 from eval.methods import FLOWBACK
 from eval.protocol import ProtocolConfig, score_method
@@ -42,7 +45,8 @@ class World:
 @dataclass(frozen=True)
 class SweepConfig:
     variants: tuple[str, ...] = ("none", "mild", "strong", "lowres", "strong+lowres")
-    drift_pct: float = 0.0                       # > 0: every variant with this navigation drift too
+    drift_pct: tuple[float, ...] = (0.0,)        # navigation drift levels, % of distance (a row each)
+    overlap: tuple[float, ...] = (0.0,)          # layouts: PathConfig.overlap of the robots' parts (a row each)
     photometric: tuple[str, ...] = ("none", "white-balance")   # the robots' photometric modes compared
     frames: int = 70                             # frames per robot of each rendered world (the small preset's)
     working_width: int = -1                      # -1: the team's lowest camera width where it has low-res cameras
@@ -55,19 +59,30 @@ class SweepConfig:
             raise ValueError(f"unknown variants {bad}; known: {', '.join(VARIANTS)}")
         for m in self.photometric:
             PhotometricConfig(mode=m)   # an unknown mode fails here, before any rendering
+        for k in ("drift_pct", "overlap"):   # one number is a sweep of one
+            v = getattr(self, k)
+            object.__setattr__(self, k, tuple(float(x) for x in (v if isinstance(v, (tuple, list)) else (v,))))
+        for d in self.drift_pct:
+            if not 0.0 <= d <= 50.0:
+                raise ValueError(f"drift must be in [0, 50] % of the distance, got {d:g}")
+        for o in self.overlap:
+            PathConfig(overlap=o)       # out of range fails here
 
 
-def variant_world(world: World, variant: str, drift_pct: float) -> WorldConfig:
+def variant_world(world: World, variant: str, drift_pct: float, overlap: float = 0.0) -> WorldConfig:
     return WorldConfig(env=world.env, preset="small", seed=world.seed, imagery=world.imagery,
-                       cameras=VARIANTS[variant], drift=DriftConfig.percent(drift_pct))
+                       cameras=VARIANTS[variant], drift=DriftConfig.percent(drift_pct),
+                       paths=PathConfig(overlap=overlap))
 
 
-def _ensure_variant(world: World, variant: str, drift_pct: float, root: Path, frames: int = 70) -> Path:
-    """The world rendered with this variant's cameras and drift (once; an ideal one is the demo's world)."""
+def _ensure_variant(world: World, variant: str, drift_pct: float, root: Path, frames: int = 70,
+                    overlap: float = 0.0) -> Path:
+    """The world rendered with this variant's cameras, drift and layout (once; an ideal one is the demo's world)."""
     tag = "" if variant == "none" and drift_pct == 0 else f"-{variant}" + (f"-drift{drift_pct:g}" if drift_pct else "")
+    tag += f"-overlap{overlap:g}" if overlap else ""
     out = root / f"{world.name}{'' if frames == 70 else f'-f{frames}'}{tag}"
     if not (out / "dataset.json").is_file():
-        make_dataset(variant_world(world, variant, drift_pct), out, frames=frames, quiet=True)
+        make_dataset(variant_world(world, variant, drift_pct, overlap), out, frames=frames, quiet=True)
     return out
 
 
@@ -94,37 +109,47 @@ def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig
 
 def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
               progress: Callable[[str], None] = print) -> dict:
-    """results.json's rows {world, variant, photometric, flowback, single}; written after every row (resumable)."""
+    """results.json's rows {world, variant, overlap, drift_pct, photometric, flowback, single}; written after every
+    row (resumable); then OUT/table.md and OUT/ami_vs_drift.png."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     rows = json.loads(path.read_text())["rows"] if path.is_file() else []
-    done = {(r["world"], r["frames"], r["variant"], r["photometric"], r["drift_pct"]) for r in rows}
-    for w in worlds:
-        for v in cfg.variants:
-            ds = _ensure_variant(w, v, cfg.drift_pct, datasets, cfg.frames)
-            for mode in cfg.photometric:
-                if (w.name, cfg.frames, v, mode, cfg.drift_pct) in done:
-                    continue
-                pcfg = photometric_for(mode, VARIANTS[v], RenderConfig().width, cfg)   # make_dataset's camera
-                progress(f"{w.name} {v} drift {cfg.drift_pct:g} %: photometric {mode} "
-                         f"(working width {pcfg.working_width or 'native'})")
-                rows.append({"world": w.name, "frames": cfg.frames, "variant": v, "drift_pct": cfg.drift_pct,
-                             "photometric": mode, "working_width": pcfg.working_width,
-                             **score_variant(ds, pcfg, cfg.runs, progress, cfg.single)})
-                path.write_text(json.dumps({"rows": rows}, indent=1))
+    done = {_row_key(r) for r in rows}
+    for w, ov, d, v in ((w, ov, d, v) for w in worlds for ov in cfg.overlap for d in cfg.drift_pct
+                        for v in cfg.variants):
+        ds = _ensure_variant(w, v, d, datasets, cfg.frames, ov)
+        for mode in cfg.photometric:
+            row = {"world": w.name, "frames": cfg.frames, "variant": v, "overlap": ov, "drift_pct": d,
+                   "photometric": mode}
+            if _row_key(row) in done:
+                continue
+            pcfg = photometric_for(mode, VARIANTS[v], RenderConfig().width, cfg)   # make_dataset's camera
+            progress(f"{w.name} {v} overlap {ov:g} drift {d:g} %: photometric {mode} "
+                     f"(working width {pcfg.working_width or 'native'})")
+            rows.append({**row, "working_width": pcfg.working_width,
+                         **score_variant(ds, pcfg, cfg.runs, progress, cfg.single)})
+            path.write_text(json.dumps({"rows": rows}, indent=1))
     (out / "table.md").write_text(table(rows))
+    plot_ami_vs_drift(rows, out / "ami_vs_drift.png")
     return {"rows": rows}
 
 
+def _row_key(r: dict) -> tuple:
+    """A row's settings (rows written before the layout knob have the disjoint layout)."""
+    return r["world"], r["frames"], r["variant"], r.get("overlap", 0.0), r["photometric"], r["drift_pct"]
+
+
 def table(rows: list[dict]) -> str:
-    """Markdown: one line per world × variant × drift, the flow-back and the single robot per photometric mode."""
+    """Markdown: one line per world × variant × overlap × drift, the flow-back and the single robot per photometric
+    mode."""
     modes = list(dict.fromkeys(r["photometric"] for r in rows))
-    keys = list(dict.fromkeys((r["world"], r["variant"], r["drift_pct"]) for r in rows))
-    by = {(r["world"], r["variant"], r["drift_pct"], r["photometric"]): r for r in rows}
-    head = ["world", "cameras", "drift %"] + [f"{FLOWBACK}, {m}" for m in modes] + [f"single, {m}" for m in modes]
+    keys = list(dict.fromkeys((r["world"], r["variant"], r.get("overlap", 0.0), r["drift_pct"]) for r in rows))
+    by = {(r["world"], r["variant"], r.get("overlap", 0.0), r["drift_pct"], r["photometric"]): r for r in rows}
+    head = ["world", "cameras", "overlap", "drift %"] + [f"{FLOWBACK}, {m}" for m in modes] + \
+        [f"single, {m}" for m in modes]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for k in keys:
         cells = [by.get((*k, m), {}).get(col) for col in (FLOWBACK, "single") for m in modes]
-        lines.append("| " + " | ".join([k[0], k[1], f"{k[2]:g}"] +
+        lines.append("| " + " | ".join([k[0], k[1], f"{k[2]:g}", f"{k[3]:g}"] +
                                        ["—" if c is None else f"{c:.3f}" for c in cells]) + " |")
     return "\n".join(lines) + "\n"

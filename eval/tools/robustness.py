@@ -1,10 +1,13 @@
-"""The robustness sweep: camera mismatch (and navigation drift) against the recommended method and the single robot.
+"""The robustness sweep: camera mismatch, navigation drift and the layout against the recommended method and the
+single robot.
 
     shoal-robustness --env 1 2 --seed 0 --out reports/robustness [--imagery sim photo] [--photometric none gain]
+    shoal-robustness --env 1 2 --seed 1 --variants none --photometric none --overlap 0 0.2 --drift 0 0.5 1 2
 
 Renders each small world once per camera variant (none, mild, strong, a quarter of the team at half resolution,
 both), trains every robot once per photometric mode (runs cached under --runs), scores the flow-back over all 12
-robots and the single robot on the true ground truth, and writes OUT/results.json and OUT/table.md.
+robots and the single robot on the true ground truth, and writes OUT/results.json, OUT/table.md and
+OUT/ami_vs_drift.png. --drift and --overlap take several values: a row for each (layouts: data/paths.py).
 """
 from __future__ import annotations
 
@@ -26,7 +29,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(SweepConfig.variants))
     ap.add_argument("--photometric", nargs="+", choices=MODES, default=list(SweepConfig.photometric),
                     help="the robots' photometric modes compared (models/photometric.py)")
-    ap.add_argument("--drift", type=float, default=0.0, metavar="PCT", help="navigation drift, %% of distance")
+    ap.add_argument("--drift", type=float, nargs="+", default=[0.0], metavar="PCT",
+                    help="navigation drift levels, %% of distance (a row each)")
+    ap.add_argument("--overlap", type=float, nargs="+", default=[0.0], metavar="F",
+                    help="layouts: each part reaches F × a part's height into its neighbours (0: disjoint; a row each)")
     ap.add_argument("--frames", type=int, default=70, help="frames per robot of each rendered world (small: 70)")
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--no-single", action="store_true", help="leave out the single-robot baseline (its run is the "
@@ -36,10 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=Path, default=Path("runs"))
     add_set_argument(ap, "SweepConfig", "runs.robot.photometric.calibration_frames=30, working_width=0")
     a = ap.parse_args(argv)
-    if not 0.0 <= a.drift <= 50.0:
-        ap.error(f"--drift must be in [0, 50] %, got {a.drift}")
     try:
-        cfg = SweepConfig(tuple(a.variants), a.drift, tuple(a.photometric), a.frames,
+        cfg = SweepConfig(tuple(a.variants), tuple(a.drift), tuple(a.overlap), tuple(a.photometric), a.frames,
                           single=not a.no_single, runs=RunConfig(run_root=a.runs, max_frames=a.max_frames))
     except ValueError as e:
         ap.error(str(e))
