@@ -58,7 +58,9 @@ def plot_ami_vs_drift(rows: list[dict], path: Path) -> Path:
             if pts:
                 x, y = zip(*pts)
                 ax.plot(x, y, style, marker="o", ms=3, c=f"C{i % 10}", label=label if col == "flowback" else None)
-    ax.set(xlabel="navigation drift (% of distance)", ylabel="AMI", title="flow-back, 12 robots (dashed: single)")
+    single = any(r.get("single") is not None for r in rows)
+    ax.set(xlabel="navigation drift (% of distance)", ylabel="AMI",
+           title="flow-back over the team" + (" (dashed: the single robot)" if single else ""))
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
     return _save(fig, path)

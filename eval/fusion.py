@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from eval.ami import ami_nmi
+from eval.cellvote import vote_shared_cells
 from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.matching import RECOMMENDED, FusionConfig, distributions, match_topics, match_with_clear, matching, similarity_matrix
@@ -195,9 +196,12 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
     team = team_topics(snaps, method, cfg)
     received = as_received(team)   # what the downlink delivers: log8-coded topics
-    fused = _fused_from_labels(snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing)
-                                       for s, d in zip(snaps, docs)], "flowback")
-    return merged_interleaved_map(fused, method, cfg), team
+    fused = merged_interleaved_map(_fused_from_labels(
+        snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing) for s, d in zip(snaps, docs)],
+        "flowback"), method, cfg)
+    if cfg.shared_cell_vote:
+        fused = replace(fused, labels=vote_shared_cells(fused.cell_ids, fused.labels, fused.weights))
+    return fused, team
 
 
 # flowback-auto's grid. On the twelve training worlds the medoid scored 0.855–0.859 on each of five windows of 5–7

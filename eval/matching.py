@@ -34,6 +34,10 @@ class FusionConfig:
     graph is built block by block (clear.sparse_association_graph: the same τ rule, each topic keeping at most
     `sparse_graph_k` of the pairs above τ, chosen by `sparse_graph_keep`), never the dense n×n similarity; below it,
     the dense graph as always (docs/decisions/sparse-graph.md).
+    shared_cell_vote: the flow-back's rows of a cell that several robots label differently take the word-weighted
+    label vote of the cell's 3×3×3 block (eval/cellvote.py): misregistered cells where drifting tracks overlap.
+    Off: on overlapping training worlds it gave back about 0.01 of the 0.02–0.07 that 1 % drift costs
+    (docs/robustness.md).
     """
     merge_own: bool = True
     weighting: str = "lift"
@@ -46,6 +50,7 @@ class FusionConfig:
     sparse_graph_from: int = 4096
     sparse_graph_k: int = 32
     sparse_graph_keep: str = "sample"
+    shared_cell_vote: bool = False   # the flow-back: cells robots label differently voted over 3×3×3 (cellvote.py)
 
     def __post_init__(self):
         check_device_setting(self.device, "fusion.device")

@@ -21,6 +21,7 @@ from data.world import WorldConfig
 from eval.experiment import ExperimentConfig, team_inputs
 from eval.figures import plot_ami_vs_drift
 from eval.groundtruth import ground_truth_for
+from eval.matching import FusionConfig
 from eval.methods import FLOWBACK
 from eval.protocol import ProtocolConfig, score_method
 from eval.runcache import RunConfig, train_dataset
@@ -52,6 +53,7 @@ class SweepConfig:
     working_width: int = -1                      # -1: the team's lowest camera width where it has low-res cameras
     single: bool = True                          # also train and score the single-robot baseline
     runs: RunConfig = field(default_factory=RunConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)   # e.g. --set fusion.shared_cell_vote=true
 
     def __post_init__(self):
         bad = [v for v in self.variants if v not in VARIANTS]
@@ -95,9 +97,9 @@ def photometric_for(mode: str, spread: CameraSpread, width: int, cfg: SweepConfi
 
 
 def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig,
-                  progress: Callable[[str], None], single: bool = True) -> dict:
+                  progress: Callable[[str], None], single: bool = True, fusion: FusionConfig = FusionConfig()) -> dict:
     """{"flowback": AMI of the whole team's fused map, "single": the single robot's AMI (None: not run)}."""
-    cfg = ExperimentConfig(ProtocolConfig(trials=1, methods=(FLOWBACK,)),
+    cfg = ExperimentConfig(ProtocolConfig(trials=1, methods=(FLOWBACK,), fusion=fusion),
                            replace(runs, robot=replace(runs.robot, photometric=photometric)))
     trained = train_dataset(dataset, cfg.runs, progress, with_single=single)
     gt = ground_truth_for(dataset, trained, cfg.runs, progress)
@@ -127,7 +129,7 @@ def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
             progress(f"{w.name} {v} overlap {ov:g} drift {d:g} %: photometric {mode} "
                      f"(working width {pcfg.working_width or 'native'})")
             rows.append({**row, "working_width": pcfg.working_width,
-                         **score_variant(ds, pcfg, cfg.runs, progress, cfg.single)})
+                         **score_variant(ds, pcfg, cfg.runs, progress, cfg.single, cfg.fusion)})
             path.write_text(json.dumps({"rows": rows}, indent=1))
     (out / "table.md").write_text(table(rows))
     plot_ami_vs_drift(rows, out / "ami_vs_drift.png")

@@ -1,4 +1,5 @@
-"""The robustness sweep's settings, variants and table (the sweep itself is measured, not tested: docs/robustness.md)."""
+"""The robustness sweep's settings, variants, rows and table (its worlds and maps stubbed; measured in
+docs/robustness.md)."""
 import json
 
 import pytest
@@ -48,7 +49,7 @@ def test_the_sweep_has_a_row_per_layout_and_drift_level_and_resumes(tmp_path, mo
     monkeypatch.setattr(robustness, "make_dataset", lambda cfg, out, frames, quiet: (
         made.append((cfg.paths.overlap, cfg.drift.off, out.name)), out.mkdir(parents=True),
         (out / "dataset.json").write_text("{}")))
-    monkeypatch.setattr(robustness, "score_variant", lambda ds, p, runs, progress, single: (
+    monkeypatch.setattr(robustness, "score_variant", lambda ds, p, runs, progress, single, fusion: (
         scored.append(ds.name), {"flowback": 0.8 - 0.01 * len(scored), "single": None})[1])
     cfg = SweepConfig(variants=("none",), drift_pct=1.0, overlap=(0.0, 0.2), photometric=("none",), frames=35)
     assert cfg.drift_pct == (1.0,)                        # one number is a sweep of one

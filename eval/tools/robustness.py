@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--drift", type=float, nargs="+", default=[0.0], metavar="PCT",
                     help="navigation drift levels, %% of distance (a row each)")
     ap.add_argument("--overlap", type=float, nargs="+", default=[0.0], metavar="F",
-                    help="layouts: each part reaches F × a part's height into its neighbours (0: disjoint; a row each)")
+                    help="layouts: each part reaches F × a part's height into its neighbours (0: disjoint)")
     ap.add_argument("--frames", type=int, default=70, help="frames per robot of each rendered world (small: 70)")
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of each stream")
     ap.add_argument("--no-single", action="store_true", help="leave out the single-robot baseline (its run is the "
