@@ -5,7 +5,7 @@ hold can carry different labels: each robot's terrain, misregistered by its drif
 robot's row and each is scored, so a disagreement costs twice. This step relabels only those rows: every robot's row
 of a cell whose robots disagree takes the label with the largest word weight over all rows in the cell's 3×3×3 block
 (all robots). Label-free; a cell one robot holds, or several robots agree on, is left as it is, so with disjoint
-parts nothing moves. Measured (off by default): docs/robustness.md.
+parts nothing moves. Off by default: it lifts overlapping maps with or without drift alike (docs/robustness.md).
 """
 from __future__ import annotations
 

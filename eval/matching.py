@@ -36,8 +36,8 @@ class FusionConfig:
     the dense graph as always (docs/decisions/sparse-graph.md).
     shared_cell_vote: the flow-back's rows of a cell that several robots label differently take the word-weighted
     label vote of the cell's 3×3×3 block (eval/cellvote.py): misregistered cells where drifting tracks overlap.
-    Off: on overlapping training worlds it gave back about 0.01 of the 0.02–0.07 that 1 % drift costs
-    (docs/robustness.md).
+    Off: where parts overlap it raises the map by 0.00–0.03 with or without drift, so it does not repair what drift
+    costs and it moves the ideal team by more than 0.01; with disjoint parts nothing moves (docs/robustness.md).
     """
     merge_own: bool = True
     weighting: str = "lift"
