@@ -25,7 +25,7 @@ from train.config import RobotConfig, TrainConfig
 from train.module import load_robot_map
 from train.online import checkpoint_path, run_robot
 from train.snapshot import Snapshot
-from train.vocab import vocabulary_for_dataset
+from train.vocab import MissionVocabConfig, vocabulary_for_dataset
 
 SINGLE = "single"
 
@@ -42,6 +42,8 @@ class RunConfig:
     scheduler: str | None = None      # tcp://HOST:PORT: the tasks go to that Dask cluster instead (its workers
                                       # see these paths); not in any cache key: any worker reuses any result
     lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
+    vocab: MissionVocabConfig = field(default_factory=MissionVocabConfig)   # the mission codebook and its colour
+                                      # words (e.g. vocab.codebook.colour_reference=frame); keyed by its hash
 
     def with_topics(self, k: int | None) -> "RunConfig":
         """The same runs with k topics per robot (None: unchanged); used by the K sweeps."""
@@ -142,7 +144,7 @@ def robot_tasks(dataset: Path, cfg: RunConfig, with_single: bool = True) -> tupl
     """(run folder, a task per robot run not yet finished): every stream, then the single robot over all of them
     (last: it then reads the words the team's runs cached instead of computing them again)."""
     info = read_info(dataset)
-    vocab = vocabulary_for_dataset(str(dataset), photometric=cfg.robot.photometric)
+    vocab = vocabulary_for_dataset(str(dataset), cfg=cfg.vocab, photometric=cfg.robot.photometric)
     root = run_folder(dataset, cfg, vocab.hash)
     name = info.name or Path(dataset).name
     runs = [([s], s) for s in info.streams] + ([(list(info.streams), SINGLE)] if with_single else [])

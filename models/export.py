@@ -18,8 +18,8 @@ from models.backbone import BackboneConfig, load_backbone
 from models.cells import _BITS, _OFF
 from models.onboard import META_FILE, SCHEMA, load_onboard
 from models.topic_model import TopicModel, encoder_input, refine_theta
-from models.vocabulary import Vocabulary
-from models.words import WordExtractor, WordsConfig, frame_words_tensor
+from models.vocabulary import Vocabulary, backbone_input, cnn_input_mode
+from models.words import WORD_KINDS, WordExtractor, WordsConfig, frame_words_tensor
 
 __all__ = ["SCHEMA", "META_FILE", "OnboardTopicMap", "export_onboard", "export_program", "program_path",
            "onboard_metadata", "load_onboard", "frame_topics_eager"]
@@ -54,6 +54,9 @@ class OnboardTopicMap(nn.Module):
         self.stride = self.backbone.stride
         self.hue_bins, self.intensity_bins = vocab.cfg.hue_bins, vocab.cfg.intensity_bins
         self.sat_threshold = vocab.cfg.sat_threshold
+        self.relative = vocab.cfg.colour_reference == "frame"
+        self.cnn_input = cnn_input_mode(vocab.cfg)
+        self.relative_range, self.chroma_threshold = vocab.cfg.relative_range, vocab.cfg.chroma_threshold
         self.V, self.neighbour_input = vocab.size, model.cfg.neighbour_input
         self.cell_size, self.radius = cell_size, neighbour_radius
         self.min_depth, self.max_depth = min_depth, max_depth
@@ -102,9 +105,11 @@ class OnboardTopicMap(nn.Module):
         x = rgb.permute(2, 0, 1).unsqueeze(0).float()
         s = self.stride
         h, w = rgb.shape[0] // s, rgb.shape[1] // s
-        words = frame_words_tensor(_crop(self.backbone(x), h, w), _crop(x, h * s, w * s), self.mean, self.comps,
+        feat = self.backbone(backbone_input(x, self.cnn_input))
+        words = frame_words_tensor(_crop(feat, h, w), _crop(x, h * s, w * s), self.mean, self.comps,
                                    self.centres, s, self.hue_bins, self.intensity_bins,
-                                   self.sat_threshold)[0]   # (3, h*w)
+                                   self.sat_threshold, self.relative, self.relative_range,
+                                   self.chroma_threshold)[0]   # (3, h*w)
         cell, valid = self.cells_of_blocks(depth, pose, camera, h, w)
         keep = valid & (words[0] >= 0)
         cell_k = cell[keep]
@@ -124,6 +129,9 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path, 
     """Script and save the onboard module at `path` and, unless program=False, its torch.export program at
     program_path(path); cfg is a train.config.RobotConfig (cells settings). Returns `path`."""
     c = cfg.cells
+    if tuple(cfg.words.kinds) != WORD_KINDS:
+        raise ValueError(f"export: the onboard module counts every word kind; words.kinds={cfg.words.kinds} "
+                         "is an evaluation switch only")
     model = copy.deepcopy(model).cpu().eval()   # shares layers with the onboard module, a CPU program: never flip
                                                 # the caller's mode or device
     onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth,

@@ -24,6 +24,10 @@ from data.types import Frame
 from models.backbone import FEATURES_VERSION
 
 
+COLOUR_REFERENCES = ("absolute", "frame")
+CNN_INPUTS = ("raw", "grey-world", "standardised")
+
+
 @dataclass(frozen=True)
 class VocabConfig:
     num_visual_words: int = 256   # Vc, k-means codebook size: docs/decisions/codebook-size.md
@@ -35,6 +39,24 @@ class VocabConfig:
     max_frames: int = 200
     seed: int = 0
     backbone_cut: int = 7
+    colour_reference: str = "absolute"   # "frame": colour words of each block's log colour less the frame's median,
+                                         # so a camera's per-channel gain and exposure cancel
+                                         # (docs/decisions/camera-invariant-words.md)
+    relative_range: float = 0.5          # "frame": the intensity bins span ± this many log units about the median
+    chroma_threshold: float = 0.04       # "frame": below this relative chroma (log units) a block gets the grey word
+    cnn_input: str = "raw"               # "grey-world": each frame's channels scaled to one mean before the CNN, so a
+                                         # camera's per-channel gain and exposure cancel in the visual words too;
+                                         # "standardised": also each channel's spread (a gamma, roughly)
+
+    def __post_init__(self):
+        if self.colour_reference not in COLOUR_REFERENCES:
+            raise ValueError(f"VocabConfig.colour_reference must be one of {COLOUR_REFERENCES}, "
+                             f"got {self.colour_reference!r}")
+        if self.cnn_input not in CNN_INPUTS:
+            raise ValueError(f"VocabConfig.cnn_input must be one of {CNN_INPUTS}, got {self.cnn_input!r}")
+        if not (self.relative_range > 0 and self.chroma_threshold >= 0):
+            raise ValueError("VocabConfig.relative_range must be > 0 and chroma_threshold ≥ 0, "
+                             f"got {self.relative_range!r}, {self.chroma_threshold!r}")
 
 
 @dataclass
@@ -99,6 +121,24 @@ def visual_word_ids(feat: torch.Tensor, mean: torch.Tensor, comps: torch.Tensor,
     return torch.where(ok, ids, torch.full_like(ids, -1))
 
 
+def backbone_input(x: torch.Tensor, mode: int) -> torch.Tensor:
+    """(B, 3, H, W) 0..255 as the CNN sees it: as recorded (mode 0); each channel scaled so its frame mean is one
+    fixed level (1, "grey-world": a per-channel gain multiplies every pixel of that channel, so it cancels); or
+    each channel's frame mean and spread onto fixed ones (2, "standardised": a gamma's change of contrast too).
+    The levels are literals (TorchScript takes no module floats): about the ideal simulated camera's."""
+    if mode == 0:
+        return x
+    m = x.mean(dim=(2, 3), keepdim=True)
+    if mode == 1:
+        return torch.clamp(x * (96.0 / torch.clamp(m, min=1.0)), 0.0, 255.0)
+    sd = x.std(dim=(2, 3), keepdim=True)
+    return torch.clamp((x - m) * (40.0 / torch.clamp(sd, min=1.0)) + 96.0, 0.0, 255.0)
+
+
+def cnn_input_mode(cfg: "VocabConfig") -> int:
+    return CNN_INPUTS.index(cfg.cnn_input)
+
+
 def block_hsv(rgb: torch.Tensor, stride: int) -> torch.Tensor:
     """Mean colour of each stride×stride block of (B, 3, H, W) 0..255 → HSV (B, 3, H/s, W/s), all in [0, 1]."""
     c = F.avg_pool2d(rgb / 255.0, stride)
@@ -121,6 +161,28 @@ def colour_word_ids(hsv: torch.Tensor, num_visual: int, hue_bins: int, intensity
     return hue + num_visual, inten + num_visual + hue_bins + 1
 
 
+def relative_colour_ids(rgb: torch.Tensor, stride: int, num_visual: int, hue_bins: int, intensity_bins: int,
+                        relative_range: float, chroma_threshold: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, H, W) 0..255 → hue and intensity word ids (N = B·H/s·W/s, row-major blocks) of each block's mean log
+    colour less its frame's per-channel median: a camera's gain g_c and exposure scale a channel's pixels, so they
+    add log g_c to every block and to the median alike and cancel; a gamma only scales the differences.
+    Intensity: the mean over channels of that difference; hue: the angle of what is left (the chroma) in the
+    plane of zero-sum log colours, grey below `chroma_threshold`."""
+    lg = torch.log(F.avg_pool2d(rgb / 255.0, stride) + 1.0 / 512.0)     # (B, 3, h, w); +half a level: no log 0
+    ref = torch.median(lg.reshape(lg.shape[0], 3, -1), dim=2).values      # (B, 3) the frame's median log colour
+    d = (lg - ref[:, :, None, None]).permute(0, 2, 3, 1).reshape(-1, 3)
+    y = d.mean(dim=1)
+    q = d - y[:, None]
+    a = (q[:, 0] - q[:, 1]) * 0.7071067811865476
+    b = (q[:, 0] + q[:, 1] - 2.0 * q[:, 2]) * 0.4082482904638631
+    frac = torch.remainder(torch.atan2(b, a) / 6.283185307179586, 1.0)
+    hue = torch.clamp(torch.floor(frac * hue_bins), 0, hue_bins - 1).long()
+    hue = torch.where(torch.sqrt(a * a + b * b) < chroma_threshold, torch.full_like(hue, hue_bins), hue)
+    inten = torch.clamp(torch.floor((y + relative_range) / (2.0 * relative_range) * intensity_bins),
+                        0, intensity_bins - 1).long()
+    return hue + num_visual, inten + num_visual + hue_bins + 1
+
+
 # --- building ---------------------------------------------------------------------------------------------
 
 def _sample_training_features(frames: Iterable[Frame], backbone, cfg: VocabConfig) -> np.ndarray:
@@ -131,7 +193,7 @@ def _sample_training_features(frames: Iterable[Frame], backbone, cfg: VocabConfi
             if i >= cfg.max_frames:
                 break
             x = torch.from_numpy(np.ascontiguousarray(fr.rgb)).permute(2, 0, 1)[None].float()
-            f = backbone(x)[0]
+            f = backbone(backbone_input(x, cnn_input_mode(cfg)))[0]
             feats.append(f.reshape(f.shape[0], -1).t().numpy())
     if not feats:
         raise ValueError("vocabulary: the training frame source yielded no frames")

@@ -18,7 +18,11 @@ from data.atomic_files import atomic_write_bytes
 from data.geometry import pixel_grid
 from data.types import Frame
 from models.backbone import FEATURES_VERSION, Backbone, BackboneConfig, load_backbone
-from models.vocabulary import Vocabulary, block_hsv, colour_word_ids, visual_word_ids
+from models.vocabulary import (Vocabulary, backbone_input, block_hsv, cnn_input_mode, colour_word_ids,
+                               relative_colour_ids, visual_word_ids)
+
+
+WORD_KINDS = ("visual", "hue", "intensity")   # the rows of a frame's word grid, in this order
 
 
 @dataclass(frozen=True)
@@ -28,6 +32,13 @@ class WordsConfig:
     threads: int = 1                 # 2 threads only pay on a quiet machine: under load torch spin-waits (measured 20x slower)
     border_px: int = 24              # blocks whose centre is this close to the image edge give no words: there the CNN
                                      # sees zero padding and the view is most oblique (a per-robot viewing leak: docs/decisions/model-levers.md)
+    kinds: tuple = WORD_KINDS        # which of each block's words the robot counts (an ablation switch:
+                                     # docs/decisions/camera-invariant-words.md); the cache keeps all three
+
+    def __post_init__(self):
+        bad = [k for k in self.kinds if k not in WORD_KINDS]
+        if bad or not self.kinds or len(set(self.kinds)) != len(self.kinds):
+            raise ValueError(f"WordsConfig.kinds must be distinct names from {WORD_KINDS}, got {self.kinds!r}")
 
 
 @dataclass
@@ -40,15 +51,22 @@ class Words:
 
 def frame_words_tensor(feat: torch.Tensor, rgb: torch.Tensor, mean: torch.Tensor, comps: torch.Tensor,
                        centres: torch.Tensor, stride: int, hue_bins: int, intensity_bins: int,
-                       sat_threshold: float) -> torch.Tensor:
-    """(B, C, h, w) features + (B, 3, H, W) image → (B, 3, h*w) word ids (visual, hue, intensity); -1 = none."""
+                       sat_threshold: float, relative: bool = False, relative_range: float = 0.5,
+                       chroma_threshold: float = 0.04) -> torch.Tensor:
+    """(B, C, h, w) features + (B, 3, H, W) image → (B, 3, h*w) word ids (visual, hue, intensity); -1 = none.
+    relative: colour words relative to the frame's median colour (VocabConfig.colour_reference "frame")."""
     B, C, h, w = feat.shape
     h = min(h, rgb.shape[2] // stride)
     w = min(w, rgb.shape[3] // stride)
     f = feat[:, :, :h, :w].permute(0, 2, 3, 1).reshape(-1, C)
     vis = visual_word_ids(f, mean, comps, centres)
-    hsv = block_hsv(rgb[:, :, : h * stride, : w * stride], stride).permute(0, 2, 3, 1).reshape(-1, 3)
-    hue, inten = colour_word_ids(hsv, centres.shape[0], hue_bins, intensity_bins, sat_threshold)
+    crop = rgb[:, :, : h * stride, : w * stride]
+    if relative:
+        hue, inten = relative_colour_ids(crop, stride, centres.shape[0], hue_bins, intensity_bins, relative_range,
+                                         chroma_threshold)
+    else:
+        hsv = block_hsv(crop, stride).permute(0, 2, 3, 1).reshape(-1, 3)
+        hue, inten = colour_word_ids(hsv, centres.shape[0], hue_bins, intensity_bins, sat_threshold)
     bad = vis < 0
     hue = torch.where(bad, torch.full_like(hue, -1), hue)
     inten = torch.where(bad, torch.full_like(inten, -1), inten)
@@ -106,8 +124,10 @@ class WordExtractor:
         x = rgb.permute(0, 3, 1, 2).float()   # bytes cross to the device, 4x fewer than floats
         c = self.vocab.cfg
         with torch.inference_mode():
-            ids = frame_words_tensor(self.backbone(x), x, self._mean, self._comps, self._centres, self.stride,
-                                     c.hue_bins, c.intensity_bins, c.sat_threshold).to(torch.int16).cpu()
+            feat = self.backbone(backbone_input(x, cnn_input_mode(c)))
+            ids = frame_words_tensor(feat, x, self._mean, self._comps, self._centres, self.stride,
+                                     c.hue_bins, c.intensity_bins, c.sat_threshold, c.colour_reference == "frame",
+                                     c.relative_range, c.chroma_threshold).to(torch.int16).cpu()
         torch.set_num_threads(prev)
         return [a.numpy() for a in ids]
 
@@ -143,6 +163,8 @@ class WordExtractor:
         pix = np.tile(pixel_grid(cam, self.stride), (3, 1))   # row-major blocks, as the feature map
         flat = ids.reshape(-1).astype(np.int64)
         ok = (flat >= 0) & inside_border(pix, cam.width, cam.height, self.cfg.border_px)
+        if len(self.cfg.kinds) < len(WORD_KINDS):
+            ok &= np.repeat(np.isin(WORD_KINDS, self.cfg.kinds), ids.shape[-1])
         return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((flat < 0).sum() // 3))
 
     def extract_many(self, frames: Sequence[Frame]) -> List[Words]:

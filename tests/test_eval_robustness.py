@@ -32,3 +32,14 @@ def test_bad_sweep_settings_are_clear_errors(capsys):
         with pytest.raises(SystemExit) as e:
             main(argv)
         assert e.value.code == 2
+
+
+def test_the_sweep_reaches_the_camera_invariant_words():
+    from data.config_dicts import apply_overrides
+    cfg = apply_overrides(SweepConfig(), ["runs.vocab.codebook.colour_reference=frame",
+                                          'runs.robot.words.kinds=["visual", "hue"]'])
+    assert cfg.runs.vocab.codebook.colour_reference == "frame"
+    assert cfg.runs.robot.words.kinds == ("visual", "hue")
+    assert SweepConfig().runs.vocab.codebook.colour_reference == "absolute"   # off by default
+    with pytest.raises(ValueError, match="colour_reference"):
+        apply_overrides(SweepConfig(), ["runs.vocab.codebook.colour_reference=scene"])

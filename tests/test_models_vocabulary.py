@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from models.backbone import load_backbone
-from models.vocabulary import (VocabConfig, Vocabulary, block_hsv, build_vocabulary, cached_vocabulary,
-                               colour_word_ids)
+from models.vocabulary import (VocabConfig, Vocabulary, backbone_input, block_hsv, build_vocabulary, cached_vocabulary,
+                               cnn_input_mode, colour_word_ids, relative_colour_ids)
 from models.words import WordExtractor, WordsConfig
 from synthetic_frames import synthetic_frames
 
@@ -107,3 +107,64 @@ def test_words_per_frame_and_cache(backbone, tmp_path):
     bad.rgb = bad.rgb.astype(np.float32)
     with pytest.raises(ValueError, match="uint8"):
         ex(bad)
+
+
+def test_word_kinds_switch_drops_whole_word_types(backbone, tmp_path):
+    v = build_vocabulary(synthetic_frames(6, x0=-40), backbone, CFG)
+    fr = next(synthetic_frames(1))
+    every = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0), backbone)(fr)
+    vis = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0, kinds=("visual",)), backbone)(fr)
+    colour = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0, kinds=("hue", "intensity")),
+                           backbone)(fr)
+    assert vis.ids.shape == (8 * 10,) and (vis.ids < v.num_visual).all()
+    assert colour.ids.shape == (2 * 8 * 10,) and (colour.ids >= v.num_visual).all()
+    assert np.array_equal(np.sort(np.concatenate([vis.ids, colour.ids])), np.sort(every.ids))
+    with pytest.raises(ValueError, match="kinds"):
+        WordsConfig(kinds=("visual", "texture"))
+    with pytest.raises(ValueError, match="kinds"):
+        WordsConfig(kinds=())
+
+
+def _gained(rgb: torch.Tensor, gain) -> torch.Tensor:
+    return rgb * torch.tensor(gain, dtype=rgb.dtype)[None, :, None, None]
+
+
+def test_frame_relative_colour_words_ignore_a_cameras_channel_gains():
+    torch.manual_seed(0)
+    blocks = torch.rand(2, 3, 8, 12) * 150.0 + 30.0                # a colour per 8×8 block, below 255 after the gains
+    rgb = blocks.repeat_interleave(8, dim=2).repeat_interleave(8, dim=3) + torch.rand(2, 3, 64, 96) * 10.0
+    gain = (0.7, 1.0, 1.3)                                         # white balance and exposure of a strong camera
+    args = (8, 10, 12, 8, 0.5, 0.04)
+    hue, inten = relative_colour_ids(rgb, *args)
+    hue_g, inten_g = relative_colour_ids(_gained(rgb, gain), *args)
+    assert hue.shape == inten.shape == (2 * 8 * 12,)
+    assert (hue >= 10).all() and (hue <= 10 + 12).all() and (inten >= 10 + 13).all() and (inten < 10 + 13 + 8).all()
+    assert (hue == hue_g).float().mean() > 0.97 and (inten == inten_g).float().mean() > 0.97
+    assert len(torch.unique(hue)) > 6 and len(torch.unique(inten)) > 3   # the words still tell blocks apart
+    # the absolute words move under the same gains: what the relative ones are for
+    hsv = block_hsv(rgb, 8).permute(0, 2, 3, 1).reshape(-1, 3)
+    hsv_g = block_hsv(_gained(rgb, gain), 8).permute(0, 2, 3, 1).reshape(-1, 3)
+    assert (colour_word_ids(hsv, 10, 12, 8, 0.12)[0] != colour_word_ids(hsv_g, 10, 12, 8, 0.12)[0]).float().mean() > 0.3
+    scripted = torch.jit.script(relative_colour_ids)               # the onboard export computes the same words
+    assert torch.equal(scripted(rgb, *args)[0], hue)
+
+
+def test_frame_relative_colour_words_of_a_grey_frame_are_grey_and_middle():
+    hue, inten = relative_colour_ids(torch.full((1, 3, 16, 16), 90.0), 8, 0, 12, 8, 0.5, 0.04)
+    assert hue.tolist() == [12] * 4 and inten.tolist() == [13 + 4] * 4
+
+
+def test_grey_world_cnn_input_cancels_channel_gains():
+    torch.manual_seed(1)
+    x = torch.rand(1, 3, 32, 32) * 120.0
+    a, b = backbone_input(x, 1), backbone_input(_gained(x, (0.7, 1.1, 1.3)), 1)
+    assert torch.allclose(a, b, atol=1e-3)
+    assert torch.allclose(a.mean(dim=(2, 3)), torch.full((1, 3), 96.0), atol=1e-3)
+    s, t = backbone_input(x, 2), backbone_input(_gained(x, (0.7, 1.1, 1.3)) + 5.0, 2)   # an offset cancels too
+    assert torch.allclose(s, t, atol=1e-3) and torch.allclose(s.std(dim=(2, 3)), torch.full((1, 3), 40.0), atol=0.1)
+    assert backbone_input(x, 0) is x
+    assert [cnn_input_mode(VocabConfig(cnn_input=m)) for m in ("raw", "grey-world", "standardised")] == [0, 1, 2]
+    with pytest.raises(ValueError, match="cnn_input"):
+        VocabConfig(cnn_input="sepia")
+    with pytest.raises(ValueError, match="colour_reference"):
+        VocabConfig(colour_reference="scene")
