@@ -43,3 +43,10 @@ def test_the_sweep_reaches_the_camera_invariant_words():
     assert SweepConfig().runs.vocab.codebook.colour_reference == "absolute"   # off by default
     with pytest.raises(ValueError, match="colour_reference"):
         apply_overrides(SweepConfig(), ["runs.vocab.codebook.colour_reference=scene"])
+
+
+def test_word_shift_refuses_what_is_not_a_dataset(tmp_path, capsys):
+    from eval.tools.word_shift import main as word_shift
+    with pytest.raises(SystemExit) as e:
+        word_shift(["--ideal", str(tmp_path), "--other", str(tmp_path)])
+    assert e.value.code == 2 and "not a shoal-rgbd dataset" in capsys.readouterr().err

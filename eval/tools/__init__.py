@@ -1,3 +1,4 @@
-"""Commands over the library: the experiment and the demo, fusion tuning, model ablation, fusion diagnosis, the robustness sweep."""
+"""Commands over the library: the experiment and the demo, fusion tuning, model ablation, fusion diagnosis, the robustness sweep, the word shift."""
 
-__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "results_tables", "robustness", "shoal_map", "tune_fusion"]
+__all__ = ["ablate_model", "demo", "diagnose_fusion", "experiment", "results_tables", "robustness", "shoal_map", "tune_fusion",
+           "word_shift"]
