@@ -64,3 +64,21 @@ def test_the_sweep_has_a_row_per_layout_and_drift_level_and_resumes(tmp_path, mo
     assert (tmp_path / "out" / "ami_vs_drift.png").stat().st_size > 1000
     run_sweep([World(1, 1)], cfg, tmp_path / "ds", tmp_path / "out", progress=lambda m: None)
     assert len(scored) == 4 and len(json.loads((tmp_path / "out" / "results.json").read_text())["rows"]) == 4
+
+
+def test_the_sweep_reaches_the_camera_invariant_words():
+    from data.config_dicts import apply_overrides
+    cfg = apply_overrides(SweepConfig(), ["runs.vocab.codebook.colour_reference=frame",
+                                          'runs.robot.words.kinds=["visual", "hue"]'])
+    assert cfg.runs.vocab.codebook.colour_reference == "frame"
+    assert cfg.runs.robot.words.kinds == ("visual", "hue")
+    assert SweepConfig().runs.vocab.codebook.colour_reference == "absolute"   # off by default
+    with pytest.raises(ValueError, match="colour_reference"):
+        apply_overrides(SweepConfig(), ["runs.vocab.codebook.colour_reference=scene"])
+
+
+def test_word_shift_refuses_what_is_not_a_dataset(tmp_path, capsys):
+    from eval.tools.word_shift import main as word_shift
+    with pytest.raises(SystemExit) as e:
+        word_shift(["--ideal", str(tmp_path), "--other", str(tmp_path)])
+    assert e.value.code == 2 and "not a shoal-rgbd dataset" in capsys.readouterr().err
