@@ -168,3 +168,11 @@ def test_grey_world_cnn_input_cancels_channel_gains():
         VocabConfig(cnn_input="sepia")
     with pytest.raises(ValueError, match="colour_reference"):
         VocabConfig(colour_reference="scene")
+
+
+def test_settings_added_later_leave_a_default_vocabularys_hash_as_it_was():
+    # the hash of this vocabulary before colour_reference / cnn_input existed: cached words, runs and mission files
+    # keyed by it stay valid; a changed setting still changes the hash
+    v = Vocabulary(np.zeros(3), np.eye(3), np.ones((4, 3)), VocabConfig())
+    assert v.hash == "68fda5a1cf0489e8"
+    assert Vocabulary(v.mean, v.components, v.centres, VocabConfig(cnn_input="grey-world")).hash != v.hash
