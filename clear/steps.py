@@ -180,8 +180,11 @@ def _embedding_components(u: np.ndarray) -> tuple[np.ndarray, dict]:
     row_block, col_block = labels[:n], labels[n:]
     rows_of, cols_of = _groups_of(row_block), _groups_of(col_block)
     empty = np.zeros(0, dtype=np.int64)
-    return row_block, {b: (rows, cols_of.get(b, empty), u[np.ix_(rows, cols_of.get(b, empty))])
-                       for b, rows in rows_of.items()}
+    blocks = {}
+    for b, rows in rows_of.items():
+        cols = cols_of.get(b, empty)   # rows with no mass in the kept subspace form a block without columns
+        blocks[b] = (rows, cols, u[np.ix_(rows, cols)])
+    return row_block, blocks
 
 
 def _groups_of(labels: np.ndarray) -> dict[int, np.ndarray]:
