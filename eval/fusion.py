@@ -9,6 +9,7 @@ import numpy as np
 
 from eval.ami import ami_nmi
 from eval.cellvote import vote_shared_cells
+from eval.colourwords import colour_blocks, compose, estimate_translations, translate, translated_snapshot
 from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.matching import RECOMMENDED, FusionConfig, distributions, match_topics, match_with_clear, matching, similarity_matrix
@@ -194,7 +195,11 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
     for s, d in zip(snaps, docs):
         if d.shape[0] != len(s.local_map.cell_ids):
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
-    team = team_topics(snaps, method, cfg)
+    if cfg.colour_translation and matching(method).uses_descriptors:
+        moved, docs, tables = colour_translated(snaps, docs, method, cfg)
+        team = pooled_team_topics([s.descriptor.topic_word for s in moved], tables, snaps[0].vocab_hash)
+    else:
+        team = team_topics(snaps, method, cfg)
     received = as_received(team)   # what the downlink delivers: log8-coded topics
     fused = merged_interleaved_map(_fused_from_labels(
         snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing) for s, d in zip(snaps, docs)],
@@ -202,6 +207,21 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
     if cfg.shared_cell_vote:
         fused = replace(fused, labels=vote_shared_cells(fused.cell_ids, fused.labels, fused.weights))
     return fused, team
+
+
+def colour_translated(snaps: Sequence[Snapshot], docs: Sequence, method: str, cfg: FusionConfig
+                      ) -> tuple[list[Snapshot], list, list[np.ndarray]]:
+    """Every robot's descriptor and cell documents with its colour words translated into the team's, and the
+    topic tables matched on them: `colour_rounds` rounds of estimate, translate, match (eval/colourwords.py)."""
+    check_compatible(snaps)
+    blocks = colour_blocks(snaps[0].descriptor.topic_word.shape[1], cfg.colour_bins)
+    tables, moved, translations = topic_tables(snaps, method, cfg), list(snaps), None
+    for _ in range(cfg.colour_rounds):
+        step = estimate_translations([s.descriptor.topic_word for s in moved], tables, blocks, cfg.colour_prior)
+        translations = compose(translations, step)
+        moved = [translated_snapshot(s, t, blocks) for s, t in zip(snaps, translations)]
+        tables = topic_tables(moved, method, cfg)
+    return moved, [translate(d, t, blocks) for d, t in zip(docs, translations)], tables
 
 
 # flowback-auto's grid. On the twelve training worlds the medoid scored 0.855–0.859 on each of five windows of 5–7

@@ -38,6 +38,11 @@ class FusionConfig:
     label vote of the cell's 3×3×3 block (eval/cellvote.py): misregistered cells where drifting tracks overlap.
     Off: where parts overlap it raises the map by 0.00–0.03 with or without drift, so it does not repair what drift
     costs and it moves the ideal team by more than 0.01; with disjoint parts nothing moves (docs/robustness.md).
+    colour_translation, colour_prior, colour_rounds, colour_bins: the flow-back first translates every robot's
+    colour words into the team's (eval/colourwords.py: a translation per robot and colour block, fitted from the
+    matched topics under a prior towards the identity worth `colour_prior` of its colour words, `colour_rounds`
+    rounds of translate-and-match; `colour_bins` the vocabulary's hue (+ grey) and intensity bins, its last words).
+    Off by default: docs/decisions/colour-translation.md.
     """
     merge_own: bool = True
     weighting: str = "lift"
@@ -51,6 +56,10 @@ class FusionConfig:
     sparse_graph_k: int = 32
     sparse_graph_keep: str = "sample"
     shared_cell_vote: bool = False   # the flow-back: cells robots label differently voted over 3×3×3 (cellvote.py)
+    colour_translation: bool = False   # the flow-back: robots' colour words translated into the team's first
+    colour_prior: float = 0.03         # the identity's weight in each translation (docs/decisions/colour-translation.md)
+    colour_rounds: int = 3
+    colour_bins: tuple = (13, 8)       # VocabConfig's hue_bins + 1 (grey) and intensity_bins
 
     def __post_init__(self):
         check_device_setting(self.device, "fusion.device")
@@ -66,6 +75,10 @@ class FusionConfig:
             raise ValueError(f"fusion sparse_graph_from and sparse_graph_k must be >= 1 and sparse_graph_keep one of "
                              f"{clear.KEEP_RULES}, got {self.sparse_graph_from}, {self.sparse_graph_k}, "
                              f"{self.sparse_graph_keep!r}")
+        if not (self.colour_prior > 0 and isinstance(self.colour_rounds, int) and self.colour_rounds >= 1
+                and len(self.colour_bins) >= 1 and all(isinstance(b, int) and b >= 1 for b in self.colour_bins)):
+            raise ValueError(f"colour_prior must be > 0, colour_rounds an int >= 1 and colour_bins positive ints, got "
+                             f"{self.colour_prior}, {self.colour_rounds}, {self.colour_bins}")
         if self.hungarian_max_distance is not None and not self.hungarian_max_distance > 0:
             raise ValueError(f"hungarian_max_distance must be > 0 or null, got {self.hungarian_max_distance}")
 

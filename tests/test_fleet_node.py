@@ -235,3 +235,8 @@ def test_rounds_robots_hold_outlive_the_rounds_the_downlink_never_delivered(tmp_
     assert len(sent) == 1 and held in node.teams
     assert node.report()["team_topics"]["robots_on_known_rounds"] == 2
     assert len(node.teams) <= 2   # the delivered round and the newest: undelivered ones are not kept
+
+
+def test_node_refuses_a_fusion_setting_its_downlink_cannot_carry(tmp_path):
+    with pytest.raises(ValueError, match="colour_translation"):
+        node_for(tmp_path, fusion={"colour_translation": True})
