@@ -17,23 +17,11 @@ from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
-import scipy.sparse as sp
 
 from train.snapshot import Snapshot, TopicDescriptor
+from train.teamtopics import translate
 
 EM_STEPS = 100   # a 13 × 13 channel from ~10 topics settles in a few dozen
-
-
-def colour_blocks(vocab_size: int, bins: Sequence[int]) -> list[slice]:
-    """The colour words' blocks (the last sum(bins) words of the vocabulary, in order: hue + grey, intensity)."""
-    start = vocab_size - int(sum(bins))
-    if start < 0 or any(b < 1 for b in bins):
-        raise ValueError(f"colour bins {tuple(bins)} do not fit a vocabulary of {vocab_size} words")
-    out = []
-    for b in bins:
-        out.append(slice(start, start + int(b)))
-        start += int(b)
-    return out
 
 
 def channel_em(P: np.ndarray, Q: np.ndarray, w: np.ndarray, prior: float, steps: int = EM_STEPS) -> np.ndarray:
@@ -78,18 +66,6 @@ def estimate_translations(descriptors: Sequence[np.ndarray], tables: Sequence[np
             per_block.append(channel_em(P_, Q_, w, prior * float(w.sum())))
         out.append(per_block)
     return out
-
-
-def translate(x, translations: Sequence[np.ndarray], blocks: Sequence[slice]):
-    """Rows of word counts (dense or CSR) with each colour block through its translation (the other words kept)."""
-    if sp.issparse(x):
-        x = sp.csr_matrix(x)
-        parts = [x[:, :blocks[0].start]] + [sp.csr_matrix(x[:, b] @ T) for b, T in zip(blocks, translations)]
-        return sp.hstack(parts + [x[:, blocks[-1].stop:]], format="csr")
-    y = np.array(x, dtype=np.float64, copy=True)
-    for b, T in zip(blocks, translations):
-        y[:, b] = y[:, b] @ T
-    return y.astype(np.asarray(x).dtype)
 
 
 def translated_snapshot(s: Snapshot, translations: Sequence[np.ndarray], blocks: Sequence[slice]) -> Snapshot:

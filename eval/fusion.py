@@ -9,13 +9,13 @@ import numpy as np
 
 from eval.ami import ami_nmi
 from eval.cellvote import vote_shared_cells
-from eval.colourwords import colour_blocks, compose, estimate_translations, translate, translated_snapshot
+from eval.colourwords import compose, estimate_translations, translated_snapshot
 from eval.interleave import interleave_table
 from eval.metrics import unique_pairs
 from eval.matching import RECOMMENDED, FusionConfig, distributions, match_topics, match_with_clear, matching, similarity_matrix
 from models.topic_model import TopicModelConfig
 from train.snapshot import Snapshot, TopicDescriptor
-from train.teamtopics import TeamTopics, pooled_team_topics, team_cell_labels
+from train.teamtopics import TeamTopics, colour_blocks, pooled_team_topics, team_cell_labels
 from train.fleet.downlink import as_received
 
 log = logging.getLogger("shoal.fusion")
@@ -138,8 +138,14 @@ def team_topics(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: Fusio
 
 def _tables_and_team(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig, round_: int
                      ) -> tuple[list[np.ndarray], TeamTopics]:
-    """Each robot's topic → global label table, and the team topics pooled over them."""
+    """Each robot's topic → global label table, and the team topics pooled over them (with the colour
+    translation on: matched and pooled on translated words, each robot's translation carried with the topics)."""
     check_compatible(snaps)
+    if cfg.colour_translation and matching(method).uses_descriptors:
+        moved, tables, translations = colour_translated(snaps, method, cfg)
+        team = pooled_team_topics([s.descriptor.topic_word for s in moved], tables, snaps[0].vocab_hash, round_)
+        return tables, replace(team, colour_bins=tuple(int(b) for b in cfg.colour_bins),
+                               translations={s.robot: tuple(t) for s, t in zip(snaps, translations)})
     tables = topic_tables(snaps, method, cfg)
     return tables, pooled_team_topics([s.descriptor.topic_word for s in snaps], tables, snaps[0].vocab_hash, round_)
 
@@ -195,24 +201,20 @@ def fuse_with_team_topics(snaps: Sequence[Snapshot], docs: Sequence[np.ndarray],
     for s, d in zip(snaps, docs):
         if d.shape[0] != len(s.local_map.cell_ids):
             raise ValueError(f"robot {s.robot}: {d.shape[0]} documents for {len(s.local_map.cell_ids)} cells")
-    if cfg.colour_translation and matching(method).uses_descriptors:
-        moved, docs, tables = colour_translated(snaps, docs, method, cfg)
-        team = pooled_team_topics([s.descriptor.topic_word for s in moved], tables, snaps[0].vocab_hash)
-    else:
-        team = team_topics(snaps, method, cfg)
-    received = as_received(team)   # what the downlink delivers: log8-coded topics
-    fused = merged_interleaved_map(_fused_from_labels(
-        snaps, [team_cell_labels(d, received, s.local_map.cell_ids, smoothing) for s, d in zip(snaps, docs)],
-        "flowback"), method, cfg)
+    team = team_topics(snaps, method, cfg)
+    received = as_received(team)   # what the downlink delivers: log8-coded topics (and translations)
+    fused = merged_interleaved_map(_fused_from_labels(snaps, [
+        team_cell_labels(received.documents_for(s.robot, d), received, s.local_map.cell_ids, smoothing)
+        for s, d in zip(snaps, docs)], "flowback"), method, cfg)
     if cfg.shared_cell_vote:
         fused = replace(fused, labels=vote_shared_cells(fused.cell_ids, fused.labels, fused.weights))
     return fused, team
 
 
-def colour_translated(snaps: Sequence[Snapshot], docs: Sequence, method: str, cfg: FusionConfig
-                      ) -> tuple[list[Snapshot], list, list[np.ndarray]]:
-    """Every robot's descriptor and cell documents with its colour words translated into the team's, and the
-    topic tables matched on them: `colour_rounds` rounds of estimate, translate, match (eval/colourwords.py)."""
+def colour_translated(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig
+                      ) -> tuple[list[Snapshot], list[np.ndarray], list[list[np.ndarray]]]:
+    """Every robot's snapshot with its colour words translated into the team's, the topic tables matched on them,
+    and each robot's translations: `colour_rounds` rounds of estimate, translate, match (eval/colourwords.py)."""
     check_compatible(snaps)
     blocks = colour_blocks(snaps[0].descriptor.topic_word.shape[1], cfg.colour_bins)
     tables, moved, translations = topic_tables(snaps, method, cfg), list(snaps), None
@@ -221,7 +223,7 @@ def colour_translated(snaps: Sequence[Snapshot], docs: Sequence, method: str, cf
         translations = compose(translations, step)
         moved = [translated_snapshot(s, t, blocks) for s, t in zip(snaps, translations)]
         tables = topic_tables(moved, method, cfg)
-    return moved, [translate(d, t, blocks) for d, t in zip(docs, translations)], tables
+    return moved, tables, translations
 
 
 # flowback-auto's grid. On the twelve training worlds the medoid scored 0.855–0.859 on each of five windows of 5–7

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from eval.colourwords import channel_em, colour_blocks, estimate_translations, translate
+from eval.colourwords import channel_em, estimate_translations
+from train.teamtopics import colour_blocks, translate
 from eval.fusion import colour_translated, fuse_with_team_topics
 from eval.matching import FusionConfig
 from eval.metrics import CellGroundTruth, score_map
@@ -75,8 +76,10 @@ def test_flowback_with_translation_names_a_shifted_camera_s_cells_as_the_team_do
     ami = {c.colour_translation: score_map(f.cell_ids, f.labels, gt).ami
            for c in (on, off) for f in [fuse_with_team_topics(snaps, docs, cfg=c)[0]]}
     assert ami[False] < 0.95 and ami[True] == pytest.approx(1.0)
-    moved, translated, tables = colour_translated(snaps, docs, "clear-corr-0.65", on)
+    moved, tables, translations = colour_translated(snaps, "clear-corr-0.65", on)
     assert all(sorted(t) == [0, 1, 2, 3] for t in tables)           # every robot's terrains on the team's labels
-    assert np.allclose(translated[0].sum(1), docs[0].sum(1))          # the robot's words moved, none lost
+    translated = translate(docs[0], translations[0], colour_blocks(V, on.colour_bins))
+    assert np.allclose(translated.sum(1), docs[0].sum(1))             # the robot's words moved, none lost
+    assert not np.allclose(translated, docs[0])
     with pytest.raises(ValueError, match="colour_prior"):
         FusionConfig(colour_prior=0.0)

@@ -237,6 +237,17 @@ def test_rounds_robots_hold_outlive_the_rounds_the_downlink_never_delivered(tmp_
     assert len(node.teams) <= 2   # the delivered round and the newest: undelivered ones are not kept
 
 
-def test_node_refuses_a_fusion_setting_its_downlink_cannot_carry(tmp_path):
-    with pytest.raises(ValueError, match="colour_translation"):
-        node_for(tmp_path, fusion={"colour_translation": True})
+def test_a_node_with_colour_translation_sends_each_robot_its_channels(tmp_path):
+    from train.fleet.downlink import TRANSLATED_SCHEMA, decode_team
+    sent = []
+    node = FusionNode(FleetConfig(mission="m", fuse_every_s=0.0, auth=UNSIGNED,
+                                  fusion={"colour_translation": True}), tmp_path / "node", clock=Clock(),
+                      publish_team=sent.append)
+    for i in range(3):
+        node.receive(key(f"r0{i}"), Encoder("m").encode(make_snapshot(f"r0{i}", seed=i)))
+    assert node.fuse() is not None and len(sent) == 1
+    assert unpack_message(sent[0], schemas=(TRANSLATED_SCHEMA, None))[0]["translated"] == ["r00", "r01", "r02"]
+    team = decode_team(sent[0], "m")
+    assert sorted(team.translations) == ["r00", "r01", "r02"] and team.colour_bins == (13, 8)
+    for ts in team.translations.values():
+        assert [T.shape for T in ts] == [(13, 13), (8, 8)] and all(np.allclose(T.sum(1), 1) for T in ts)

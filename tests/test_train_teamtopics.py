@@ -7,7 +7,9 @@ from eval.fusion import (fuse_with_reported_team_labels, fuse_with_team_topics, 
 from eval.metrics import CellGroundTruth, score_map
 from train.fleet.framing import MessageError, pack_message
 from train.snapshot import LocalMap, Snapshot, TopicDescriptor
-from train.fleet.downlink import TEAM_SCHEMA, as_received, decode_team, encode_team, team_codes
+from train.fleet.downlink import (TEAM_SCHEMA, TRANSLATED_SCHEMA, as_received, decode_team, encode_team,
+                                  team_codes)
+from train.fleet.limits import FleetLimits
 from train.teamtopics import TeamTopics, pooled_team_topics, reinfer_with_team, smoothed_labels
 
 V, CLASSES = 40, 3
@@ -143,6 +145,60 @@ def test_team_message_round_trip_and_rejections():
     with pytest.raises(MessageError) as e:
         decode_team(old, "m")
     assert e.value.reason == "wrong_schema"
+
+
+def translated_team(robots=("r0", "r1"), bins=(4, 3), seed=3):
+    rng = np.random.default_rng(seed)
+    channels = {r: tuple(0.8 * np.eye(b) + 0.2 * rng.dirichlet(np.ones(b), size=b) for b in bins) for r in robots}
+    return TeamTopics(7, "vh", PHI.astype(np.float32), bins, channels)
+
+
+def test_translated_team_message_round_trip():
+    t = translated_team()
+    data = encode_team(t, "m")
+    back = decode_team(data, "m", vocab_size=V)
+    assert back.colour_bins == (4, 3) and sorted(back.translations) == ["r0", "r1"]
+    for r, ts in t.translations.items():
+        for T, got in zip(ts, back.translations[r]):
+            assert np.allclose(got.sum(1), 1.0) and np.abs(got / T - 1).max() < 0.07   # log8, rows renormalised
+    received = as_received(t)   # the experiment re-infers with what the robots decode
+    assert all(np.array_equal(a, b) for r in t.translations for a, b in zip(received.translations[r],
+                                                                            back.translations[r]))
+    docs = np.random.default_rng(0).poisson(2.0, (5, V)).astype(np.float64)
+    moved = back.documents_for("r0", docs)
+    assert np.array_equal(moved[:, :V - 7], docs[:, :V - 7]) and not np.allclose(moved, docs)
+    assert np.allclose(moved.sum(1), docs.sum(1))
+    assert back.documents_for("r9", docs) is docs   # a robot the round does not name keeps its words
+    plain = decode_team(encode_team(TeamTopics(7, "vh", PHI.astype(np.float32)), "m"), "m")
+    assert plain.translations == {} and plain.colour_bins == ()
+
+
+def test_translated_team_messages_that_overstate_or_contradict_are_refused():
+    t = translated_team()
+    header = {"schema": TRANSLATED_SCHEMA, "mission": "m", "round": 7, "vocab_hash": "vh", "colour_bins": [4, 3],
+              "translated": ["r0", "r1"]}
+    codes = team_codes(t)
+    cases = [
+        ({**header, "schema": TEAM_SCHEMA}, codes, "malformed"),                  # /2 carries no translations
+        ({k: v for k, v in header.items() if k != "translated"}, codes, "malformed"),
+        (header, {k: v for k, v in codes.items() if k != "ct_log8"}, "malformed"),
+        ({**header, "translated": ["r0", "r0"]}, codes, "malformed"),
+        ({**header, "colour_bins": [30, 20]}, codes, "malformed"),               # more colour words than V
+        ({**header, "colour_bins": [0, 7]}, codes, "malformed"),
+        ({**header, "colour_bins": [1] * 9}, codes, "oversized"),
+        ({**header, "colour_bins": [2, 5]}, codes, "malformed"),                 # codes of other shapes
+        ({**header, "colour_bins": "4,3"}, codes, "bad_header"),
+        ({**header, "translated": [0, 1]}, codes, "bad_header"),
+        (header, {**codes, "ct_log8": codes["ct_log8"].astype(np.float32)}, "malformed"),
+        (header, {**codes, "ct_log8": np.zeros_like(codes["ct_log8"])}, "malformed"),   # all-zero channel rows
+    ]
+    for h, arrays, reason in cases:
+        with pytest.raises(MessageError) as e:
+            decode_team(pack_message(h, arrays), "m")
+        assert e.value.reason == reason, (h, reason)
+    with pytest.raises(MessageError) as e:
+        decode_team(encode_team(t, "m"), "m", FleetLimits(max_team_robots=1))
+    assert e.value.reason == "oversized"
 
 
 def test_team_message_is_a_quarter_of_float32_and_fits_an_acoustic_bucket():

@@ -236,7 +236,7 @@ class OnlineTopicModule(L.LightningModule):
                         team.round)
             return None, -1
         m, c = self.cfg.model, self.cfg.cells
-        docs = self.cell_map.documents(c.neighbour_radius, m.team_document_weight)
+        docs = team.documents_for(self.cfg.robot, self.cell_map.documents(c.neighbour_radius, m.team_document_weight))
         labels = team_cell_labels(docs, team, self.cell_map.ids, m.team_label_smoothing)
         return labels.astype(np.int64), int(team.round)
 

@@ -10,7 +10,8 @@ The downlink message that carries them is train/fleet/downlink.py.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -26,10 +27,43 @@ class TeamTopics:
     round: int               # which fusion made them (increasing)
     vocab_hash: str
     topic_word: np.ndarray   # (m, V) word distributions, rows sum to 1
+    # The node's colour translation (eval/colourwords.py), when on: the colour blocks' sizes (the vocabulary's last
+    # sum(colour_bins) words) and, per robot, one row-stochastic (B, B) channel per block from its words to the team's.
+    colour_bins: tuple[int, ...] = ()
+    translations: dict[str, tuple[np.ndarray, ...]] = field(default_factory=dict)
 
     @property
     def num_topics(self) -> int:
         return int(self.topic_word.shape[0])
+
+    def documents_for(self, robot: str, docs):
+        """A robot's cell documents in the team's words (its colour words translated; unchanged without)."""
+        t = self.translations.get(robot)
+        return docs if t is None else translate(docs, t, colour_blocks(docs.shape[1], self.colour_bins))
+
+
+def colour_blocks(vocab_size: int, bins: Sequence[int]) -> list[slice]:
+    """The colour words' blocks (the last sum(bins) words of the vocabulary, in order: hue + grey, intensity)."""
+    start = vocab_size - int(sum(bins))
+    if start < 0 or any(b < 1 for b in bins):
+        raise ValueError(f"colour bins {tuple(bins)} do not fit a vocabulary of {vocab_size} words")
+    out = []
+    for b in bins:
+        out.append(slice(start, start + int(b)))
+        start += int(b)
+    return out
+
+
+def translate(x, translations: Sequence[np.ndarray], blocks: Sequence[slice]):
+    """Rows of word counts (dense or CSR) with each colour block through its translation (the other words kept)."""
+    if sp.issparse(x):
+        x = sp.csr_matrix(x)
+        parts = [x[:, :blocks[0].start]] + [sp.csr_matrix(x[:, b] @ T) for b, T in zip(blocks, translations)]
+        return sp.hstack(parts + [x[:, blocks[-1].stop:]], format="csr")
+    y = np.array(x, dtype=np.float64, copy=True)
+    for b, T in zip(blocks, translations):
+        y[:, b] = y[:, b] @ T
+    return y.astype(np.asarray(x).dtype)
 
 
 def pooled_team_topics(descriptors: list[np.ndarray], tables: list[np.ndarray], vocab_hash: str,

@@ -53,9 +53,6 @@ class FusionNode:
         self.cfg, self.out, self.clock, self.fuse_fn = cfg, Path(out_dir), clock, fuse_fn
         self.fusion = FusionConfig.from_dict(cfg.fusion)   # unknown or bad settings fail here, at start,
         resolve_device(self.fusion.device, "fusion.device")   # as does a GPU this machine lacks
-        if self.fusion.colour_translation:   # the downlink carries team topics, not each robot's translation
-            raise ValueError("fusion.colour_translation is a setting of the offline flow-back (shoal-experiment, "
-                             "shoal-robustness); the fleet's downlink does not carry robots' colour translations yet")
         check_keys(cfg.auth, "the fusion node")             # so do missing keys and mission parameters
         self.mission = Mission.from_config(cfg)
         self.admission = Admission(cfg, self.mission, clock)

@@ -140,7 +140,8 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
                    schemas: tuple = (MSG_SCHEMA, SNAPSHOT_SCHEMA)) -> tuple[dict, dict[str, np.ndarray]]:
     """Check size, magic, version, lengths, checksum and schema; return (header, arrays).
     A zlib body may inflate to `max_body` bytes (default INFLATE_RATIO × max_bytes). `schemas`: the header's
-    (schema, snapshot_schema) this reader takes (snapshot_schema None for messages that carry no snapshot)."""
+    (schema, snapshot_schema) this reader takes (snapshot_schema None for messages that carry no snapshot), or a list
+    of such pairs."""
     if len(data) > max_bytes:
         raise MessageError("oversized", f"{len(data)} bytes > limit {max_bytes}")
     if len(data) < PREFIX.size:
@@ -163,7 +164,8 @@ def unpack_message(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, max_body: in
         bound = _INFLATE_RATIO * max_bytes if max_body is None else max_body
         if flags & _FLAG_ZLIB:
             body = inflate(body, bound)
-        if (header.get("schema"), header.get("snapshot_schema")) != tuple(schemas):
+        if (header.get("schema"), header.get("snapshot_schema")) not in (
+                [tuple(x) for x in schemas] if isinstance(schemas, list) else [tuple(schemas)]):
             raise MessageError("wrong_schema", f"schema {header.get('schema')!r}/{header.get('snapshot_schema')!r}")
         arrays, off, total = {}, 0, 0
         for name, dt, shape, m in _array_rows(header, per_array):

@@ -23,6 +23,7 @@ class FleetLimits:
     max_map_values: int = 1 << 24    # cells × K of one decoded map (θ is dense: 64 MiB of float32)
     max_body_bytes: int = 32 << 20   # what a compressed body (or its LZMA arrays) may decode to
     max_team_topics: int = 4096      # topics of one team-topics round (the downlink)
+    max_team_robots: int = 4096      # robots whose colour translations one round carries
 
     def __post_init__(self):
         for f in fields(self):
@@ -44,13 +45,16 @@ def _is_key(v) -> bool:
 
 
 _TYPES = {"int": is_int, "number": is_number, "str": lambda v: isinstance(v, str),
-         "object": lambda v: isinstance(v, dict), "3 ints": _is_key}
+         "object": lambda v: isinstance(v, dict), "3 ints": _is_key,
+         "ints": lambda v: isinstance(v, list) and all(is_int(x) for x in v),
+         "strs": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)}
 SNAPSHOT_FIELDS = {"schema": "str", "snapshot_schema": "str", "mission": "str", "robot": "str", "instance": "str",
                    "epoch": "int", "seq": "int", "kind": "str", "base_seq": "int", "frame_index": "int",
                    "t": "number", "vocab_hash": "str", "cell_size": "number", "K": "int", "V": "int"}
 _SNAPSHOT_OPTIONAL = {"extra": "object", "key_first": "3 ints", "key_origin": "3 ints", "wt_scale": "number",
                      "map_stride": "int", "blocks": "int", "team_round": "int"}
 TEAM_FIELDS = {"schema": "str", "mission": "str", "round": "int", "vocab_hash": "str"}
+TEAM_OPTIONAL = {"colour_bins": "ints", "translated": "strs"}
 
 
 def check_types(h: dict, required: dict, optional: dict | None = None) -> None:
