@@ -50,6 +50,15 @@ class ExperimentConfig:
     timeline_methods: tuple[str, ...] = (RECOMMENDED, "clear-cos-0.75", "hungarian-l2", "id")
 
 
+def check_colour_bins(cfg: ExperimentConfig) -> None:
+    """The flow-back's colour translation must know the vocabulary's colour words (hue + grey, intensity)."""
+    f, v = cfg.protocol.fusion, cfg.runs.vocab.codebook
+    bins = (v.hue_bins + 1, v.intensity_bins)
+    if f.colour_translation and tuple(f.colour_bins) != bins:
+        raise ValueError(f"protocol.fusion.colour_bins {tuple(f.colour_bins)} are not the vocabulary's colour words "
+                         f"{bins}: --set protocol.fusion.colour_bins=[{bins[0]},{bins[1]}]")
+
+
 def _experiment_tasks(datasets: list[Path], out: Path, cfg: ExperimentConfig, entries: dict
                      ) -> tuple[list[Task], list[str]]:
     """(every dataset's tasks in one list, the datasets' names). Each dataset's tasks are followed by its summary
@@ -232,6 +241,7 @@ def run_experiment(datasets: list[Path], out: Path, cfg: ExperimentConfig, comma
     """The whole protocol on these datasets: OUT/config.json, then every task, then results.json, table1.md and the
     figures. Returns the results; `command` (what made them) is kept with them, beside the commit and the date."""
     resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: an error now, not after the robots' runs
+    check_colour_bins(cfg)          # so does a fusion setting that does not fit the vocabulary
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "config.json", lambda p: p.write_text(config_json(cfg)))
     t0 = time.time()

@@ -42,7 +42,7 @@ class FusionConfig:
     colour words into the team's (eval/colourwords.py: a translation per robot and colour block, fitted from the
     matched topics under a prior towards the identity worth `colour_prior` of its colour words, `colour_rounds`
     rounds of translate-and-match; `colour_bins` the vocabulary's hue (+ grey) and intensity bins, its last words).
-    Off by default: docs/decisions/colour-translation.md.
+    On by default: docs/decisions/colour-translation.md.
     """
     merge_own: bool = True
     weighting: str = "lift"
@@ -56,7 +56,7 @@ class FusionConfig:
     sparse_graph_k: int = 32
     sparse_graph_keep: str = "sample"
     shared_cell_vote: bool = False   # the flow-back: cells robots label differently voted over 3×3×3 (cellvote.py)
-    colour_translation: bool = False   # the flow-back: robots' colour words translated into the team's first
+    colour_translation: bool = True    # the flow-back: robots' colour words translated into the team's first
     colour_prior: float = 0.03         # the identity's weight in each translation (docs/decisions/colour-translation.md)
     colour_rounds: int = 3
     colour_bins: tuple = (13, 8)       # VocabConfig's hue_bins + 1 (grey) and intensity_bins

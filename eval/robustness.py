@@ -18,7 +18,7 @@ from data.make_world import make_dataset
 from data.paths import PathConfig
 from data.render import RenderConfig
 from data.world import WorldConfig
-from eval.experiment import ExperimentConfig, team_inputs
+from eval.experiment import ExperimentConfig, check_colour_bins, team_inputs
 from eval.figures import plot_ami_vs_drift
 from eval.groundtruth import ground_truth_for
 from eval.matching import FusionConfig
@@ -101,6 +101,7 @@ def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig
     """{"flowback": AMI of the whole team's fused map, "single": the single robot's AMI (None: not run)}."""
     cfg = ExperimentConfig(ProtocolConfig(trials=1, methods=(FLOWBACK,), fusion=fusion),
                            replace(runs, robot=replace(runs.robot, photometric=photometric)))
+    check_colour_bins(cfg)
     trained = train_dataset(dataset, cfg.runs, progress, with_single=single)
     gt = ground_truth_for(dataset, trained, cfg.runs, progress)
     team = team_inputs(trained, cfg)

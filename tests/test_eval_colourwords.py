@@ -68,7 +68,7 @@ def camera_team(shifted: bool, n=4, cells=80, seed=2):
 
 
 def test_flowback_with_translation_names_a_shifted_camera_s_cells_as_the_team_does():
-    on, off = FusionConfig(colour_translation=True), FusionConfig()
+    on, off = FusionConfig(), FusionConfig(colour_translation=False)
     snaps, docs, gt = camera_team(shifted=False)
     fused, _ = fuse_with_team_topics(snaps, docs, cfg=on)   # cameras that agree: the translation changes nothing
     assert score_map(fused.cell_ids, fused.labels, gt).ami == pytest.approx(1.0)
@@ -83,3 +83,14 @@ def test_flowback_with_translation_names_a_shifted_camera_s_cells_as_the_team_do
     assert not np.allclose(translated, docs[0])
     with pytest.raises(ValueError, match="colour_prior"):
         FusionConfig(colour_prior=0.0)
+
+
+def test_an_experiment_refuses_colour_bins_that_are_not_its_vocabulary_s():
+    from data.config_dicts import apply_overrides
+    from eval.experiment import ExperimentConfig, check_colour_bins
+    check_colour_bins(ExperimentConfig())
+    cfg = apply_overrides(ExperimentConfig(), ["runs.vocab.codebook.hue_bins=16"])
+    with pytest.raises(ValueError, match=r"colour_bins=\[17,8\]"):
+        check_colour_bins(cfg)
+    check_colour_bins(apply_overrides(cfg, ["protocol.fusion.colour_bins=[17,8]"]))
+    check_colour_bins(apply_overrides(cfg, ["protocol.fusion.colour_translation=false"]))

@@ -157,13 +157,13 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
                                         "--only-default-kind", "--robots", "4", "--trials", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| K=")]
     assert len(rows) == 4 and sum("team_weight=0.25" in r for r in rows) == 2
-    # each candidate again with the robots' colour words translated (its AMIs are scores, not placeholders)
+    # each candidate again without the colour translation (its AMIs are scores, not placeholders)
     assert tune_fusion.main(argv[:4] + ["--taus", "0.8", "--flowback", "--colour-translation",
                                         "--only-default-kind", "--robots", "4", "--trials", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| K=")]
-    translated = [r for r in rows if "colour_translation" in r]
-    assert len(rows) == 4 and len(translated) == 2
-    assert all(0 <= float(r.split("|")[-2]) <= 1 for r in translated)
+    untranslated = [r for r in rows if "colour_translation=off" in r]
+    assert len(rows) == 4 and len(untranslated) == 2
+    assert all(0 <= float(r.split("|")[-2]) <= 1 for r in untranslated)
     with pytest.raises(SystemExit):
         tune_fusion.main(argv + ["--team-weights", "0.25"])     # the weights only mean something with --flowback
     with pytest.raises(SystemExit):

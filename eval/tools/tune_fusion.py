@@ -12,7 +12,7 @@
     python eval/tools/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback --medoid
                                                      # flowback-auto: the label-free τ of the flow-back map
     python eval/tools/tune_fusion.py --dataset ... --taus 0.65 --only-default-kind --flowback --colour-translation
-                                                     # each candidate with the robots' colour words translated too
+                                                     # each candidate with and without the colour translation
 
 Each candidate is a clear-corr method (a fixed τ, or the label-free stable τ) with a FusionConfig (own-topic merge,
 weighting); it is scored like the experiment (random subsets of robots, AMI against that world's ground truth).
@@ -54,7 +54,7 @@ def describe(c: tuple[str, FusionConfig], team_weight: float | None = None, smoo
     method, cfg = c
     return (f"{method:16s} merge_own={str(cfg.merge_own):5s} weighting={cfg.weighting} "
             f"interleave={cfg.interleave_threshold:g}:{cfg.interleave_min_share:g}"
-            + (" colour_translation" if cfg.colour_translation else "")
+            + ("" if cfg.colour_translation else " colour_translation=off")
             + ("" if team_weight is None else f" team_weight={team_weight:g}")
             + ("" if smoothing is None else f" smoothing={smoothing:g}"))
 
@@ -93,14 +93,14 @@ def main(argv=None) -> int:
                     help="with --flowback: Potts weights on the team labels over each robot's cell grid, crossed "
                          "with the candidates (default: the model's team_label_smoothing)")
     ap.add_argument("--colour-translation", action="store_true",
-                    help="with --flowback: each candidate also with the robots' colour words translated into the "
-                         "team's (FusionConfig.colour_translation; docs/decisions/colour-translation.md)")
+                    help="with --flowback: each candidate also with FusionConfig.colour_translation the other way "
+                         "(the robots' colour words translated into the team's; docs/decisions/colour-translation.md)")
     a = ap.parse_args(argv)
     per_k = candidates((None, *a.taus) if a.taus else _TAUS, a.only_default_kind, a.interleave)
     if (a.team_weights or a.team_smoothing or a.medoid or a.colour_translation) and not a.flowback:
         ap.error("--team-weights, --team-smoothing, --medoid and --colour-translation need --flowback")
     if a.colour_translation:
-        per_k += [(m, replace(c, colour_translation=True)) for m, c in per_k]
+        per_k += [(m, replace(c, colour_translation=not c.colour_translation)) for m, c in per_k]
     if a.medoid:
         per_k.append((MEDOID, FusionConfig()))
     cands = [(K, c, w, b) for K in a.K for c in per_k for w in (a.team_weights or [None])
