@@ -119,7 +119,8 @@ def _leak_own(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Sn
 def _leak_flowback(team: TeamInputs, cfg: FusionConfig, m: "Method") -> tuple[list[Snapshot], list | None]:
     """Each robot's map once the team topics of a fusion of every robot flow back (its cells re-inferred)."""
     received = as_received(team_topics(list(team.final.values()), m.matching, cfg))
-    return list(team.final.values()), [team_cell_labels(team.docs[r], received, s.local_map.cell_ids, team.smoothing)
+    return list(team.final.values()), [team_cell_labels(received.documents_for(s.robot, team.docs[r]), received,
+                                                        s.local_map.cell_ids, team.smoothing)
                                        for r, s in team.final.items()]
 
 
