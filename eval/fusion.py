@@ -142,6 +142,8 @@ def _tables_and_team(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig, 
     translation on: matched and pooled on translated words, each robot's translation carried with the topics)."""
     check_compatible(snaps)
     if cfg.colour_translation and matching(method).uses_descriptors:
+        if len({s.robot for s in snaps}) != len(snaps):   # each robot's translation is sent under its id
+            raise ValueError("colour translation: two snapshots carry the same robot id")
         moved, tables, translations = colour_translated(snaps, method, cfg)
         team = pooled_team_topics([s.descriptor.topic_word for s in moved], tables, snaps[0].vocab_hash, round_)
         return tables, replace(team, colour_bins=tuple(int(b) for b in cfg.colour_bins),

@@ -202,13 +202,17 @@ def test_export_from_a_trained_run_maps_a_seen_frame(vocab, tmp_path):
 def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_path):
     from train.teamtopics import TeamTopics
     rng = np.random.default_rng(0)
-    team = TeamTopics(41, vocab.hash, rng.dirichlet(np.ones(vocab.size), size=3).astype(np.float32))
+    bins = (vocab.cfg.hue_bins + 1, vocab.cfg.intensity_bins)
+    shift = [np.eye(b)[np.minimum(np.arange(b) + 1, b - 1)] for b in bins]   # the node's colour translation of r07
+    team = TeamTopics(41, vocab.hash, rng.dirichlet(np.ones(vocab.size), size=3).astype(np.float32), bins,
+                      {"r07": tuple(shift), "r01": tuple(np.eye(b) for b in bins)})
     stale = TeamTopics(1, "another-vocabulary", team.topic_word)
+    other_bins = TeamTopics(2, vocab.hash, team.topic_word, (5, 3), {"r07": (np.eye(5), np.eye(3))})
     got = []
-    sources = iter([None, stale] + [team] * 10)   # none yet, then one for another vocabulary, then the team's
-    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path), tmp_path / "run", vocab=vocab,
-                     hooks=[got.append], team_source=lambda: next(sources))
-    assert got[0].local_map.team_labels is None and got[1].local_map.team_labels is None
+    sources = iter([None, stale, other_bins] + [team] * 10)   # none yet, another vocabulary's, then the team's
+    snap = run_robot(lambda: synthetic_frames(12), cfg_for(tmp_path, snapshot_every=4), tmp_path / "run",
+                     vocab=vocab, hooks=[got.append], team_source=lambda: next(sources))
+    assert len(got) == 4 and all(g.local_map.team_labels is None for g in got[:3])
     lm = snap.local_map
     assert lm.team_round == 41 and lm.team_labels.shape == lm.cell_ids.shape
     assert set(np.unique(lm.team_labels)) <= {0, 1, 2}
@@ -222,7 +226,8 @@ def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_
     docs = team_documents(tmp_path / "run", back, rc)
     beta = rc.robot.model.team_label_smoothing
     assert beta > 0
-    assert np.array_equal(team_cell_labels(docs, team, back.local_map.cell_ids, beta), lm.team_labels)
+    assert np.array_equal(team_cell_labels(team.documents_for("r07", docs), team, back.local_map.cell_ids, beta),
+                          lm.team_labels)
 
 
 def test_periodic_snapshots_bound_their_work_and_the_final_one_refreshes_every_cell(vocab, tmp_path):

@@ -1,4 +1,6 @@
 """Team topics that flow back: pooling, re-inference, the downlink message, and the fleet's use of team labels."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -186,6 +188,7 @@ def test_translated_team_messages_that_overstate_or_contradict_are_refused():
         ({**header, "colour_bins": [30, 20]}, codes, "malformed"),               # more colour words than V
         ({**header, "colour_bins": [0, 7]}, codes, "malformed"),
         ({**header, "colour_bins": [1] * 9}, codes, "oversized"),
+        ({**header, "colour_bins": [65]}, codes, "oversized"),                   # a channel of 65² words
         ({**header, "colour_bins": [2, 5]}, codes, "malformed"),                 # codes of other shapes
         ({**header, "colour_bins": "4,3"}, codes, "bad_header"),
         ({**header, "translated": [0, 1]}, codes, "bad_header"),
@@ -199,6 +202,15 @@ def test_translated_team_messages_that_overstate_or_contradict_are_refused():
     with pytest.raises(MessageError) as e:
         decode_team(encode_team(t, "m"), "m", FleetLimits(max_team_robots=1))
     assert e.value.reason == "oversized"
+
+
+def test_a_robot_decodes_only_its_own_colour_channels():
+    many = translated_team(robots=[f"r{i}" for i in range(4096)], bins=(13, 8))
+    data = encode_team(replace(many, topic_word=np.full((2, 30), 1 / 30, np.float32)), "m")
+    own = decode_team(data, "m", robot="r17")
+    assert list(own.translations) == ["r17"]
+    assert np.abs(own.translations["r17"][0] - many.translations["r17"][0]).max() < 0.05
+    assert decode_team(data, "m", robot="not-named").translations == {}
 
 
 def test_team_message_is_a_quarter_of_float32_and_fits_an_acoustic_bucket():

@@ -46,9 +46,10 @@ class OnlineTopicModule(L.LightningModule):
     """Each training_step consumes one frame: accumulate its cells, then a few steps on a replay batch."""
 
     def __init__(self, vocab_size: int, vocab_hash: str, cfg: RobotConfig,
-                 team_source: Callable[[], TeamTopics | None] | None = None):
+                 team_source: Callable[[], TeamTopics | None] | None = None, colour_bins: tuple[int, ...] = ()):
         super().__init__()
         self.team_source = team_source   # the newest team topics a fusion sent back (fleet), or None
+        self.colour_bins = tuple(colour_bins)   # the vocabulary's colour words (hue + grey, intensity)
         self.automatic_optimization = False
         self.cfg, self.vocab_hash = cfg, vocab_hash
         torch.manual_seed(cfg.train.seed)
@@ -234,6 +235,11 @@ class OnlineTopicModule(L.LightningModule):
         if team.vocab_hash != self.vocab_hash or team.topic_word.shape[1] != self.model.V:
             log.warning("robot %s: team topics of round %d are for another vocabulary; ignored", self.cfg.robot,
                         team.round)
+            return None, -1
+        if self.cfg.robot in team.translations and team.colour_bins != self.colour_bins:
+            log.warning("robot %s: team topics of round %d translate colour blocks %s, this vocabulary's are %s "
+                        "(the node's fusion.colour_bins); ignored", self.cfg.robot, team.round, team.colour_bins,
+                        self.colour_bins)
             return None, -1
         m, c = self.cfg.model, self.cfg.cells
         docs = team.documents_for(self.cfg.robot, self.cell_map.documents(c.neighbour_radius, m.team_document_weight))

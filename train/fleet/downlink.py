@@ -20,6 +20,7 @@ from train.teamtopics import TeamTopics, floored_distributions
 TEAM_SCHEMA = "shoal-team/2"
 TRANSLATED_SCHEMA = "shoal-team/3"
 MAX_COLOUR_BLOCKS = 8   # the vocabulary has two (hue + grey, intensity)
+MAX_COLOUR_BIN = 64     # words in one colour block (the vocabulary's: 13 and 8); a channel is B × B
 
 
 def team_codes(team: TeamTopics) -> dict[str, np.ndarray]:
@@ -73,9 +74,10 @@ def encode_team(team: TeamTopics, mission: str) -> bytes:
 
 
 def decode_team(data: bytes, mission: str, limits: FleetLimits = FleetLimits(),
-                vocab_size: int | None = None) -> TeamTopics:
+                vocab_size: int | None = None, robot: str | None = None) -> TeamTopics:
     """MessageError (with its counter reason) for anything a robot must not use; V must be the mission's
-    (`vocab_size`, when known) and the round's size within `limits`."""
+    (`vocab_size`, when known) and the round's size within `limits`. `robot`: decode only that robot's colour
+    channels (a robot needs no other's), else every robot's."""
     header, arrays = unpack_message(data, max_body=limits.max_body_bytes,
                                     schemas=[(TEAM_SCHEMA, None), (TRANSLATED_SCHEMA, None)])
     check_types(header, TEAM_FIELDS, TEAM_OPTIONAL)
@@ -93,7 +95,11 @@ def decode_team(data: bytes, mission: str, limits: FleetLimits = FleetLimits(),
                            f"{vocab_size}")
     bins, translations = _checked_translation_header(header, arrays, codes.shape[0], limits)
     if translations is not None:
-        translations = _translations_from_codes(translations, bins, header["translated"])
+        robots = header["translated"]
+        if robot is not None:
+            rows = [i for i, r in enumerate(robots) if r == robot]
+            translations, robots = translations[rows], [robot] * len(rows)
+        translations = _translations_from_codes(translations, bins, robots)
     return TeamTopics(header["round"], header["vocab_hash"], _topics_from_codes(codes, scale), bins,
                       translations or {})
 
@@ -110,6 +116,7 @@ def _checked_translation_header(header: dict, arrays: dict, V: int, limits: Flee
         raise MessageError("malformed", f"{TRANSLATED_SCHEMA} needs colour_bins, translated and ct_log8")
     bins, robots, ct = header["colour_bins"], header["translated"], arrays["ct_log8"]
     bounded("colour blocks", len(bins), 1, MAX_COLOUR_BLOCKS)
+    bounded("words of a colour block", max(bins), 1, MAX_COLOUR_BIN)
     if min(bins) < 1 or sum(bins) > V:
         raise MessageError("malformed", f"colour bins {bins} do not fit a vocabulary of {V} words")
     bounded("translated robots", len(robots), 1, limits.max_team_robots)

@@ -70,7 +70,7 @@ class FleetPublisher:
             self.downlink["bytes"] += len(data)
             try:
                 data = verify(data, self.keys.node_public()) if self.keys is not None else drop_tag(data, SIG_BYTES)
-                team = decode_team(data, self.cfg.mission, self.cfg.limits, self.cfg.vocab_size)
+                team = decode_team(data, self.cfg.mission, self.cfg.limits, self.cfg.vocab_size, robot=self.robot)
             except MessageError as e:
                 self.downlink["rejected"] += 1
                 log.warning("robot %s: team topics rejected (%s)", self.robot, e)
