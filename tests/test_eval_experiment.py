@@ -170,6 +170,18 @@ def test_tuning_script_scores_candidates_on_cached_runs(tiny_report, capsys):
         tune_fusion.main(argv + ["--colour-translation"])
 
 
+def test_fusion_benchmark_times_two_settings_on_cached_runs(tiny_report, capsys):
+    from eval.bench import bench_fusion
+    root, ds, _ = tiny_report
+    assert bench_fusion.main(["--dataset", str(ds), "--runs", str(root / "runs"), "--repeats", "1",
+                              "--set", "colour_translation=false"]) == 0
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {ds.name}")][0].split("|")
+    assert float(row[3]) > 0 and float(row[4]) > 0 and row[5].strip().endswith("×")
+    assert len(list((root / "runs").glob("env2-small-seed7-*"))) == 1   # the experiment's runs, not new ones
+    with pytest.raises(SystemExit):
+        bench_fusion.main(["--dataset", str(ds)])   # nothing to compare against
+
+
 def test_ablation_script_overrides_robot_settings_and_scores_them(tiny_report, capsys):
     from eval.tools import ablate_model
     root, ds, _ = tiny_report
