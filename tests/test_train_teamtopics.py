@@ -277,3 +277,6 @@ def test_robot_keeps_the_newest_valid_team_topics_and_counts_the_downlink():
     assert d["received"] == 1 and d["stale"] == 1 and d["rejected"] == 2 and d["bytes"] > 0
     off = FleetPublisher(FleetConfig(mission="m", team_topics=False, auth=unsigned), "r02", session=_Stub())
     assert off.sub is None
+    t6 = replace(translated_team(robots=("r00", "r01", "r02")), round=6)
+    assert pub.receive_team(encode_team(t6, "m"))              # /3: the robot keeps its own channels only
+    assert list(pub.latest_team().translations) == ["r01"] and pub.latest_team().colour_bins == (4, 3)
