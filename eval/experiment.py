@@ -52,8 +52,7 @@ class ExperimentConfig:
 
 def check_colour_bins(cfg: ExperimentConfig) -> None:
     """The flow-back's colour translation must know the vocabulary's colour words (hue + grey, intensity)."""
-    f, v = cfg.protocol.fusion, cfg.runs.vocab.codebook
-    bins = (v.hue_bins + 1, v.intensity_bins)
+    f, bins = cfg.protocol.fusion, cfg.runs.vocab.codebook.colour_bins
     if f.colour_translation and tuple(f.colour_bins) != bins:
         raise ValueError(f"protocol.fusion.colour_bins {tuple(f.colour_bins)} are not the vocabulary's colour words "
                          f"{bins}: --set protocol.fusion.colour_bins=[{bins[0]},{bins[1]}]")

@@ -16,6 +16,7 @@ import torch
 import clear
 from data.config_dicts import config_from_dict
 from models.device import check_device_setting, resolve_device
+from models.vocabulary import VocabConfig
 
 @dataclass(frozen=True)
 class FusionConfig:
@@ -59,7 +60,7 @@ class FusionConfig:
     colour_translation: bool = True    # the flow-back: robots' colour words translated into the team's first
     colour_prior: float = 0.03         # the identity's weight in each translation (docs/decisions/colour-translation.md)
     colour_rounds: int = 3
-    colour_bins: tuple = (13, 8)       # VocabConfig's hue_bins + 1 (grey) and intensity_bins
+    colour_bins: tuple = VocabConfig().colour_bins   # the default vocabulary's (13, 8); the experiment checks its own
 
     def __post_init__(self):
         check_device_setting(self.device, "fusion.device")

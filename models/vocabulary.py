@@ -58,6 +58,11 @@ class VocabConfig:
             raise ValueError("VocabConfig.relative_range must be > 0 and chroma_threshold ≥ 0, "
                              f"got {self.relative_range!r}, {self.chroma_threshold!r}")
 
+    @property
+    def colour_bins(self) -> tuple[int, int]:
+        """The colour words' blocks, the vocabulary's last words in this order: hue + grey, intensity."""
+        return self.hue_bins + 1, self.intensity_bins
+
 
 # settings added after vocabularies were in use: at these values they stay out of the hash, so every earlier
 # vocabulary, its cached words and runs and a mission file's vocab_hash keep their identity
@@ -83,7 +88,7 @@ class Vocabulary:
     @property
     def size(self) -> int:
         """Total vocabulary size V (visual + hue + grey + intensity)."""
-        return self.num_visual + self.cfg.hue_bins + 1 + self.cfg.intensity_bins
+        return self.num_visual + sum(self.cfg.colour_bins)
 
     @property
     def hash(self) -> str:

@@ -202,7 +202,7 @@ def test_export_from_a_trained_run_maps_a_seen_frame(vocab, tmp_path):
 def test_team_topics_sent_back_label_every_cell_of_the_next_snapshot(vocab, tmp_path):
     from train.teamtopics import TeamTopics
     rng = np.random.default_rng(0)
-    bins = (vocab.cfg.hue_bins + 1, vocab.cfg.intensity_bins)
+    bins = vocab.cfg.colour_bins
     shift = [np.eye(b)[np.minimum(np.arange(b) + 1, b - 1)] for b in bins]   # the node's colour translation of r07
     team = TeamTopics(41, vocab.hash, rng.dirichlet(np.ones(vocab.size), size=3).astype(np.float32), bins,
                       {"r07": tuple(shift), "r01": tuple(np.eye(b) for b in bins)})

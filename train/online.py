@@ -104,8 +104,7 @@ def run_robot(frames: FrameSource, cfg: RobotConfig, out_dir: str | Path, vocab:
     out.mkdir(parents=True, exist_ok=True)
     voc = _resolve_vocabulary(cfg, vocab)
     torch.set_num_threads(cfg.train.threads)
-    module = OnlineTopicModule(voc.size, voc.hash, cfg, team_source=team_source,
-                               colour_bins=(voc.cfg.hue_bins + 1, voc.cfg.intensity_bins))
+    module = OnlineTopicModule(voc.size, voc.hash, cfg, team_source=team_source, colour_bins=voc.cfg.colour_bins)
     ckpt_path = checkpoint_path(out)
     module.journal = MapJournal(ckpt_path.parent / MAP_DIR)
     start = checkpoint_frames_seen(ckpt_path) if (resume and ckpt_path.is_file()) else 0
