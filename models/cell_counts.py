@@ -52,7 +52,8 @@ def count_frame_words(words: Words, frame: Frame, vocab_size: int, cfg: CellConf
     xyz, valid = _words_to_world(words, frame, cfg)
     ids = pack_cells(cell_keys(xyz[valid], cfg.cell_size))
     uniq, inv = np.unique(ids, return_inverse=True)
-    counts = sp.csr_matrix((np.ones(len(inv), np.float32), (inv, words.ids[valid])),
+    w = np.ones(len(inv), np.float32) if words.weights is None else words.weights[valid].astype(np.float32)
+    counts = sp.csr_matrix((w, (inv, words.ids[valid])),
                            shape=(len(uniq), vocab_size))
     counts.sum_duplicates()
     return CellCounts(uniq, cell_centres(uniq, cfg.cell_size), counts)

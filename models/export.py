@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Tuple
+from typing import List, Tuple
 
 import torch
 from torch import nn
@@ -34,7 +34,8 @@ def _crop(t: torch.Tensor, h: int, w: int) -> torch.Tensor:
 
 class OnboardTopicMap(nn.Module):
     def __init__(self, model: TopicModel, vocab: Vocabulary, cell_size: float, neighbour_radius: int,
-                 min_depth: float, max_depth: float, border_px: int):
+                 min_depth: float, max_depth: float, border_px: int,
+                 kind_weights: Tuple[float, float, float] = (1.0, 1.0, 1.0)):
         super().__init__()
         self.backbone = load_backbone(BackboneConfig(cut=vocab.cfg.backbone_cut))
         mean, comps, centres = vocab.tensors()
@@ -51,6 +52,7 @@ class OnboardTopicMap(nn.Module):
         self.input_norm = model.cfg.input_norm
         self.doc_weight = model.cfg.document_weight
         self.refine_iters, self.border = model.cfg.refine_iters, border_px
+        self.kind_weights: List[float] = [float(x) for x in kind_weights]   # WordsConfig.kind_weights
         self.stride = self.backbone.stride
         self.hue_bins, self.intensity_bins = vocab.cfg.hue_bins, vocab.cfg.intensity_bins
         self.sat_threshold = vocab.cfg.sat_threshold
@@ -117,7 +119,7 @@ class OnboardTopicMap(nn.Module):
         counts = torch.zeros(uniq.shape[0], self.V)
         ones = torch.ones(inv.shape[0])
         for r in range(3):
-            counts.index_put_((inv, words[r][keep]), ones, accumulate=True)
+            counts.index_put_((inv, words[r][keep]), ones * self.kind_weights[r], accumulate=True)
         nb = self.neighbour_counts(uniq, counts) if self.radius > 0 else torch.zeros_like(counts)
         hid = self.enc(encoder_input(counts, nb, self.neighbour_input, self.input_norm))
         theta = torch.softmax((self.mu(hid) - self.bn_shift) * self.bn_scale, dim=1)
@@ -135,7 +137,7 @@ def export_onboard(model: TopicModel, vocab: Vocabulary, cfg, path: str | Path, 
     model = copy.deepcopy(model).cpu().eval()   # shares layers with the onboard module, a CPU program: never flip
                                                 # the caller's mode or device
     onboard = OnboardTopicMap(model, vocab, c.cell_size, c.neighbour_radius, c.min_depth, c.max_depth,
-                              cfg.words.border_px)
+                              cfg.words.border_px, tuple(cfg.words.kind_weights))
     for p in onboard.parameters():
         p.requires_grad_(False)   # inference only: outputs are plain tensors
     mod = torch.jit.script(onboard)
@@ -172,6 +174,7 @@ def onboard_metadata(model: TopicModel, vocab: Vocabulary, cfg, backbone) -> dic
     return {"schema": SCHEMA, "vocab_hash": vocab.hash, "vocab_size": vocab.size, "num_topics": model.cfg.num_topics,
             "cell_size": c.cell_size, "neighbour_radius": c.neighbour_radius, "min_depth": c.min_depth,
             "max_depth": c.max_depth, "border_px": cfg.words.border_px,
+            "kind_weights": [float(x) for x in cfg.words.kind_weights],
             "backbone": {"cut": vocab.cfg.backbone_cut, "stride": backbone.stride,
                          "mean": (backbone.mean / 255).flatten().tolist(), "std": (backbone.std / 255).flatten().tolist()},
             "inputs": "rgb (H, W, 3) uint8, depth (H, W) metres, pose (4, 4) camera-to-world, camera (fx, fy, cx, cy)",
@@ -180,10 +183,11 @@ def onboard_metadata(model: TopicModel, vocab: Vocabulary, cfg, backbone) -> dic
 
 @torch.no_grad()
 def frame_topics_eager(model: TopicModel, vocab: Vocabulary, cells, frame, backbone=None,
-                       border_px: int = WordsConfig.border_px) -> Tuple:
+                       border_px: int = WordsConfig.border_px,
+                       kind_weights: tuple = WordsConfig.kind_weights) -> Tuple:
     """The eager pipeline on one frame (what the onboard module must reproduce): (cell ids, θ) numpy."""
     from models.cell_counts import CellMap, count_frame_words
-    words = WordExtractor(vocab, WordsConfig(cache_dir="", border_px=border_px), backbone)(frame)
+    words = WordExtractor(vocab, WordsConfig(cache_dir="", border_px=border_px, kind_weights=kind_weights), backbone)(frame)
     cm = CellMap(vocab.size, cells.cell_size, radius=cells.neighbour_radius)
     rows = cm.add(count_frame_words(words, frame, vocab.size, cells))
     was = model.training

@@ -34,11 +34,21 @@ class WordsConfig:
                                      # sees zero padding and the view is most oblique (a per-robot viewing leak: docs/decisions/model-levers.md)
     kinds: tuple = WORD_KINDS        # which of each block's words the robot counts (an ablation switch:
                                      # docs/decisions/camera-invariant-words.md); the cache keeps all three
+    kind_weights: tuple = (1.0, 1.0, 1.0)   # what one word of each kind (WORD_KINDS order) counts in a cell
 
     def __post_init__(self):
         bad = [k for k in self.kinds if k not in WORD_KINDS]
         if bad or not self.kinds or len(set(self.kinds)) != len(self.kinds):
             raise ValueError(f"WordsConfig.kinds must be distinct names from {WORD_KINDS}, got {self.kinds!r}")
+        w = self.kind_weights
+        if (len(w) != len(WORD_KINDS) or not all(isinstance(x, (int, float)) and 0.0 <= x <= 1e3 for x in w)
+                or max(w) <= 0.0):
+            raise ValueError(f"WordsConfig.kind_weights must be {len(WORD_KINDS)} weights in [0, 1000], not all "
+                             f"zero, got {w!r}")
+
+    @property
+    def weighted(self) -> bool:
+        return tuple(float(x) for x in self.kind_weights) != (1.0, 1.0, 1.0)
 
 
 @dataclass
@@ -47,6 +57,7 @@ class Words:
     pixels: np.ndarray
     ids: np.ndarray
     nan_skipped: int = 0     # feature locations dropped because the backbone gave non-finite values
+    weights: Optional[np.ndarray] = None   # (N,) what each word counts (None: one each; WordsConfig.kind_weights)
 
 
 def frame_words_tensor(feat: torch.Tensor, rgb: torch.Tensor, mean: torch.Tensor, comps: torch.Tensor,
@@ -165,7 +176,9 @@ class WordExtractor:
         ok = (flat >= 0) & inside_border(pix, cam.width, cam.height, self.cfg.border_px)
         if len(self.cfg.kinds) < len(WORD_KINDS):
             ok &= np.repeat(np.isin(WORD_KINDS, self.cfg.kinds), ids.shape[-1])
-        return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((flat < 0).sum() // 3))
+        weights = (np.repeat(np.asarray(self.cfg.kind_weights, np.float32), ids.shape[-1])[ok]
+                   if self.cfg.weighted else None)
+        return Words(pix[ok].astype(np.float32), flat[ok], nan_skipped=int((flat < 0).sum() // 3), weights=weights)
 
     def extract_many(self, frames: Sequence[Frame]) -> List[Words]:
         return [self.words_from_grid(fr, g) for fr, g in zip(frames, self.grid_ids(frames))]

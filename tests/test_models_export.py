@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -44,6 +45,7 @@ def test_torchscript_and_export_program_equal_eager_in_a_fresh_process(tmp_path)
     for _ in range(3):    # give BatchNorm non-trivial running statistics
         model.loss(torch.poisson(torch.rand(16, voc.size) * 2), torch.poisson(torch.rand(16, voc.size) * 6))
     cfg = RobotConfig()
+    cfg = replace(cfg, words=replace(cfg.words, kind_weights=(1.0, 0.5, 0.25)))   # each kind its own weight
     path = export_onboard(model, voc, cfg, tmp_path / "onboard.pt")
     assert model.training   # exporting must not flip the caller's model into eval mode
     fr = list(synthetic_frames(3))[2]
@@ -61,7 +63,7 @@ def test_torchscript_and_export_program_equal_eager_in_a_fresh_process(tmp_path)
     assert got["imported"] == []
     assert got["meta"][0] == got["meta"][1]   # the same shoal.json in both files
     out = np.load(tmp_path / "out.npz")
-    ids, theta = frame_topics_eager(model, voc, cfg.cells, fr, bb)
+    ids, theta = frame_topics_eager(model, voc, cfg.cells, fr, bb, kind_weights=cfg.words.kind_weights)
     order = np.argsort(ids)
     for tag in ("ts", "pt2"):
         assert np.array_equal(out[f"{tag}_ids"], ids[order]), tag
@@ -74,6 +76,7 @@ def test_torchscript_and_export_program_equal_eager_in_a_fresh_process(tmp_path)
     _, meta = load_onboard(path, expect_vocab_hash=voc.hash)   # what a user of the file must match travels in it
     assert meta == got["meta"][0]
     assert meta["schema"] == SCHEMA and meta["num_topics"] == 5 and meta["vocab_size"] == voc.size
+    assert meta["kind_weights"] == [1.0, 0.5, 0.25]
     assert meta["cell_size"] == cfg.cells.cell_size and meta["backbone"]["cut"] == voc.cfg.backbone_cut
     assert np.allclose(meta["backbone"]["mean"], [0.485, 0.456, 0.406])
     with pytest.raises(ValueError, match="vocabulary"):

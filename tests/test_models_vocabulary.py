@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.cell_counts import count_frame_words
 from models.backbone import load_backbone
 from models.vocabulary import (VocabConfig, Vocabulary, backbone_input, block_hsv, build_vocabulary, cached_vocabulary,
                                cnn_input_mode, colour_word_ids, relative_colour_ids)
@@ -123,6 +124,24 @@ def test_word_kinds_switch_drops_whole_word_types(backbone, tmp_path):
         WordsConfig(kinds=("visual", "texture"))
     with pytest.raises(ValueError, match="kinds"):
         WordsConfig(kinds=())
+
+
+def test_kind_weights_weigh_each_word_type_in_the_cell_counts(backbone, tmp_path):
+    v = build_vocabulary(synthetic_frames(6, x0=-40), backbone, CFG)
+    fr = next(synthetic_frames(1))
+    one = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0), backbone)(fr)
+    half = WordExtractor(v, WordsConfig(cache_dir=str(tmp_path), border_px=0, kind_weights=(1.0, 0.5, 0.25)),
+                         backbone)(fr)
+    assert one.weights is None and np.array_equal(one.ids, half.ids)
+    kind = np.where(half.ids < v.num_visual, 0, np.where(half.ids < v.num_visual + v.cfg.hue_bins + 1, 1, 2))
+    assert np.array_equal(half.weights, np.array([1.0, 0.5, 0.25], np.float32)[kind])
+    a, b = (count_frame_words(w, fr, v.size).counts.toarray() for w in (one, half))
+    colour = slice(v.num_visual, v.num_visual + v.cfg.hue_bins + 1)
+    assert np.allclose(b[:, : v.num_visual], a[:, : v.num_visual]) and np.allclose(b[:, colour], 0.5 * a[:, colour])
+    assert np.allclose(b[:, colour.stop:], 0.25 * a[:, colour.stop:]) and b.sum() > 0
+    for bad in ((1.0, 0.5), (0.0, 0.0, 0.0), (1.0, -0.5, 1.0), (1.0, float("nan"), 1.0)):
+        with pytest.raises(ValueError, match="kind_weights"):
+            WordsConfig(kind_weights=bad)
 
 
 def _gained(rgb: torch.Tensor, gain) -> torch.Tensor:
