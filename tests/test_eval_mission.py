@@ -33,6 +33,7 @@ def test_the_fused_map_and_its_files(mission):
     assert set(report["robots"]) == {"r00", "r01", "r02", "r03"} and report["cells"] == len(ids)
     r = report["robots"]["r00"]
     assert r["frames_used"] == 8 and r["frames_skipped"] == {} and r["cells"] > 0 and r["topics"] > 0
+    assert r["median_words_per_cell"] > 0   # the evidence a cell holds (docs/decisions/neighbour-radius.md)
     assert report["team_topics"] >= report["global_labels"] > 1
     assert report["bytes_per_exchange"]["up_per_robot"] > 0 and report["bytes_per_exchange"]["down_per_robot"] > 0
     assert set(report["seconds"]) == {"vocabulary", "robots", "fusion", "outputs"}
