@@ -76,8 +76,8 @@ def _robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
 
 
 def median_words_per_cell(run_dir: Path, snap: Snapshot) -> float:
-    """How much evidence a finished robot's cells hold: the median of their word counts (what the neighbour radius
-    should follow: docs/decisions/neighbour-radius.md)."""
+    """How much evidence a finished robot's cells hold: the median of their word counts (a sparse survey's sign,
+    docs/decisions/neighbour-radius.md)."""
     totals = _robot_cell_map(run_dir, snap).word_totals()
     return float(np.median(totals)) if len(totals) else 0.0
 
