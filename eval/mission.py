@@ -34,7 +34,7 @@ from eval.groundtruth import ground_truth_from_dataset
 from eval.matching import FusionConfig, matching
 from eval.methods import FLOWBACK, TeamInputs, get
 from eval.metrics import score_map
-from eval.runcache import RunConfig, median_words_per_cell, team_documents, train_one
+from eval.runcache import RunConfig, team_documents, train_one
 from eval.tasks import Task, log, run_tasks, worker_count
 from models.cells import cell_centres
 from models.device import resolve_devices
@@ -155,7 +155,7 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     seconds["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
     mission = Mission(robots, snaps, every_cell.deduplicated(), team_labels, {}, every_cell)
-    mission.report = _mission_report(mission, datasets, team, cfg, seconds, out)
+    mission.report = _mission_report(mission, datasets, team, cfg, seconds)
     _write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
     atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))
@@ -184,7 +184,13 @@ def _robot_labels(fused: FusedMap, i: int, snap: Snapshot) -> np.ndarray:
     return out
 
 
-def _mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, seconds: dict, out: Path) -> dict:
+def _median_words(s: Snapshot) -> float:
+    """How much evidence a robot's cells hold (a sparse survey's sign: docs/decisions/neighbour-radius.md)."""
+    w = s.local_map.word_totals
+    return round(float(np.median(w)), 1) if len(w) else 0.0
+
+
+def _mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, seconds: dict) -> dict:
     """report.json: per robot frames used and skipped by reason, cells and topics; the team; bytes; seconds."""
     method = get(cfg.method)
     robots = {}
@@ -194,7 +200,7 @@ def _mission_report(m: Mission, datasets: list[Path], team, cfg: MissionConfig, 
                           "frames_used": int(s.extra.get("frames_seen", s.frame_index + 1)),
                           "frames_skipped": dict(s.extra.get("reader_skipped", {})),
                           "cells": int(len(s.local_map.cell_ids)),
-                          "median_words_per_cell": round(median_words_per_cell(out / "robots" / r.name, s), 1),
+                          "median_words_per_cell": _median_words(s),
                           "topics": int(len(s.descriptor.used_topics(s.local_map)))}
     snaps = list(m.snapshots.values())
     report = {"method": cfg.method, "robots": robots, "cells": int(len(m.fused.cell_ids)),

@@ -75,13 +75,6 @@ def _robot_cell_map(run_dir: Path, snap: Snapshot) -> CellMap:
     return cmap
 
 
-def median_words_per_cell(run_dir: Path, snap: Snapshot) -> float:
-    """How much evidence a finished robot's cells hold: the median of their word counts (a sparse survey's sign,
-    docs/decisions/neighbour-radius.md)."""
-    totals = _robot_cell_map(run_dir, snap).word_totals()
-    return float(np.median(totals)) if len(totals) else 0.0
-
-
 def robot_documents(run_dir: Path, snap: Snapshot, cfg: RunConfig) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(documents with the model's neighbour weight, counts) of a finished robot's cells: the LDA peer's input."""
     cmap = _robot_cell_map(run_dir, snap)
