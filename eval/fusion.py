@@ -136,6 +136,12 @@ def team_topics(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: Fusio
     return _tables_and_team(snaps, method, cfg, round_)[1]
 
 
+def matched_tables(snaps: Sequence[Snapshot], method: str = RECOMMENDED, cfg: FusionConfig = FusionConfig()
+                   ) -> list[np.ndarray]:
+    """Each robot's topic → global label table as the fusion matches them (colour-translated where it is on)."""
+    return _tables_and_team(snaps, method, cfg, 0)[0]
+
+
 def _tables_and_team(snaps: Sequence[Snapshot], method: str, cfg: FusionConfig, round_: int
                      ) -> tuple[list[np.ndarray], TeamTopics]:
     """Each robot's topic → global label table, and the team topics pooled over them (with the colour

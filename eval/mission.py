@@ -17,7 +17,7 @@ import itertools
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -27,6 +27,7 @@ import numpy as np
 from data.atomic_files import atomic_write
 from data.dataset import StreamDataset, read_info, read_poses
 from eval.bandwidth import exchange_bytes
+from eval.cameracal import added, team_offsets
 from eval.codehash import code_version
 from eval.figures import plot_fused_map
 from eval.fusion import FusedMap, team_topics
@@ -34,7 +35,7 @@ from eval.groundtruth import ground_truth_from_dataset
 from eval.matching import FusionConfig, matching
 from eval.methods import FLOWBACK, TeamInputs, get
 from eval.metrics import score_map
-from eval.runcache import RunConfig, team_documents, train_one
+from eval.runcache import RunConfig, team_documents, train_one, with_camera_offsets
 from eval.tasks import Task, log, run_tasks, worker_count
 from models.cells import cell_centres
 from models.device import resolve_devices
@@ -133,40 +134,73 @@ class Mission:
 
 def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionConfig(),
                 progress: Callable[[str], None] = log) -> Mission:
-    """Vocabulary → every robot online → the recommended fusion with the team topics flowing back → OUT files."""
+    """Vocabulary → every robot online → the recommended fusion with the team topics flowing back → OUT files;
+    with the team calibration on (runs.calibration.passes), the robots again on corrected cameras while a pass
+    finds one to correct (later passes' runs in OUT/robots-pass<k>/)."""
     resolve_devices(cfg, DEVICES)   # a GPU this machine lacks: an error now, not after the robots' runs
     out.mkdir(parents=True, exist_ok=True)
-    seconds: dict[str, float] = {}
+    seconds: dict[str, float] = {"vocabulary": 0.0, "robots": 0.0}
     robots = _mission_robots(datasets)
+    passes = cfg.runs.calibration.passes
+    if passes and len({r.stream for r in robots}) < len(robots):
+        raise ValueError("the team calibration corrects each camera by its stream's name, and two datasets share "
+                         "one: import each robot with its own --stream (or set runs.calibration.passes=0)")
+    offsets: dict[str, np.ndarray] = {}
+    for p in range(passes + 1):
+        pcfg = replace(cfg, runs=with_camera_offsets(cfg.runs, offsets))
+        rdir = out / ("robots" if p == 0 else f"robots-pass{p}")
+        snaps = _robots_pass(datasets, robots, rdir, pcfg, progress, seconds)
+        if p == passes:
+            break
+        t = time.perf_counter()
+        frames = {r.name: (lambda r=r: itertools.islice(StreamDataset(r.dataset, r.stream, load_labels=False),
+                                                        cfg.runs.max_frames)) for r in robots}
+        step = team_offsets(frames, snaps, pcfg.runs.robot, cfg.runs.calibration)
+        seconds["calibration"] = seconds.get("calibration", 0.0) + time.perf_counter() - t
+        moved = [n for n, d in step.items() if np.any(d)]
+        progress(f"team calibration pass {p + 1}: {len(moved)} of {len(step)} cameras to correct {moved or ''}")
+        if not moved:
+            break
+        stream = {r.name: r.stream for r in robots}
+        offsets = added(offsets, {stream[n]: d for n, d in step.items()})
     t = time.perf_counter()
-    vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(out / "cache"), photometric=cfg.runs.robot.photometric)
-    seconds["vocabulary"] = time.perf_counter() - t
-    progress(f"vocabulary: {vocab.size} words from the first {cfg.vocab.frames_per_stream} frames of "
-             f"{len(robots)} streams")
-    t = time.perf_counter()
-    todo = [r for r in robots if not (out / "robots" / r.name / "DONE").is_file()
-            or (out / "robots" / r.name / "RUN_KEY").read_text() != _run_key(r, cfg, vocab.hash)]
-    run_tasks([Task(f"robot {r.name}", _robot_task, (r, out / "robots" / r.name, cfg, vocab)) for r in todo],
-              worker_count(cfg.runs.workers), progress, cfg.runs.scheduler)
-    seconds["robots"] = time.perf_counter() - t
-    snaps = {r.name: Snapshot.load(out / "robots" / r.name / "final_snapshot.npz") for r in robots}
-    t = time.perf_counter()
-    every_cell, team_labels, team = _fuse_mission(snaps, out, cfg)
+    every_cell, team_labels, team = _fuse_mission(snaps, rdir, pcfg)
     seconds["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
     mission = Mission(robots, snaps, every_cell.deduplicated(), team_labels, {}, every_cell)
-    mission.report = _mission_report(mission, datasets, team, cfg, seconds)
+    mission.report = _mission_report(mission, datasets, team, pcfg, seconds)
+    mission.report["camera_offsets"] = {r.name: [round(float(x), 4) for x in offsets.get(r.stream, np.zeros(3))]
+                                        for r in robots}
     _write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
     atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))
     return mission
 
 
-def _fuse_mission(snaps: dict[str, Snapshot], out: Path, cfg: MissionConfig):
-    """(fused map, one label per world cell; each robot's team labels; the team topics) by the mission's method."""
+def _robots_pass(datasets: list[Path], robots: list[_RobotSource], rdir: Path, cfg: MissionConfig,
+                 progress: Callable[[str], None], seconds: dict) -> dict[str, Snapshot]:
+    """The mission's vocabulary and every robot's run under `rdir` (each cached by its run key): final snapshots."""
+    t = time.perf_counter()
+    vocab = mission_vocabulary(datasets, cfg.vocab, cache_dir=str(rdir.parent / "cache"),
+                               photometric=cfg.runs.robot.photometric)
+    seconds["vocabulary"] += time.perf_counter() - t
+    progress(f"vocabulary: {vocab.size} words from the first {cfg.vocab.frames_per_stream} frames of "
+             f"{len(robots)} streams")
+    t = time.perf_counter()
+    todo = [r for r in robots if not (rdir / r.name / "DONE").is_file()
+            or (rdir / r.name / "RUN_KEY").read_text() != _run_key(r, cfg, vocab.hash)]
+    run_tasks([Task(f"robot {r.name}", _robot_task, (r, rdir / r.name, cfg, vocab)) for r in todo],
+              worker_count(cfg.runs.workers), progress, cfg.runs.scheduler)
+    seconds["robots"] += time.perf_counter() - t
+    return {r.name: Snapshot.load(rdir / r.name / "final_snapshot.npz") for r in robots}
+
+
+def _fuse_mission(snaps: dict[str, Snapshot], rdir: Path, cfg: MissionConfig):
+    """(fused map, one label per world cell; each robot's team labels; the team topics) by the mission's method,
+    from the robots' runs under `rdir`."""
     method = get(cfg.method)
     names = sorted(snaps)
-    docs = {n: team_documents(out / "robots" / n, snaps[n], cfg.runs) for n in names} \
+    docs = {n: team_documents(rdir / n, snaps[n], cfg.runs) for n in names} \
         if "docs" in method.needs else None
     team_in = TeamInputs(snaps, docs, smoothing=cfg.runs.robot.model.team_label_smoothing)
     fused = method.map(team_in, names, cfg.fusion)

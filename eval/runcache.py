@@ -17,6 +17,7 @@ import scipy.sparse as sp
 
 from data.dataset import iter_frames, read_info
 from data.types import Frame
+from eval.cameracal import CalibrationConfig, added, team_offsets, with_offsets
 from eval.codehash import code_version
 from eval.tasks import Task, run_tasks, worker_count
 from models.cell_counts import CellMap
@@ -44,6 +45,8 @@ class RunConfig:
     lda: LdaConfig = field(default_factory=LdaConfig)   # the scikit-learn peer, on the same cells
     vocab: MissionVocabConfig = field(default_factory=MissionVocabConfig)   # the mission codebook and its colour
                                       # words (e.g. vocab.codebook.colour_reference=frame); keyed by its hash
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)   # the team camera calibration's
+                                      # passes (eval/cameracal.py; docs/decisions/team-calibration.md)
 
     def with_topics(self, k: int | None) -> "RunConfig":
         """The same runs with k topics per robot (None: unchanged); used by the K sweeps."""
@@ -61,6 +64,7 @@ class DatasetRuns:
     series: dict[str, list[Snapshot]]            # stream → periodic snapshots, in time order
     single: Snapshot | None                      # one robot over every stream in sequence (None: not run)
     single_series: list[Snapshot]
+    camera_offsets: dict = field(default_factory=dict)   # stream → (dR, dG, dB) the team calibration subtracted
 
     def run_dir(self, stream: str) -> Path:
         return self.root / stream
@@ -165,8 +169,41 @@ def load_runs(dataset: Path, root: Path, with_single: bool = True) -> DatasetRun
 
 def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None] = print,
                   with_single: bool = True) -> DatasetRuns:
-    """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time."""
+    """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time; with the team
+    calibration on, again with each robot's camera corrected while a pass finds a robot to correct."""
+    offsets: dict[str, np.ndarray] = {}
+    for p in range(cfg.calibration.passes + 1):
+        pcfg = with_camera_offsets(cfg, offsets)
+        last = p == cfg.calibration.passes
+        runs = _train_pass(dataset, pcfg, progress, with_single and last)
+        if last:
+            break
+        step = team_camera_offsets(dataset, runs, pcfg)
+        progress(f"{runs.name}: team calibration pass {p + 1}: {sum(bool(np.any(d)) for d in step.values())} of "
+                 f"{len(step)} cameras to correct")
+        if not any(np.any(d) for d in step.values()):
+            break
+        offsets = added(offsets, step)
+    if with_single and runs.single is None:   # the last pass found nothing to correct: its single robot too
+        runs = _train_pass(dataset, pcfg, progress, True)
+    runs.camera_offsets = {s: tuple(round(float(x), 4) for x in d) for s, d in offsets.items()}
+    return runs
+
+
+def _train_pass(dataset: Path, cfg: RunConfig, progress: Callable[[str], None], with_single: bool) -> DatasetRuns:
     root, tasks = robot_tasks(dataset, cfg, with_single)
     progress(f"{root.name}: training {len(tasks)} runs not cached ({at_a_time(cfg)}) under {root}")
     run_tasks(tasks, worker_count(cfg.workers), progress, cfg.scheduler)
     return load_runs(dataset, root, with_single)
+
+
+def with_camera_offsets(cfg: RunConfig, offsets: dict[str, np.ndarray]) -> RunConfig:
+    """The runs with these streams' log colour offsets subtracted before everything (none: cfg itself)."""
+    return cfg if not offsets else \
+        replace(cfg, robot=replace(cfg.robot, photometric=with_offsets(cfg.robot.photometric, offsets)))
+
+
+def team_camera_offsets(dataset: Path, runs: DatasetRuns, cfg: RunConfig) -> dict[str, np.ndarray]:
+    """Each stream's log colour offset left after this pass (eval/cameracal.py)."""
+    frames = {s: (lambda s=s: _stream_frames(dataset, s, cfg.max_frames, labels=False)) for s in runs.final}
+    return team_offsets(frames, runs.final, cfg.robot, cfg.calibration)

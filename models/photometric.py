@@ -12,7 +12,8 @@ where it is, and one beyond is brought to the band's edge: terrain moves a robot
 camera does (docs/decisions/photometric-normalisation.md). Each
 channel's map is a 256-entry lookup table, so a frame costs one gather. `working_width` brings every camera to the
 team's common detail (down to that width and back), so a low-resolution camera's words match the others'.
-Why these settings: docs/decisions/photometric-normalisation.md.
+`camera_offsets` are the team calibration's per-stream log colour offsets (eval/cameracal.py), subtracted from each
+frame first. Why these settings: docs/decisions/photometric-normalisation.md.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ import numpy as np
 from data.types import Frame
 
 MODES = ("none", "white-balance", "gain", "gain-gamma")
-_LOG_LEVELS = np.log((np.arange(256) + 0.5) / 256.0)   # the log intensity of each 8-bit level
+LOG_LEVELS = np.log((np.arange(256) + 0.5) / 256.0)   # the log intensity of each 8-bit level
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,8 @@ class PhotometricConfig:
     max_gain: float = 4.0                    # bounds on the correction: a stream that is not a camera's (a
     max_slope: float = 3.0                   # black or constant one) is not stretched without limit
     working_width: int = 0                   # > 0: every image down to this width and back (the team's detail)
+    camera_offsets: tuple = ()               # ((stream, dR, dG, dB), …): log offsets the team calibration fitted,
+                                             # subtracted from that stream's frames before anything else
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -61,10 +64,24 @@ class PhotometricConfig:
                              f"got {self.max_gain}, {self.max_slope}")
         if not (isinstance(self.working_width, int) and self.working_width >= 0):
             raise ValueError(f"PhotometricConfig.working_width must be an int ≥ 0, got {self.working_width!r}")
+        bound = np.log(self.max_gain)
+        for o in self.camera_offsets:
+            if not (isinstance(o, (tuple, list)) and len(o) == 4 and isinstance(o[0], str)
+                    and all(isinstance(x, (int, float)) and np.isfinite(x) and abs(x) <= bound for x in o[1:])):
+                raise ValueError("PhotometricConfig.camera_offsets must be (stream, dR, dG, dB) entries with "
+                                 f"|d| ≤ log(max_gain) = {bound:.2f}, got {o!r}")
+        if len({o[0] for o in self.camera_offsets}) != len(self.camera_offsets):
+            raise ValueError("PhotometricConfig.camera_offsets names a stream twice")
 
     @property
     def off(self) -> bool:
-        return self.mode == "none" and self.working_width == 0
+        return self.mode == "none" and self.working_width == 0 and not self.camera_offsets
+
+
+def offset_luts(offsets: Sequence[float]) -> np.ndarray:
+    """(3, 256) uint8 lookup tables subtracting each channel's log offset (a gain of exp(−d))."""
+    out = np.exp(LOG_LEVELS[None, :] - np.asarray(offsets, np.float64)[:, None]) * 256.0 - 0.5
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
 def _channel_histograms(frames: Sequence[Frame]) -> np.ndarray:
@@ -81,8 +98,8 @@ def _calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
     """(3, 256) uint8 lookup tables mapping this camera's levels to the team's, from its calibration frames."""
     hist = _channel_histograms(frames)
     w = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
-    mean = w @ _LOG_LEVELS
-    std = np.sqrt(np.maximum((w * (_LOG_LEVELS[None] - mean[:, None]) ** 2).sum(axis=1), 1e-12))
+    mean = w @ LOG_LEVELS
+    std = np.sqrt(np.maximum((w * (LOG_LEVELS[None] - mean[:, None]) ** 2).sum(axis=1), 1e-12))
     target = np.asarray(cfg.target_log_mean, np.float64)
     if cfg.mode == "white-balance":   # the robot's own brightness kept, only the channels' balance moved
         target = target - target.mean() + mean.mean()
@@ -94,7 +111,7 @@ def _calibrate(frames: Sequence[Frame], cfg: PhotometricConfig) -> np.ndarray:
         off = target[c] - slope * mean[c]
         off = np.sign(off) * max(abs(off) - cfg.tolerance, 0.0)   # a dead band: terrain's own colour is kept
         shift = float(np.clip(off, -np.log(cfg.max_gain), np.log(cfg.max_gain)))
-        out = np.exp(slope * _LOG_LEVELS + shift) * 256.0 - 0.5
+        out = np.exp(slope * LOG_LEVELS + shift) * 256.0 - 0.5
         luts[c] = np.clip(np.round(out), 0, 255).astype(np.uint8)
     return luts
 
@@ -119,6 +136,11 @@ def normalise_frames(frames: Iterable[Frame], cfg: PhotometricConfig) -> Iterato
     if cfg.off:
         yield from frames
         return
+    if cfg.camera_offsets:
+        frames = offset_corrected(frames, {o[0]: offset_luts(o[1:]) for o in cfg.camera_offsets})
+        if cfg.mode == "none" and cfg.working_width == 0:
+            yield from frames
+            return
     luts: dict[str, np.ndarray] = {}
     pending: list[Frame] = []
     for fr in frames:
@@ -136,6 +158,13 @@ def normalise_frames(frames: Iterable[Frame], cfg: PhotometricConfig) -> Iterato
             yield from flush(pending, luts, cfg)
             pending = []
     yield from flush(pending, luts, cfg)
+
+
+def offset_corrected(frames: Iterable[Frame], luts: dict[str, np.ndarray]) -> Iterator[Frame]:
+    """Each frame of a stream with a calibration through that stream's tables; other frames unchanged."""
+    for fr in frames:
+        lut = luts.get(fr.stream)
+        yield fr if lut is None or fr.rgb is None else replace(fr, rgb=_apply_luts(fr.rgb, lut))
 
 
 def flush(pending: list[Frame], luts: dict, cfg: PhotometricConfig) -> Iterator[Frame]:

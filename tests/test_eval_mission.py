@@ -36,7 +36,8 @@ def test_the_fused_map_and_its_files(mission):
     assert r["median_words_per_cell"] > 0   # the evidence a cell holds (docs/decisions/neighbour-radius.md)
     assert report["team_topics"] >= report["global_labels"] > 1
     assert report["bytes_per_exchange"]["up_per_robot"] > 0 and report["bytes_per_exchange"]["down_per_robot"] > 0
-    assert set(report["seconds"]) == {"vocabulary", "robots", "fusion", "outputs"}
+    assert set(report["seconds"]) == {"vocabulary", "robots", "calibration", "fusion", "outputs"}
+    assert set(report["camera_offsets"]) == set(report["robots"])   # the team calibration's (on by default)
     assert 0.2 < report["ami"] <= 1.0            # the world has labels, so the map is scored
     assert (out / "fused.png").stat().st_size > 5000
     with np.load(out / "robots" / "r01" / "map.npz") as m:
@@ -85,3 +86,28 @@ def test_a_robot_failing_on_a_worker_is_a_message_naming_it(mission, tmp_path, c
     assert shoal_map.main(argv) == 2   # on a 2-worker LocalCluster
     err = capsys.readouterr().err
     assert "robot r01" in err and "no frames" in err and "Traceback" not in err
+
+
+def test_the_team_calibration_corrects_a_mismatched_camera_in_a_second_pass(tmp_path, capsys):
+    """Two robots over the same floor, one camera 15 % stronger in red: the pass finds that offset between them."""
+    from dataclasses import replace
+    from data.dataset import write_dataset
+    from data.simulate import simulate_streams
+    s = simulate_streams(WorldConfig(env=1, preset="small", seed=5, size_m=24.0), 4, 10)["r00"]
+    frames = [s.frame(i) for i in range(10)]
+    red = [replace(f, stream="r01", rgb=np.clip(f.rgb * np.array([1.15, 1.0, 1.0]), 0, 255).astype(np.uint8))
+           for f in frames]
+    write_dataset(tmp_path / "ds", {"r00": frames, "r01": red}, classes=["c"] * 8)
+    argv = ["--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--workers", "1",
+            "--set", "runs.calibration.passes=1", "--set", "runs.calibration.tolerance=0.03"]
+    assert shoal_map.main(argv) == 0
+    off = json.loads((tmp_path / "out" / "report.json").read_text())["camera_offsets"]
+    gap = np.subtract(off["r01"], off["r00"])
+    assert abs(gap[0] - np.log(1.15)) < 0.04 and np.abs(gap[1:]).max() < 0.03, off
+    assert (tmp_path / "out" / "robots-pass1" / "r01" / "DONE").is_file()
+    assert "team calibration pass 1: 2 of 2 cameras" in capsys.readouterr().out
+    shutil.copytree(tmp_path / "ds", tmp_path / "ds2")
+    twice = ["--dataset", str(tmp_path / "ds"), str(tmp_path / "ds2"), "--out", str(tmp_path / "o2"),
+             "--set", "runs.calibration.passes=1"]
+    assert shoal_map.main(twice) == 2                      # two datasets' streams share names: corrected by name
+    assert "own --stream" in capsys.readouterr().err

@@ -1,0 +1,124 @@
+"""Team camera calibration: each robot's colour offset from the topics the matching put together, label-free.
+
+A camera's white balance and exposure add a per-channel constant to every pixel's log intensity (its gamma, near
+the mission's brightness, mostly another constant: data/cameras.py). Within one robot the words stay consistent,
+so its topics still find their partners on other robots; the same terrain's mean log colour then differs between
+them by the cameras' offsets. Given each robot's mean log colour per topic (models/topic_colours.py: 3 floats a
+topic, no image leaves the robot), the node fits, per channel, a log colour per team label and an offset per robot
+by weighted least squares. Only robots linked through shared labels are comparable, so each connected group of
+robots keeps its own mean (offsets sum to zero within it) and a robot that shares no label keeps its camera. The
+robots then run again with their frames corrected before the CNN (PhotometricConfig.camera_offsets), so the visual
+words agree too, which no translation of the words can do (docs/decisions/colour-translation.md); why these
+settings: docs/decisions/team-calibration.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from data.types import Frame
+from eval.fusion import matched_tables
+from models.photometric import PhotometricConfig, normalise_frames
+from models.topic_colours import topic_log_colours
+from train.config import RobotConfig
+from train.snapshot import Snapshot
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    passes: int = 2             # runs with corrected cameras after the first (0: off); each pass refits what is left
+    tolerance: float = 0.15     # log units: a robot whose every channel's offset is within this keeps its camera
+    min_pixels: int = 200       # a robot's label with fewer sampled pixels gives no evidence
+    prior: float = 0.01         # ridge on each offset, as a share of the robot's pixels: keeps the fit defined
+
+    def __post_init__(self):
+        if not (isinstance(self.passes, int) and 0 <= self.passes <= 5):
+            raise ValueError(f"CalibrationConfig.passes must be an int in [0, 5], got {self.passes!r}")
+        if not (isinstance(self.tolerance, (int, float)) and 0.0 <= self.tolerance <= 1.0):
+            raise ValueError(f"CalibrationConfig.tolerance must be in [0, 1] (log units), got {self.tolerance!r}")
+        if not (isinstance(self.min_pixels, int) and self.min_pixels >= 1):
+            raise ValueError(f"CalibrationConfig.min_pixels must be a positive int, got {self.min_pixels!r}")
+        if not (isinstance(self.prior, (int, float)) and 0.0 < self.prior <= 10.0):
+            raise ValueError(f"CalibrationConfig.prior must be in (0, 10], got {self.prior!r}")
+
+
+def label_colours(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(R, m, 3) each robot's mean log colour per global label and (R, m) its pixels, from its topics' (K, 3) means,
+    (K,) pixels and (K,) topic → label table (−1: no label)."""
+    m = max((int(t.max()) + 1 for t in tables if len(t)), default=0)
+    M, W = np.zeros((len(tables), m, 3)), np.zeros((len(tables), m))
+    for i, (c, n, t) in enumerate(zip(colours, pixels, tables)):
+        keep = (t >= 0) & (n > 0)
+        np.add.at(M[i], t[keep], c[keep] * n[keep, None])
+        np.add.at(W[i], t[keep], n[keep])
+    return M / np.maximum(W, 1.0)[:, :, None], W
+
+
+def linked_groups(W: np.ndarray) -> np.ndarray:
+    """(R,) the connected group of each robot in the robots–labels graph of W > 0 (−1: a robot sharing no label)."""
+    R, m = W.shape
+    r, l = np.nonzero(W > 0)
+    g = coo_matrix((np.ones(len(r)), (r, R + l)), shape=(R + m, R + m))
+    _, comp = connected_components(g, directed=False)
+    out = comp[:R].copy()
+    linked = np.isin(np.arange(R), r)
+    sizes = np.bincount(out[linked], minlength=comp.max() + 1)
+    out[~linked | (sizes[out] < 2)] = -1
+    return out
+
+
+def fit_offsets(M: np.ndarray, W: np.ndarray, prior: float) -> np.ndarray:
+    """(R, 3) per-robot log offsets minimising Σ W (M − μ_label − b_robot)² + prior Σ_r W_r b_r², each linked
+    group re-centred to mean zero (the fit fixes only differences within it); 0 for unlinked robots."""
+    R, m = W.shape
+    A = np.zeros((R + m, R + m))
+    A[:R, :R] = np.diag(W.sum(axis=1) * (1.0 + prior))
+    A[R:, R:] = np.diag(W.sum(axis=0) + 1e-9)
+    A[:R, R:], A[R:, :R] = W, W.T
+    rhs = np.concatenate([np.einsum("rl,rlc->rc", W, M), np.einsum("rl,rlc->lc", W, M)])
+    b = np.linalg.lstsq(A, rhs, rcond=None)[0][:R]
+    groups = linked_groups(W)
+    for g in np.unique(groups[groups >= 0]):
+        b[groups == g] -= b[groups == g].mean(axis=0)
+    b[groups < 0] = 0.0
+    return b
+
+
+def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
+                   cfg: CalibrationConfig) -> np.ndarray:
+    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract."""
+    M, W = label_colours(colours, pixels, tables)
+    W = np.where(W >= cfg.min_pixels, W, 0.0)
+    W[:, (W > 0).sum(axis=0) < 2] = 0.0            # a label only one robot holds compares no cameras
+    b = fit_offsets(M, W, cfg.prior) if W.size else np.zeros((len(tables), 3))
+    b[np.abs(b).max(axis=1) <= cfg.tolerance] = 0.0
+    return b
+
+
+def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Mapping[str, Snapshot],
+                 robot: RobotConfig, cfg: CalibrationConfig) -> dict[str, np.ndarray]:
+    """Each robot's log colour offset left after a pass: its topic colours from its own frames as it saw them (its
+    photometric step), its topics matched as the fusion matches them. frames, snaps: by robot name."""
+    names = sorted(snaps)
+    stats = [topic_log_colours(normalise_frames(frames[n](), robot.photometric), snaps[n].local_map.cell_ids,
+                               snaps[n].local_map.labels(), snaps[n].descriptor.num_topics, robot.cells)
+             for n in names]
+    b = camera_offsets([c for c, _ in stats], [k for _, k in stats], matched_tables([snaps[n] for n in names]), cfg)
+    return dict(zip(names, b))
+
+
+def with_offsets(ph: PhotometricConfig, offsets: Mapping[str, np.ndarray]) -> PhotometricConfig:
+    """The photometric step with these streams' log colour offsets subtracted first (none: ph itself)."""
+    if not offsets:
+        return ph
+    return replace(ph, camera_offsets=tuple((s, *(round(float(x), 4) for x in d)) for s, d in sorted(offsets.items())))
+
+
+def added(offsets: Mapping[str, np.ndarray], step: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The offsets after one more pass's fit (a pass fits what is left on frames already corrected)."""
+    return {s: offsets.get(s, np.zeros(3)) + d for s, d in step.items()}
