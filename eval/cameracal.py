@@ -113,10 +113,13 @@ def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Map
 
 
 def with_offsets(ph: PhotometricConfig, offsets: Mapping[str, np.ndarray]) -> PhotometricConfig:
-    """The photometric step with these streams' log colour offsets subtracted first (none: ph itself)."""
+    """The photometric step with these streams' log colour offsets subtracted first (none: ph itself), each held
+    within the step's bound on a correction (log max_gain): passes that add up never ask for more."""
     if not offsets:
         return ph
-    return replace(ph, camera_offsets=tuple((s, *(round(float(x), 4) for x in d)) for s, d in sorted(offsets.items())))
+    bound = np.floor(np.log(ph.max_gain) * 1e4) / 1e4   # rounded to 4 places, still within the bound
+    return replace(ph, camera_offsets=tuple((s, *(round(float(np.clip(x, -bound, bound)), 4) for x in d))
+                                            for s, d in sorted(offsets.items())))
 
 
 def added(offsets: Mapping[str, np.ndarray], step: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

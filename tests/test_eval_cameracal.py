@@ -7,7 +7,7 @@ import pytest
 
 import eval.runcache as runcache
 from data.types import Camera, Frame
-from eval.cameracal import CalibrationConfig, camera_offsets, fit_offsets, label_colours, linked_groups
+from eval.cameracal import CalibrationConfig, camera_offsets, fit_offsets, label_colours, linked_groups, with_offsets
 from eval.runcache import RunConfig, train_dataset
 from models.cells import cell_keys, pack_cells
 from models.photometric import LOG_LEVELS, PhotometricConfig, normalise_frames, offset_luts
@@ -96,6 +96,8 @@ def test_camera_offsets_correct_their_own_stream_only():
             PhotometricConfig(camera_offsets=bad)
     with pytest.raises(ValueError, match="passes"):
         CalibrationConfig(passes=-1)
+    held = with_offsets(PhotometricConfig(), {"r00": np.array([2.0, -0.2, -3.0])})   # passes that added up
+    assert held.camera_offsets == (("r00", 1.3862, -0.2, -1.3862),)
 
 
 def test_train_dataset_runs_a_pass_per_correction_and_stops_when_nothing_is_left(monkeypatch, tmp_path):
