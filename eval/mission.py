@@ -142,9 +142,10 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     seconds: dict[str, float] = {"vocabulary": 0.0, "robots": 0.0}
     robots = _mission_robots(datasets)
     passes = cfg.runs.calibration.passes
-    if passes and len({r.stream for r in robots}) < len(robots):
-        raise ValueError("the team calibration corrects each camera by its stream's name, and two datasets share "
-                         "one: import each robot with its own --stream (or set runs.calibration.passes=0)")
+    if passes and len({r.stream for r in robots}) < len(robots):   # it corrects each camera by its stream's name
+        progress("team calibration skipped: two datasets have a stream of the same name (import each robot with "
+                 "its own --stream to have their cameras calibrated)")
+        passes = 0
     offsets: dict[str, np.ndarray] = {}
     for p in range(passes + 1):
         pcfg = replace(cfg, runs=with_camera_offsets(cfg.runs, offsets))
@@ -171,6 +172,7 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     mission.report = _mission_report(mission, datasets, team, pcfg, seconds)
     mission.report["camera_offsets"] = {r.name: [round(float(x), 4) for x in offsets.get(r.stream, np.zeros(3))]
                                         for r in robots}
+    mission.report["calibration_passes"] = passes   # 0 where it was off or skipped
     _write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
     atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))

@@ -109,5 +109,6 @@ def test_the_team_calibration_corrects_a_mismatched_camera_in_a_second_pass(tmp_
     shutil.copytree(tmp_path / "ds", tmp_path / "ds2")
     twice = ["--dataset", str(tmp_path / "ds"), str(tmp_path / "ds2"), "--out", str(tmp_path / "o2"),
              "--set", "runs.calibration.passes=1"]
-    assert shoal_map.main(twice) == 2                      # two datasets' streams share names: corrected by name
-    assert "own --stream" in capsys.readouterr().err
+    assert shoal_map.main(twice) == 0                      # two datasets' streams share names: corrected by name,
+    assert "team calibration skipped" in capsys.readouterr().out   # so the mission maps without it
+    assert json.loads((tmp_path / "o2" / "report.json").read_text())["calibration_passes"] == 0
