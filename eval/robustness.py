@@ -2,9 +2,10 @@
 
 For each world (env, imagery, seed), layout (the robots' parts disjoint or overlapping: data/paths.py), navigation
 drift level and camera variant (camera mismatch, a share of low-resolution cameras) the world is rendered once
-(data/cameras.py), every robot trained once per photometric setting (cached runs), and the recommended method (the
-flow-back) over the whole team and the single robot are scored against the true ground truth, where the team
-believes each cell is. The command: eval/tools/robustness.py.
+(data/cameras.py), every robot trained once per photometric setting (cached runs; with the team camera calibration,
+on by default, again on corrected frames: eval/cameracal.py), and the recommended method (the flow-back) over the
+whole team and the single robot are scored against the true ground truth, where the team believes each cell is.
+Each row keeps the offsets the calibration subtracted. The command: eval/tools/robustness.py.
 """
 from __future__ import annotations
 
@@ -98,7 +99,8 @@ def photometric_for(mode: str, spread: CameraSpread, width: int, cfg: SweepConfi
 
 def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig,
                   progress: Callable[[str], None], single: bool = True, fusion: FusionConfig = FusionConfig()) -> dict:
-    """{"flowback": AMI of the whole team's fused map, "single": the single robot's AMI (None: not run)}."""
+    """{"flowback": AMI of the whole team's fused map, "single": the single robot's AMI (None: not run),
+    "camera_offsets": stream → the log colour offsets the team calibration subtracted (empty: none)}."""
     cfg = ExperimentConfig(ProtocolConfig(trials=1, methods=(FLOWBACK,), fusion=fusion),
                            replace(runs, robot=replace(runs.robot, photometric=photometric)))
     check_colour_bins(cfg)
@@ -107,13 +109,14 @@ def score_variant(dataset: Path, photometric: PhotometricConfig, runs: RunConfig
     team = team_inputs(trained, cfg)
     fusion = cfg.protocol.fusion
     return {FLOWBACK: score_method(team, sorted(team.final), FLOWBACK, gt, fusion),
-            "single": score_method(team, [], "single", gt, fusion) if single else None}
+            "single": score_method(team, [], "single", gt, fusion) if single else None,
+            "camera_offsets": trained.camera_offsets}
 
 
 def run_sweep(worlds: list[World], cfg: SweepConfig, datasets: Path, out: Path,
               progress: Callable[[str], None] = print) -> dict:
-    """results.json's rows {world, variant, overlap, drift_pct, photometric, flowback, single}; written after every
-    row (resumable); then OUT/table.md and OUT/ami_vs_drift.png."""
+    """results.json's rows {world, variant, overlap, drift_pct, photometric, flowback, single, camera_offsets};
+    written after every row (resumable); then OUT/table.md and OUT/ami_vs_drift.png."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     rows = json.loads(path.read_text())["rows"] if path.is_file() else []

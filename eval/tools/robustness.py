@@ -7,7 +7,8 @@ single robot.
 Renders each small world once per camera variant (none, mild, strong, a quarter of the team at half resolution,
 both), trains every robot once per photometric mode (runs cached under --runs), scores the flow-back over all 12
 robots and the single robot on the true ground truth, and writes OUT/results.json, OUT/table.md and
-OUT/ami_vs_drift.png. --drift and --overlap take several values: a row for each (layouts: data/paths.py).
+OUT/ami_vs_drift.png. --drift and --overlap take several values: a row for each (layouts: data/paths.py). The team
+camera calibration runs the robots again where their cameras differ (--set runs.calibration.passes=0: off).
 """
 from __future__ import annotations
 
