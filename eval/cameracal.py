@@ -14,7 +14,7 @@ settings: docs/decisions/team-calibration.md.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -26,6 +26,8 @@ from models.photometric import PhotometricConfig, normalise_frames
 from models.topic_colours import topic_log_colours
 from train.config import RobotConfig
 from train.snapshot import Snapshot
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,20 @@ def with_offsets(ph: PhotometricConfig, offsets: Mapping[str, np.ndarray]) -> Ph
                                             for s, d in sorted(offsets.items())))
 
 
-def added(offsets: Mapping[str, np.ndarray], step: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The offsets after one more pass's fit (a pass fits what is left on frames already corrected)."""
-    return {s: offsets.get(s, np.zeros(3)) + d for s, d in step.items()}
+def calibration_passes(run_pass: Callable[[dict, int], T], fit: Callable[[T, dict], dict[str, np.ndarray]],
+                       passes: int, progress: Callable[[str], None], name: str = "") -> tuple[T, dict]:
+    """(the last pass's result, the offsets it ran with). run_pass(offsets, p) runs the robots of pass p with these
+    offsets; fit(result, offsets) gives each camera's step left, by the same keys (0: nothing to correct). A pass
+    fits what is left on frames already corrected, so the steps add up; it stops when no camera moves."""
+    offsets: dict[str, np.ndarray] = {}
+    for p in range(passes + 1):
+        result = run_pass(offsets, p)
+        if p == passes:
+            break
+        step = fit(result, offsets)
+        moved = sorted(s for s, d in step.items() if np.any(d))
+        progress(f"{name}team calibration pass {p + 1}: {len(moved)} of {len(step)} cameras to correct {moved or ''}")
+        if not moved:
+            break
+        offsets = {s: offsets.get(s, np.zeros(3)) + d for s, d in step.items()}
+    return result, offsets

@@ -27,7 +27,7 @@ import numpy as np
 from data.atomic_files import atomic_write
 from data.dataset import StreamDataset, read_info, read_poses
 from eval.bandwidth import exchange_bytes
-from eval.cameracal import added, team_offsets
+from eval.cameracal import calibration_passes, team_offsets
 from eval.codehash import code_version
 from eval.figures import plot_fused_map
 from eval.fusion import FusedMap, team_topics
@@ -146,24 +146,22 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
         progress("team calibration skipped: two datasets have a stream of the same name (import each robot with "
                  "its own --stream to have their cameras calibrated)")
         passes = 0
-    offsets: dict[str, np.ndarray] = {}
-    for p in range(passes + 1):
+    stream = {r.name: r.stream for r in robots}
+    frames = {r.name: (lambda r=r: itertools.islice(StreamDataset(r.dataset, r.stream, load_labels=False),
+                                                    cfg.runs.max_frames)) for r in robots}
+
+    def run_pass(offsets: dict, p: int):
         pcfg = replace(cfg, runs=with_camera_offsets(cfg.runs, offsets))
         rdir = out / ("robots" if p == 0 else f"robots-pass{p}")
-        snaps = _robots_pass(datasets, robots, rdir, pcfg, progress, seconds)
-        if p == passes:
-            break
+        return _robots_pass(datasets, robots, rdir, pcfg, progress, seconds), rdir, pcfg
+
+    def fit(result, offsets: dict) -> dict:
         t = time.perf_counter()
-        frames = {r.name: (lambda r=r: itertools.islice(StreamDataset(r.dataset, r.stream, load_labels=False),
-                                                        cfg.runs.max_frames)) for r in robots}
-        step = team_offsets(frames, snaps, pcfg.runs.robot, cfg.runs.calibration)
+        step = team_offsets(frames, result[0], result[2].runs.robot, cfg.runs.calibration)
         seconds["calibration"] = seconds.get("calibration", 0.0) + time.perf_counter() - t
-        moved = [n for n, d in step.items() if np.any(d)]
-        progress(f"team calibration pass {p + 1}: {len(moved)} of {len(step)} cameras to correct {moved or ''}")
-        if not moved:
-            break
-        stream = {r.name: r.stream for r in robots}
-        offsets = added(offsets, {stream[n]: d for n, d in step.items()})
+        return {stream[n]: d for n, d in step.items()}
+
+    (snaps, rdir, pcfg), offsets = calibration_passes(run_pass, fit, passes, progress)
     t = time.perf_counter()
     every_cell, team_labels, team = _fuse_mission(snaps, rdir, pcfg)
     seconds["fusion"] = time.perf_counter() - t

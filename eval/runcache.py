@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from data.dataset import iter_frames, read_info
 from data.types import Frame
-from eval.cameracal import CalibrationConfig, added, team_offsets, with_offsets
+from eval.cameracal import CalibrationConfig, calibration_passes, team_offsets, with_offsets
 from eval.codehash import code_version
 from eval.tasks import Task, run_tasks, worker_count
 from models.cell_counts import CellMap
@@ -171,21 +171,13 @@ def train_dataset(dataset: Path, cfg: RunConfig, progress: Callable[[str], None]
                   with_single: bool = True) -> DatasetRuns:
     """Every robot of the dataset (and the single-robot baseline) trained once, `workers` at a time; with the team
     calibration on, again with each robot's camera corrected while a pass finds a robot to correct."""
-    offsets: dict[str, np.ndarray] = {}
-    for p in range(cfg.calibration.passes + 1):
-        pcfg = with_camera_offsets(cfg, offsets)
-        last = p == cfg.calibration.passes
-        runs = _train_pass(dataset, pcfg, progress, with_single and last)
-        if last:
-            break
-        step = team_camera_offsets(dataset, runs, pcfg)
-        progress(f"{runs.name}: team calibration pass {p + 1}: {sum(bool(np.any(d)) for d in step.values())} of "
-                 f"{len(step)} cameras to correct")
-        if not any(np.any(d) for d in step.values()):
-            break
-        offsets = added(offsets, step)
+    passes = cfg.calibration.passes
+    runs, offsets = calibration_passes(
+        lambda offs, p: _train_pass(dataset, with_camera_offsets(cfg, offs), progress, with_single and p == passes),
+        lambda runs, offs: team_camera_offsets(dataset, runs, with_camera_offsets(cfg, offs)), passes, progress,
+        f"{Path(dataset).name}: ")
     if with_single and runs.single is None:   # the last pass found nothing to correct: its single robot too
-        runs = _train_pass(dataset, pcfg, progress, True)
+        runs = _train_pass(dataset, with_camera_offsets(cfg, offsets), progress, True)
     runs.camera_offsets = {s: tuple(round(float(x), 4) for x in d) for s, d in offsets.items()}
     return runs
 

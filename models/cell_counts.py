@@ -28,10 +28,10 @@ class CellCounts:
     counts: sp.csr_matrix
 
 
-def _words_to_world(words: Words, frame: Frame, cfg: CellConfig) -> tuple[np.ndarray, np.ndarray]:
-    """World points of each word's pixel and the mask of words with usable depth."""
-    xyz, valid = backproject(frame.depth, frame.camera, frame.pose, words.pixels)
-    u, v = pixel_index(words.pixels, frame.camera)   # the pixel backproject read each word's depth from
+def pixels_to_world(pixels: np.ndarray, frame: Frame, cfg: CellConfig) -> tuple[np.ndarray, np.ndarray]:
+    """World points of pixel centres (N, 2) and the mask of those with usable depth (the cells' depth limits)."""
+    xyz, valid = backproject(frame.depth, frame.camera, frame.pose, pixels)
+    u, v = pixel_index(pixels, frame.camera)   # the pixel backproject read each one's depth from
     z = frame.depth[v, u]
     valid &= (z >= cfg.min_depth) & (z <= cfg.max_depth)
     return xyz, valid
@@ -49,7 +49,7 @@ def count_frame_words(words: Words, frame: Frame, vocab_size: int, cfg: CellConf
         raise ValueError(f"frame {frame.stream}:{frame.index}: pose has non-finite values")
     if len(words.ids) and (words.ids.min() < 0 or words.ids.max() >= vocab_size):
         raise ValueError(f"frame {frame.stream}:{frame.index}: word ids outside [0, {vocab_size})")
-    xyz, valid = _words_to_world(words, frame, cfg)
+    xyz, valid = pixels_to_world(words.pixels, frame, cfg)
     ids = pack_cells(cell_keys(xyz[valid], cfg.cell_size))
     uniq, inv = np.unique(ids, return_inverse=True)
     w = np.ones(len(inv), np.float32) if words.weights is None else words.weights[valid].astype(np.float32)

@@ -10,9 +10,9 @@ from typing import Iterable
 
 import numpy as np
 
-from data.geometry import backproject, pixel_grid, pixel_index
+from data.geometry import pixel_grid, pixel_index
 from data.types import Frame
-from models.cell_counts import CellConfig
+from models.cell_counts import CellConfig, pixels_to_world
 from models.cells import cell_keys, pack_cells
 from models.photometric import LOG_LEVELS
 
@@ -31,10 +31,8 @@ def topic_log_colours(frames: Iterable[Frame], cell_ids: np.ndarray, topics: np.
         if fr.rgb is None or fr.depth is None:
             continue
         uv = pixel_grid(fr.camera, stride)
-        xyz, valid = backproject(fr.depth, fr.camera, fr.pose, uv)
+        xyz, valid = pixels_to_world(uv, fr, cells)
         u, v = pixel_index(uv, fr.camera)
-        z = fr.depth[v, u]
-        valid &= (z >= cells.min_depth) & (z <= cells.max_depth)
         ids = pack_cells(cell_keys(xyz[valid], cells.cell_size))
         at = np.minimum(np.searchsorted(ids_sorted, ids), max(len(ids_sorted) - 1, 0))
         known = (ids_sorted[at] == ids) if len(ids_sorted) else np.zeros(len(ids), bool)
