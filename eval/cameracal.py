@@ -1,15 +1,18 @@
-"""Team camera calibration: each robot's colour offset from the topics the matching put together, label-free.
+"""Team camera calibration: each robot's colour offset from the topics the matching put together and from the places
+robots both saw, label-free.
 
 A camera's white balance and exposure add a per-channel constant to every pixel's log intensity (its gamma, near
 the mission's brightness, mostly another constant: data/cameras.py). Within one robot the words stay consistent,
 so its topics still find their partners on other robots; the same terrain's mean log colour then differs between
 them by the cameras' offsets. Given each robot's mean log colour per topic (models/topic_colours.py: 3 floats a
 topic, no image leaves the robot), the node fits, per channel, a log colour per team label and an offset per robot
-by weighted least squares. Only robots linked through shared labels are comparable, so each connected group of
-robots keeps its own mean (offsets sum to zero within it) and a robot that shares no label keeps its camera. The
-robots then run again with their frames corrected before the CNN (PhotometricConfig.camera_offsets), so the visual
-words agree too, which no translation of the words can do (docs/decisions/colour-translation.md); why these
-settings: docs/decisions/team-calibration.md.
+by weighted least squares. Where robots' maps overlap, each world cell both saw is one more "label" of one place
+and one terrain, flat-fielded for where in the image it was seen; such cells outweigh the labels, which then only
+link the robots the cells leave apart. Only linked robots are comparable, so each connected group of robots keeps
+its own mean (offsets sum to zero within it) and a robot linked to no one keeps its camera. The robots then run
+again with their frames corrected before the CNN (PhotometricConfig.camera_offsets), so the visual words agree
+too, which no translation of the words can do (docs/decisions/colour-translation.md); why these settings:
+docs/decisions/team-calibration.md.
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from scipy.sparse.csgraph import connected_components
 from data.types import Frame
 from eval.fusion import matched_tables
 from models.photometric import PhotometricConfig, normalise_frames
-from models.topic_colours import topic_log_colours
+from models.topic_colours import cell_log_colours, topic_means
 from train.config import RobotConfig
 from train.snapshot import Snapshot
 
@@ -36,6 +39,7 @@ class CalibrationConfig:
     tolerance: float = 0.15     # log units: a robot whose every channel's offset is within this keeps its camera
     min_pixels: int = 200       # a robot's label with fewer sampled pixels gives no evidence
     prior: float = 0.01         # ridge on each offset, as a share of the robot's pixels: keeps the fit defined
+    cell_pixels: int = 50       # a robot's pixels in a world cell another robot saw too that compare them (0: off)
 
     def __post_init__(self):
         if not (isinstance(self.passes, int) and 0 <= self.passes <= 5):
@@ -44,6 +48,8 @@ class CalibrationConfig:
             raise ValueError(f"CalibrationConfig.tolerance must be in [0, 1] (log units), got {self.tolerance!r}")
         if not (isinstance(self.min_pixels, int) and self.min_pixels >= 1):
             raise ValueError(f"CalibrationConfig.min_pixels must be a positive int, got {self.min_pixels!r}")
+        if not (isinstance(self.cell_pixels, int) and self.cell_pixels >= 0):
+            raise ValueError(f"CalibrationConfig.cell_pixels must be an int >= 0, got {self.cell_pixels!r}")
         if not (isinstance(self.prior, (int, float)) and 0.0 < self.prior <= 10.0):
             raise ValueError(f"CalibrationConfig.prior must be in (0, 10], got {self.prior!r}")
 
@@ -76,14 +82,15 @@ def linked_groups(W: np.ndarray) -> np.ndarray:
 
 def fit_offsets(M: np.ndarray, W: np.ndarray, prior: float) -> np.ndarray:
     """(R, 3) per-robot log offsets minimising Σ W (M − μ_label − b_robot)² + prior Σ_r W_r b_r², each linked
-    group re-centred to mean zero (the fit fixes only differences within it); 0 for unlinked robots."""
+    group re-centred to mean zero (the fit fixes only differences within it); 0 for unlinked robots. The labels'
+    colours are eliminated first (their normal equations are diagonal), so the system is R × R however many
+    labels and shared cells there are."""
     R, m = W.shape
-    A = np.zeros((R + m, R + m))
-    A[:R, :R] = np.diag(W.sum(axis=1) * (1.0 + prior))
-    A[R:, R:] = np.diag(W.sum(axis=0) + 1e-9)
-    A[:R, R:], A[R:, :R] = W, W.T
-    rhs = np.concatenate([np.einsum("rl,rlc->rc", W, M), np.einsum("rl,rlc->lc", W, M)])
-    b = np.linalg.lstsq(A, rhs, rcond=None)[0][:R]
+    wl = W.sum(axis=0) + 1e-9
+    V = W / wl                                              # each label's colour is its robots' weighted mean
+    A = np.diag(W.sum(axis=1) * (1.0 + prior)) - V @ W.T
+    rhs = np.einsum("rl,rlc->rc", W, M) - V @ np.einsum("rl,rlc->lc", W, M)
+    b = np.linalg.lstsq(A, rhs, rcond=None)[0]
     groups = linked_groups(W)
     for g in np.unique(groups[groups >= 0]):
         b[groups == g] -= b[groups == g].mean(axis=0)
@@ -91,12 +98,43 @@ def fit_offsets(M: np.ndarray, W: np.ndarray, prior: float) -> np.ndarray:
     return b
 
 
+def shared_cells(cell_ids: Sequence[np.ndarray], means: Sequence[np.ndarray], pixels: Sequence[np.ndarray],
+                 min_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R, c, 3) each robot's mean log colour and (R, c) its pixels at the c world cells that at least two robots
+    saw with `min_pixels` each: one place, one terrain, so the colours differ by the cameras alone. Per robot:
+    its map's cell ids (M,), their (M, 3) mean log colours and (M,) pixels (models/topic_colours.py)."""
+    R = len(cell_ids)
+    if any(len(np.unique(c)) != len(c) for c in cell_ids):
+        raise ValueError("camera calibration: a robot's map lists a cell twice")
+    rows = [np.nonzero(np.asarray(p) >= max(min_pixels, 1))[0] for p in pixels]
+    ids = np.concatenate([np.asarray(c, np.int64)[r] for c, r in zip(cell_ids, rows)] + [np.zeros(0, np.int64)])
+    robot = np.repeat(np.arange(R), [len(r) for r in rows])
+    colour = np.concatenate([np.asarray(m)[r] for m, r in zip(means, rows)] + [np.zeros((0, 3))])
+    weight = np.concatenate([np.asarray(p)[r] for p, r in zip(pixels, rows)] + [np.zeros(0)])
+    _, col, seen = np.unique(ids, return_inverse=True, return_counts=True)
+    shared = seen >= 2
+    keep = shared[col]
+    at = (np.cumsum(shared) - 1)[col[keep]]
+    M, W = np.zeros((R, int(shared.sum()), 3)), np.zeros((R, int(shared.sum())))
+    M[robot[keep], at], W[robot[keep], at] = colour[keep], weight[keep]
+    return M, W
+
+
+# What a label's pixel weighs beside a shared cell's: a matched label's colour mixes whatever terrain each robot's
+# topic holds, a shared cell is one place (fit error 0.03–0.06 from cells, 0.19–0.27 from labels, in brightness:
+# docs/decisions/team-calibration.md).
+LABELS_BESIDE_CELLS = 1e-3
+
+
 def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
-                   cfg: CalibrationConfig) -> np.ndarray:
-    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract."""
+                   cfg: CalibrationConfig, cells: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract.
+    `cells`: the shared cells' (R, c, 3) colours and (R, c) pixels (shared_cells), fitted alongside the labels."""
     M, W = label_colours(colours, pixels, tables)
     W = np.where(W >= cfg.min_pixels, W, 0.0)
     W[:, (W > 0).sum(axis=0) < 2] = 0.0            # a label only one robot holds compares no cameras
+    if cells is not None and cells[1].size:      # the labels then only link what the cells leave apart
+        M, W = np.concatenate([M, cells[0]], axis=1), np.concatenate([W * LABELS_BESIDE_CELLS, cells[1]], axis=1)
     b = fit_offsets(M, W, cfg.prior) if W.size else np.zeros((len(tables), 3))
     b[np.abs(b).max(axis=1) <= cfg.tolerance] = 0.0
     return b
@@ -104,13 +142,19 @@ def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], 
 
 def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Mapping[str, Snapshot],
                  robot: RobotConfig, cfg: CalibrationConfig) -> dict[str, np.ndarray]:
-    """Each robot's log colour offset left after a pass: its topic colours from its own frames as it saw them (its
-    photometric step), its topics matched as the fusion matches them. frames, snaps: by robot name."""
+    """Each robot's log colour offset left after a pass: its cells' and topics' colours from its own frames as it
+    saw them (its photometric step), its topics matched as the fusion matches them, and the cells robots share
+    (where their maps overlap). frames, snaps: by robot name."""
     names = sorted(snaps)
-    stats = [topic_log_colours(normalise_frames(frames[n](), robot.photometric), snaps[n].local_map.cell_ids,
-                               snaps[n].local_map.labels(), snaps[n].descriptor.num_topics, robot.cells)
-             for n in names]
-    b = camera_offsets([c for c, _ in stats], [k for _, k in stats], matched_tables([snaps[n] for n in names]), cfg)
+    maps = [snaps[n].local_map for n in names]
+    per_cell = [cell_log_colours(normalise_frames(frames[n](), robot.photometric), m.cell_ids, robot.cells)
+                for n, m in zip(names, maps)]
+    per_topic = [topic_means(c, k, m.labels(), snaps[n].descriptor.num_topics)
+                 for n, m, (c, k, _) in zip(names, maps, per_cell)]
+    cells = shared_cells([m.cell_ids for m in maps], [c - f for c, _, f in per_cell], [k for _, k, _ in per_cell],
+                         cfg.cell_pixels) if cfg.cell_pixels else None
+    b = camera_offsets([c for c, _ in per_topic], [k for _, k in per_topic],
+                       matched_tables([snaps[n] for n in names]), cfg, cells)
     return dict(zip(names, b))
 
 

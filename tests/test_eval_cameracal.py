@@ -1,5 +1,6 @@
-"""The team camera calibration: offsets recovered from matched topics' colours, groups kept apart, the robots'
-topic colours from their frames, the frames corrected per stream, and the passes of train_dataset."""
+"""The team camera calibration: offsets recovered from matched topics' colours and from the cells robots share,
+groups kept apart, the robots' cell and topic colours from their frames (flat-fielded), the frames corrected per
+stream, and the passes of train_dataset."""
 from dataclasses import replace
 
 import numpy as np
@@ -7,11 +8,12 @@ import pytest
 
 import eval.runcache as runcache
 from data.types import Camera, Frame
-from eval.cameracal import CalibrationConfig, camera_offsets, fit_offsets, label_colours, linked_groups, with_offsets
+from eval.cameracal import (CalibrationConfig, camera_offsets, fit_offsets, label_colours, linked_groups, shared_cells,
+                            with_offsets)
 from eval.runcache import RunConfig, train_dataset
 from models.cells import cell_keys, pack_cells
 from models.photometric import LOG_LEVELS, PhotometricConfig, normalise_frames, offset_luts
-from models.topic_colours import topic_log_colours
+from models.topic_colours import cell_log_colours, topic_log_colours
 
 RNG = np.random.default_rng(3)
 
@@ -82,6 +84,36 @@ def test_topic_colours_are_the_mean_log_colour_of_each_topics_cells():
     assert not n0.any() and not none.any()
     with pytest.raises(ValueError, match="topics outside"):
         topic_log_colours([fr], floor, topics + 2, 3)
+
+
+def test_shared_cells_link_robots_the_labels_leave_apart_and_outweigh_the_labels():
+    ids = [np.array([5, 1, 2, 9]), np.array([2, 7, 1]), np.array([8, 9])]
+    true_b = [np.array([0.2, 0.0, -0.1]), np.array([-0.2, 0.1, 0.0]), np.array([0.0, -0.1, 0.1])]
+    place = {1: -1.0, 2: -0.5, 5: -0.7, 7: -0.9, 8: -1.2, 9: -0.8}
+    means = [np.array([place[c] + b for c in i]) for i, b in zip(ids, true_b)]
+    pixels = [np.full(len(i), 100.0) for i in ids]
+    pixels[0][3] = 10.0                                      # robot 0 saw cell 9 too little: robot 2 shares none
+    M, W = shared_cells(ids, means, pixels, min_pixels=50)
+    assert M.shape == (3, 2, 3) and (W > 0).sum(axis=0).tolist() == [2, 2] and not W[2].any()
+    assert np.allclose(M[0, 0], place[1] + true_b[0]) and np.allclose(M[1, 1], place[2] + true_b[1])
+    # one label of 50× their shared pixels, held by robots 0 and 1, says the opposite offsets: the cells decide
+    colours = [np.array([[-1.0, -1.0, -1.0]]) + d for d in (-true_b[0], -true_b[1], np.zeros(3))]
+    tables = [np.array([0]), np.array([0]), np.array([-1])]
+    b = camera_offsets(colours, [np.array([1e4])] * 3, tables, CalibrationConfig(tolerance=0.0, prior=1e-6), (M, W))
+    assert np.allclose(b[:2], np.array(true_b[:2]) - np.mean(true_b[:2], axis=0), atol=0.02) and not b[2].any()
+    with pytest.raises(ValueError, match="twice"):
+        shared_cells([np.array([1, 1])], [np.zeros((2, 3))], [np.ones(2)], 1)
+
+
+def test_cell_colours_are_flat_fielded_by_the_streams_own_light_fall_off():
+    fr = _flat_frame((120, 120, 120))
+    fr.rgb[:, 16:] = 60                                       # the image's right half half as bright, every frame
+    floor = np.unique(pack_cells(cell_keys(np.array([[x, y, 0.4] for x in np.arange(0.0, 10.0, 0.1)
+                                                        for y in np.arange(0.0, 10.0, 0.1)]), 0.8)))
+    means, n, field = cell_log_colours([fr], floor, regions=(1, 2))
+    seen = n > 0
+    assert seen.sum() > 1 and np.ptp(means[seen, 0]) > 0.5              # raw: bright and dark cells
+    assert np.ptp((means - field)[seen, 0]) < 1e-6                      # flat-fielded: one floor, one colour
 
 
 def test_camera_offsets_correct_their_own_stream_only():

@@ -89,13 +89,14 @@ def test_a_robot_failing_on_a_worker_is_a_message_naming_it(mission, tmp_path, c
 
 
 def test_the_team_calibration_corrects_a_mismatched_camera_in_a_second_pass(tmp_path, capsys):
-    """Two robots over the same floor, one camera 15 % stronger in red: the pass finds that offset between them."""
+    """Two robots over the same floor, one camera 35 % stronger in red: their topics match none of each other's,
+    and the cells they share give the offset between them."""
     from dataclasses import replace
     from data.dataset import write_dataset
     from data.simulate import simulate_streams
     s = simulate_streams(WorldConfig(env=1, preset="small", seed=5, size_m=24.0), 4, 10)["r00"]
     frames = [s.frame(i) for i in range(10)]
-    red = [replace(f, stream="r01", rgb=np.clip(f.rgb * np.array([1.15, 1.0, 1.0]), 0, 255).astype(np.uint8))
+    red = [replace(f, stream="r01", rgb=np.clip(f.rgb * np.array([1.35, 1.0, 1.0]), 0, 255).astype(np.uint8))
            for f in frames]
     write_dataset(tmp_path / "ds", {"r00": frames, "r01": red}, classes=["c"] * 8)
     argv = ["--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--workers", "1",
@@ -103,7 +104,7 @@ def test_the_team_calibration_corrects_a_mismatched_camera_in_a_second_pass(tmp_
     assert shoal_map.main(argv) == 0
     off = json.loads((tmp_path / "out" / "report.json").read_text())["camera_offsets"]
     gap = np.subtract(off["r01"], off["r00"])
-    assert abs(gap[0] - np.log(1.15)) < 0.04 and np.abs(gap[1:]).max() < 0.03, off
+    assert abs(gap[0] - np.log(1.35)) < 0.03 and np.abs(gap[1:]).max() < 0.03, off
     assert (tmp_path / "out" / "robots-pass1" / "r01" / "DONE").is_file()
     assert "team calibration pass 1: 2 of 2 cameras" in capsys.readouterr().out
     shutil.copytree(tmp_path / "ds", tmp_path / "ds2")
