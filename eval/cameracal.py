@@ -126,22 +126,44 @@ def shared_cells(cell_ids: Sequence[np.ndarray], means: Sequence[np.ndarray], pi
 LABELS_BESIDE_CELLS = 1e-3
 
 
-def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
-                   cfg: CalibrationConfig, cells: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract.
-    `cells`: the shared cells' (R, c, 3) colours and (R, c) pixels (shared_cells), fitted alongside the labels."""
+def evidence(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
+             cfg: CalibrationConfig, cells: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(R, m, 3) colours and (R, m) weights the fit compares: each robot's matched labels (min_pixels, held by two
+    robots or more) and, given `cells` (shared_cells' (R, c, 3) colours and (R, c) pixels), the shared cells."""
     M, W = label_colours(colours, pixels, tables)
     W = np.where(W >= cfg.min_pixels, W, 0.0)
     W[:, (W > 0).sum(axis=0) < 2] = 0.0            # a label only one robot holds compares no cameras
     if cells is not None and cells[1].size:      # the labels then only link what the cells leave apart
         M, W = np.concatenate([M, cells[0]], axis=1), np.concatenate([W * LABELS_BESIDE_CELLS, cells[1]], axis=1)
-    b = fit_offsets(M, W, cfg.prior) if W.size else np.zeros((len(tables), 3))
+    return M, W
+
+
+def offsets_beyond_tolerance(M: np.ndarray, W: np.ndarray, cfg: CalibrationConfig) -> np.ndarray:
+    """(R, 3) the fitted offsets, 0 for a robot whose every channel is within the tolerance."""
+    b = fit_offsets(M, W, cfg.prior) if W.size else np.zeros((len(W), 3))
     b[np.abs(b).max(axis=1) <= cfg.tolerance] = 0.0
     return b
 
 
+def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
+                   cfg: CalibrationConfig, cells: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract.
+    `cells`: the shared cells' (R, c, 3) colours and (R, c) pixels (shared_cells), fitted alongside the labels."""
+    return offsets_beyond_tolerance(*evidence(colours, pixels, tables, cfg, cells), cfg)
+
+
+@dataclass(frozen=True)
+class TeamFit:
+    """One pass's fit: each robot's offset step (by name), its linked group (−1: compared with no one, so its
+    camera is kept) and how many world cells two robots or more compared."""
+    offsets: dict
+    groups: dict
+    shared_cells: int
+
+
 def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Mapping[str, Snapshot],
-                 robot: RobotConfig, cfg: CalibrationConfig) -> dict[str, np.ndarray]:
+                 robot: RobotConfig, cfg: CalibrationConfig) -> TeamFit:
     """Each robot's log colour offset left after a pass: its cells' and topics' colours from its own frames as it
     saw them (its photometric step), its topics matched as the fusion matches them, and the cells robots share
     (where their maps overlap). frames, snaps: by robot name."""
@@ -153,9 +175,10 @@ def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Map
                  for n, m, (c, k, _) in zip(names, maps, per_cell)]
     cells = shared_cells([m.cell_ids for m in maps], [c - f for c, _, f in per_cell], [k for _, k, _ in per_cell],
                          cfg.cell_pixels) if cfg.cell_pixels else None
-    b = camera_offsets([c for c, _ in per_topic], [k for _, k in per_topic],
-                       matched_tables([snaps[n] for n in names]), cfg, cells)
-    return dict(zip(names, b))
+    M, W = evidence([c for c, _ in per_topic], [k for _, k in per_topic], matched_tables([snaps[n] for n in names]),
+                    cfg, cells)
+    return TeamFit(dict(zip(names, offsets_beyond_tolerance(M, W, cfg))),
+                   dict(zip(names, (int(g) for g in linked_groups(W)))), 0 if cells is None else cells[1].shape[1])
 
 
 def with_offsets(ph: PhotometricConfig, offsets: Mapping[str, np.ndarray]) -> PhotometricConfig:

@@ -155,11 +155,14 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
         rdir = out / ("robots" if p == 0 else f"robots-pass{p}")
         return _robots_pass(datasets, robots, rdir, pcfg, progress, seconds), rdir, pcfg
 
+    last_fit: list = []
+
     def fit(result, offsets: dict) -> dict:
         t = time.perf_counter()
         step = team_offsets(frames, result[0], result[2].runs.robot, cfg.runs.calibration)
         seconds["calibration"] = seconds.get("calibration", 0.0) + time.perf_counter() - t
-        return {stream[n]: d for n, d in step.items()}
+        last_fit[:] = [step]
+        return {stream[n]: d for n, d in step.offsets.items()}
 
     (snaps, rdir, pcfg), offsets = calibration_passes(run_pass, fit, passes, progress)
     t = time.perf_counter()
@@ -171,6 +174,9 @@ def run_mission(datasets: list[Path], out: Path, cfg: MissionConfig = MissionCon
     mission.report["camera_offsets"] = {r.name: [round(float(x), 4) for x in offsets.get(r.stream, np.zeros(3))]
                                         for r in robots}
     mission.report["calibration_passes"] = passes   # 0 where it was off or skipped
+    # which robots the last fit could compare (−1: none, so that camera was kept) and over how many shared cells
+    mission.report["calibration_groups"] = last_fit[0].groups if last_fit else {}
+    mission.report["calibration_shared_cells"] = last_fit[0].shared_cells if last_fit else 0
     _write_outputs(mission, out)
     mission.report["seconds"]["outputs"] = round(time.perf_counter() - t, 2)
     atomic_write(out / "report.json", lambda p: p.write_text(json.dumps(mission.report, indent=1)))

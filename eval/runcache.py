@@ -198,4 +198,4 @@ def with_camera_offsets(cfg: RunConfig, offsets: dict[str, np.ndarray]) -> RunCo
 def team_camera_offsets(dataset: Path, runs: DatasetRuns, cfg: RunConfig) -> dict[str, np.ndarray]:
     """Each stream's log colour offset left after this pass (eval/cameracal.py)."""
     frames = {s: (lambda s=s: _stream_frames(dataset, s, cfg.max_frames, labels=False)) for s in runs.final}
-    return team_offsets(frames, runs.final, cfg.robot, cfg.calibration)
+    return team_offsets(frames, runs.final, cfg.robot, cfg.calibration).offsets

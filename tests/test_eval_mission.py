@@ -38,6 +38,7 @@ def test_the_fused_map_and_its_files(mission):
     assert report["bytes_per_exchange"]["up_per_robot"] > 0 and report["bytes_per_exchange"]["down_per_robot"] > 0
     assert set(report["seconds"]) == {"vocabulary", "robots", "calibration", "fusion", "outputs"}
     assert set(report["camera_offsets"]) == set(report["robots"])   # the team calibration's (on by default)
+    assert set(report["calibration_groups"]) == set(report["robots"]) and report["calibration_shared_cells"] >= 0
     assert 0.2 < report["ami"] <= 1.0            # the world has labels, so the map is scored
     assert (out / "fused.png").stat().st_size > 5000
     with np.load(out / "robots" / "r01" / "map.npz") as m:
@@ -105,6 +106,8 @@ def test_the_team_calibration_corrects_a_mismatched_camera_in_a_second_pass(tmp_
     off = json.loads((tmp_path / "out" / "report.json").read_text())["camera_offsets"]
     gap = np.subtract(off["r01"], off["r00"])
     assert abs(gap[0] - np.log(1.35)) < 0.03 and np.abs(gap[1:]).max() < 0.03, off
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["calibration_groups"] == {"r00": 0, "r01": 0} and report["calibration_shared_cells"] > 100
     assert (tmp_path / "out" / "robots-pass1" / "r01" / "DONE").is_file()
     assert "team calibration pass 1: 2 of 2 cameras" in capsys.readouterr().out
     shutil.copytree(tmp_path / "ds", tmp_path / "ds2")
