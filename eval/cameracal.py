@@ -139,18 +139,12 @@ def evidence(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables
     return M, W
 
 
-def offsets_beyond_tolerance(M: np.ndarray, W: np.ndarray, cfg: CalibrationConfig) -> np.ndarray:
-    """(R, 3) the fitted offsets, 0 for a robot whose every channel is within the tolerance."""
+def camera_offsets(M: np.ndarray, W: np.ndarray, cfg: CalibrationConfig) -> np.ndarray:
+    """(R, 3) each robot's log colour offset against its linked robots, from the evidence (M, W): what to
+    subtract; 0 for a robot whose every channel is within the tolerance."""
     b = fit_offsets(M, W, cfg.prior) if W.size else np.zeros((len(W), 3))
     b[np.abs(b).max(axis=1) <= cfg.tolerance] = 0.0
     return b
-
-
-def camera_offsets(colours: Sequence[np.ndarray], pixels: Sequence[np.ndarray], tables: Sequence[np.ndarray],
-                   cfg: CalibrationConfig, cells: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """(R, 3) each robot's log colour offset against its linked robots (0 within the tolerance): what to subtract.
-    `cells`: the shared cells' (R, c, 3) colours and (R, c) pixels (shared_cells), fitted alongside the labels."""
-    return offsets_beyond_tolerance(*evidence(colours, pixels, tables, cfg, cells), cfg)
 
 
 @dataclass(frozen=True)
@@ -177,7 +171,7 @@ def team_offsets(frames: Mapping[str, Callable[[], Iterable[Frame]]], snaps: Map
                          cfg.cell_pixels) if cfg.cell_pixels else None
     M, W = evidence([c for c, _ in per_topic], [k for _, k in per_topic], matched_tables([snaps[n] for n in names]),
                     cfg, cells)
-    return TeamFit(dict(zip(names, offsets_beyond_tolerance(M, W, cfg))),
+    return TeamFit(dict(zip(names, camera_offsets(M, W, cfg))),
                    dict(zip(names, (int(g) for g in linked_groups(W)))), 0 if cells is None else cells[1].shape[1])
 
 

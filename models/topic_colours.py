@@ -31,7 +31,7 @@ def cell_log_colours(frames: Iterable[Frame], cell_ids: np.ndarray, cells: CellC
     order = np.argsort(cell_ids)
     ids_sorted = cell_ids[order]
     n_reg = regions[0] * regions[1]
-    sums, counts = np.zeros((len(cell_ids), 3)), np.zeros(len(cell_ids))
+    sums = np.zeros((len(cell_ids), 3))
     at_region = np.zeros((len(cell_ids), n_reg))                     # each cell's pixels per image region
     reg_sums, reg_counts = np.zeros((n_reg, 3)), np.zeros(n_reg)
     for fr in frames:
@@ -51,9 +51,9 @@ def cell_log_colours(frames: Iterable[Frame], cell_ids: np.ndarray, cells: CellC
         row = order[at[known]]
         np.add.at(sums, row, lg[known])
         np.add.at(at_region, (row, region[known]), 1.0)
-        counts += np.bincount(row, minlength=len(cell_ids))
     field = reg_sums / np.maximum(reg_counts, 1.0)[:, None]
     field = np.where(reg_counts[:, None] > 0, field - reg_sums.sum(0) / max(reg_counts.sum(), 1.0), 0.0)
+    counts = at_region.sum(axis=1)
     n = np.maximum(counts, 1.0)[:, None]
     return sums / n, counts, at_region @ field / n
 
@@ -61,24 +61,10 @@ def cell_log_colours(frames: Iterable[Frame], cell_ids: np.ndarray, cells: CellC
 def topic_means(cell_means: np.ndarray, cell_pixels: np.ndarray, topics: np.ndarray, num_topics: int
                 ) -> tuple[np.ndarray, np.ndarray]:
     """((K, 3) mean log intensity per topic, (K,) pixels) pooled from each cell's (topics (M,) in [0, K))."""
-    topics = _checked_topics(topics, len(cell_pixels), num_topics)
+    topics = np.asarray(topics, np.int64)
+    if topics.shape != cell_pixels.shape or (len(topics) and (topics.min() < 0 or topics.max() >= num_topics)):
+        raise ValueError(f"topic colours: {len(cell_pixels)} cells with topics outside [0, {num_topics}) or unequal")
     sums = np.zeros((num_topics, 3))
     np.add.at(sums, topics, cell_means * cell_pixels[:, None])
     counts = np.bincount(topics, weights=cell_pixels, minlength=num_topics)
     return sums / np.maximum(counts, 1.0)[:, None], counts
-
-
-def topic_log_colours(frames: Iterable[Frame], cell_ids: np.ndarray, topics: np.ndarray, num_topics: int,
-                      cells: CellConfig = CellConfig(), stride: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """((K, 3) mean log intensity per topic, (K,) pixels counted) over the frames' grid pixels whose cell is in the
-    map (cell_ids (M,), topics (M,) in [0, K)); a topic with no pixel has mean 0 and count 0."""
-    topics = _checked_topics(topics, len(cell_ids), num_topics)   # before reading any frame
-    means, counts, _ = cell_log_colours(frames, cell_ids, cells, stride)
-    return topic_means(means, counts, topics, num_topics)
-
-
-def _checked_topics(topics: np.ndarray, cells: int, num_topics: int) -> np.ndarray:
-    topics = np.asarray(topics, np.int64)
-    if topics.shape != (cells,) or (len(topics) and (topics.min() < 0 or topics.max() >= num_topics)):
-        raise ValueError(f"topic colours: {cells} cells with topics outside [0, {num_topics}) or unequal")
-    return topics

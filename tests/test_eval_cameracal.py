@@ -8,12 +8,12 @@ import pytest
 
 import eval.runcache as runcache
 from data.types import Camera, Frame
-from eval.cameracal import (CalibrationConfig, camera_offsets, fit_offsets, label_colours, linked_groups, shared_cells,
-                            with_offsets)
+from eval.cameracal import (CalibrationConfig, camera_offsets, evidence, fit_offsets, label_colours, linked_groups,
+                            shared_cells, with_offsets)
 from eval.runcache import RunConfig, train_dataset
 from models.cells import cell_keys, pack_cells
 from models.photometric import LOG_LEVELS, PhotometricConfig, normalise_frames, offset_luts
-from models.topic_colours import cell_log_colours, topic_log_colours
+from models.topic_colours import cell_log_colours, topic_means
 
 RNG = np.random.default_rng(3)
 
@@ -54,10 +54,12 @@ def test_offsets_within_the_tolerance_are_not_corrected_and_labels_of_one_robot_
     tables = [np.array([0, 1, -1]), np.array([0, 1, 2]), np.array([0, -1, 2])]
     M, W = label_colours(colours, pixels, tables)
     assert M.shape == (3, 3, 3) and W[0, 2] == 0 and np.allclose(M[1, 2], mu[2] - 0.3)
-    b = camera_offsets(colours, pixels, tables, CalibrationConfig(tolerance=0.1, prior=1e-6))
+    cfg = CalibrationConfig(tolerance=0.1, prior=1e-6)
+    b = camera_offsets(*evidence(colours, pixels, tables, cfg), cfg)
     assert np.allclose(b[0], 0.3, atol=1e-3) and np.allclose(b[1], -0.3, atol=1e-3)
     assert np.array_equal(b[2], np.zeros(3))                         # |0.0| within the tolerance
-    few = camera_offsets(colours, [np.full(3, 50.0)] * 3, tables, CalibrationConfig())   # under min_pixels
+    few = camera_offsets(*evidence(colours, [np.full(3, 50.0)] * 3, tables, CalibrationConfig()), CalibrationConfig())
+    # (every label under min_pixels)
     assert not few.any()
 
 
@@ -77,13 +79,13 @@ def test_topic_colours_are_the_mean_log_colour_of_each_topics_cells():
     floor = np.unique(pack_cells(cell_keys(np.array([[x, y, 0.4] for x in np.arange(0.0, 10.0, 0.1)
                                                         for y in np.arange(0.0, 10.0, 0.1)]), 0.8)))
     topics = np.arange(len(floor)) % 2                          # two topics, a third never used
-    mean, n = topic_log_colours([fr], floor, topics, 3)
+    mean, n = topic_means(*cell_log_colours([fr], floor)[:2], topics, 3)
     assert n[0] > 0 and n[1] > 0 and n[2] == 0 and n.sum() == 6 * 8
     assert np.allclose(mean[:2], LOG_LEVELS[[200, 100, 50]]) and not mean[2].any()
-    none, n0 = topic_log_colours([fr], floor[:0], topics[:0], 3)   # cells outside the map count nowhere
+    none, n0 = topic_means(*cell_log_colours([fr], floor[:0])[:2], topics[:0], 3)   # outside the map: nowhere
     assert not n0.any() and not none.any()
     with pytest.raises(ValueError, match="topics outside"):
-        topic_log_colours([fr], floor, topics + 2, 3)
+        topic_means(*cell_log_colours([fr], floor)[:2], topics + 2, 3)
 
 
 def test_shared_cells_link_robots_the_labels_leave_apart_and_outweigh_the_labels():
@@ -99,7 +101,8 @@ def test_shared_cells_link_robots_the_labels_leave_apart_and_outweigh_the_labels
     # one label of 50× their shared pixels, held by robots 0 and 1, says the opposite offsets: the cells decide
     colours = [np.array([[-1.0, -1.0, -1.0]]) + d for d in (-true_b[0], -true_b[1], np.zeros(3))]
     tables = [np.array([0]), np.array([0]), np.array([-1])]
-    b = camera_offsets(colours, [np.array([1e4])] * 3, tables, CalibrationConfig(tolerance=0.0, prior=1e-6), (M, W))
+    cfg = CalibrationConfig(tolerance=0.0, prior=1e-6)
+    b = camera_offsets(*evidence(colours, [np.array([1e4])] * 3, tables, cfg, (M, W)), cfg)
     assert np.allclose(b[:2], np.array(true_b[:2]) - np.mean(true_b[:2], axis=0), atol=0.02) and not b[2].any()
     with pytest.raises(ValueError, match="twice"):
         shared_cells([np.array([1, 1])], [np.zeros((2, 3))], [np.ones(2)], 1)
